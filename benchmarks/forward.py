@@ -13,7 +13,8 @@ mu0 H = 3.44 mT, eta = 1e-3 Pa s, h = 11.6 um) at f = 3 Hz:
   against the current one over the same horizon, and extrapolated to 10 periods;
 - a field-based loss, mean |velocity_field(steady_state(h, A, M)) - target|^2 on a 37 x 37 grid,
   against its gradient w.r.t. (log h, log A, log M) (ratio);
-- ``velocity_field`` on the 37 x 37 grid in the plane z = h: warm time.
+- ``velocity_field`` on the 37 x 37 grid in the plane z = h: warm time of the default near/far
+  evaluation against every segment in closed form (``exact=True``), with their difference.
 
 Wall-clock times on this machine (named in the output), medians over ``--repeat`` calls; no
 assertions. Other processes on a shared machine inflate the absolute times.
@@ -35,28 +36,12 @@ import numpy as np  # noqa: E402
 import optimistix as optx  # noqa: E402
 
 import jaxfil  # noqa: E402
+from _common import machine  # noqa: E402
 from jaxfil._dynamics import _field_direction, _projected_velocity  # noqa: E402
 from jaxfil._model import model_scales  # noqa: E402
 
 L, RADIUS, BENDING, MAGNETIZATION = 72.4e-6, 2.13e-6, 2.7e-21, 3.3e-8
 FIELD, VISCOSITY, HEIGHT, FREQUENCY = 3.44e-3, 1e-3, 11.6e-6, 3.0
-
-
-def machine() -> str:
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as fh:
-            for line in fh:
-                if line.startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
-    return (f"{cpu}, {os.cpu_count()} cores, {platform.system()} {platform.release()}, "
-            f"Python {platform.python_version()}, jax {jax.__version__}, "
-            f"diffrax {diffrax.__version__}, OPENBLAS_NUM_THREADS="
-            f"{os.environ.get('OPENBLAS_NUM_THREADS')}, load average "
-            f"{os.getloadavg()[0]:.1f}")
 
 
 def timed(fn, *args):
@@ -111,7 +96,7 @@ def main():
         rows.append((name, value, unit, note))
         print(f"  {name:<52s} {value:>12.4g} {unit:<4s} {note}", flush=True)
 
-    print(f"machine: {machine()}")
+    print(f"machine: {machine(jax=jax.__version__, diffrax=diffrax.__version__)}")
     print(f"filament 0 at {FREQUENCY} Hz, N = {n} segments")
     jnp.zeros(1).block_until_ready()
     fil = jaxfil.Filament(L, RADIUS, BENDING, MAGNETIZATION, n_segments=n)
@@ -172,8 +157,16 @@ def main():
     field_fn = jax.jit(jaxfil.velocity_field)
     t_first_field, u = timed(field_fn, st, points)
     t_field = warm_time(field_fn, st, points, repeat=args.repeat)
+    exact_fn = jax.jit(lambda s, p: jaxfil.velocity_field(s, p, exact=True))
+    t_first_exact, u_exact = timed(exact_fn, st, points)
+    t_exact = warm_time(exact_fn, st, points, repeat=args.repeat)
     row("velocity_field 37x37: first call", t_first_field, "s")
     row("velocity_field 37x37: warm", t_field * 1e3, "ms", "(target < 5)")
+    row("velocity_field 37x37, every segment closed form: warm", t_exact * 1e3, "ms",
+        f"(first call {t_first_exact:.1f} s)")
+    row("ratio closed form / near-far", t_exact / t_field, "x",
+        f"(max difference {float(jnp.abs(u - u_exact).max() / jnp.abs(u_exact).max()):.1e} "
+        "of the field)")
 
     target = jaxfil.velocity_field(
         jaxfil.steady_state(fil.replace(bending_modulus=1.2 * BENDING), FIELD, FREQUENCY,

@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import sys
 import time
 
@@ -43,24 +42,13 @@ import jaxfil  # noqa: E402
 import piv  # noqa: E402
 from inverse import _fit  # noqa: E402
 
+sys.path.append(_here)  # after `import inverse`: now only for the shared helpers
+from _common import machine  # noqa: E402
+
 L, RADIUS, BENDING, MAGNETIZATION = 72.4e-6, 2.13e-6, 2.7e-21, 3.3e-8
 FIELD, VISCOSITY = 3.44e-3, 1e-3
 HEIGHTS = {1.0: 2.95e-6, 3.0: 11.6e-6, 5.0: 15.0e-6}
 FREE = ("height", "bending_modulus", "magnetization")
-
-
-def machine() -> str:
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as fh:
-            for line in fh:
-                if line.startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
-    dev = jax.devices()[0]
-    return f"{cpu}, {os.cpu_count()} cores, jax {jax.__version__} on {dev.platform} ({dev})"
 
 
 def synthetic(n_segments, grid, frequency, seed):
@@ -99,7 +87,7 @@ def main():
     def report(name, value, unit="s", note=""):
         print(f"  {name:<58s} {value:>10.4g} {unit:<3s} {note}", flush=True)
 
-    print(f"machine: {machine()}")
+    print(f"machine: {machine(jax=f'{jax.__version__} on {jax.devices()[0]}')}")
     print(f"filament 0, N = {n} segments, {grid} x {grid} field over +-L, free {FREE}")
     start = jaxfil.Filament(L, RADIUS, 0.7 * BENDING, 1.3 * MAGNETIZATION, n_segments=n)
 

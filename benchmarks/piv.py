@@ -6,17 +6,22 @@ Single pass: ``piv.correlate(a, b, window=48, step=16)`` vs
 ``openpiv.pyprocess.extended_search_area_piv`` (window 48, overlap 32, search 48, normalised
 correlation, peak2peak, Gaussian sub-pixel), both the default (per-window loop) and the
 ``use_vectorized=True`` variant. Multi-pass: ``window=(96, 48, 48), step=(32, 16, 16)`` vs
-``openpiv.windef.simple_multipass`` with the same passes (symmetric deformation, cubic
-interpolation). The RMS error is against the known displacement at the window centres, over the
-interior vectors (one row of windows at each edge left out). Timings are wall-clock on this machine;
-no assertions.
+``openpiv.windef.simple_multipass`` with the same passes (symmetric deformation of both frames,
+validation and replacement after every pass, its default cubic interpolation of the images).
+Ours runs with its default quintic image interpolation (more work than the peer's cubic, and the
+one that meets the accuracy target) and, for equal settings, with ``deformation_order=3``.
+
+All methods run interleaved in one loop (one call of each per round, ``--repeat`` rounds) and the
+minimum per method is reported, so that other processes on a shared machine affect peer and ours
+alike; the load average before and after is printed. The RMS error is against the known
+displacement at the window centres, over the interior vectors (one row of windows at each edge
+left out). Timings are wall-clock on this machine; no assertions.
 """
 
 from __future__ import annotations
 
 import argparse
 import os
-import platform
 import sys
 import time
 
@@ -27,27 +32,17 @@ sys.path[:] = [p for p in sys.path if os.path.abspath(p or ".") != _here]
 sys.path.insert(0, os.path.dirname(_here))
 
 import numpy as np  # noqa: E402
-from scipy.special import erf  # noqa: E402
 
 import piv  # noqa: E402
+from piv._synthetic import _render_particles  # noqa: E402
+
+sys.path.append(_here)  # after `import piv`: now only for the shared helpers
+from _common import machine  # noqa: E402
 
 
 def render(shape, xs, ys, diameter):
-    sigma = diameter / 4.0
-    img = np.zeros(shape)
-    r = int(np.ceil(3 * sigma)) + 1
-    off = np.arange(-r, r + 1)
-    px = np.round(xs).astype(int)[:, None] + off
-    py = np.round(ys).astype(int)[:, None] + off
-    c = np.sqrt(2.0) * sigma
-    ex = 0.5 * (erf((px + 0.5 - xs[:, None]) / c) - erf((px - 0.5 - xs[:, None]) / c))
-    ey = 0.5 * (erf((py + 0.5 - ys[:, None]) / c) - erf((py - 0.5 - ys[:, None]) / c))
-    val = ey[:, :, None] * ex[:, None, :] * (2 * np.pi * sigma**2)
-    rows = np.broadcast_to(py[:, :, None], val.shape)
-    cols = np.broadcast_to(px[:, None, :], val.shape)
-    ok = (rows >= 0) & (rows < shape[0]) & (cols >= 0) & (cols < shape[1])
-    np.add.at(img, (rows[ok], cols[ok]), val[ok])
-    return img
+    """Particles (e^-2 diameter ``diameter`` px, peak ~1) at (xs, ys), erf-integrated per pixel."""
+    return _render_particles(np.stack([xs, ys], axis=1), np.ones(len(xs)), shape, diameter / 4.0)
 
 
 def displacement(x, y, size):
@@ -75,13 +70,19 @@ def rms(x, y, u, v, size):
     return float(np.sqrt(np.nanmean(e)))
 
 
-def timed(fn, repeat):
-    best = np.inf
-    out = None
+def load() -> str:
+    return "load average " + " ".join(f"{x:.2f}" for x in os.getloadavg())
+
+
+def interleaved(methods, repeat):
+    """Best wall time of every method over ``repeat`` rounds, one call of each per round."""
+    best = {name: np.inf for name in methods}
+    out = {}
     for _ in range(repeat):
-        t = time.perf_counter()
-        out = fn()
-        best = min(best, time.perf_counter() - t)
+        for name, fn in methods.items():
+            t = time.perf_counter()
+            out[name] = fn()
+            best[name] = min(best[name], time.perf_counter() - t)
     return best, out
 
 
@@ -92,37 +93,33 @@ def main(argv=None):
     args = parser.parse_args(argv)
     size = args.size
     a, b = make_pair(size)
-    print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPU cores, "
-          f"image {size}x{size}, 3 px particles, 0.02 ppp, 5 % noise")
+    print(f"machine: {machine()}")
+    print(f"image {size}x{size}, 3 px particles, 0.02 ppp, 5 % noise; min over {args.repeat} "
+          f"interleaved rounds")
+    print(f"before: {load()}")
+
+    import contextlib
+    import io
 
     from openpiv import pyprocess, windef
 
-    # ---- single pass ------------------------------------------------------------------
-    t = time.perf_counter()
-    piv.correlate(a, b, window=48, step=16)
-    first = time.perf_counter() - t
-    warm, f = timed(lambda: piv.correlate(a, b, window=48, step=16), args.repeat)
-    ours_single = (warm, first - warm, rms(f.x, f.y, f.u, f.v, size))
+    from piv import _correlate, _deform
+
+    windows, steps = (96, 48, 48), (32, 16, 16)
+
+    def ours_single():
+        return piv.correlate(a, b, window=48, step=16)
+
+    def ours_multi(order=5):
+        return piv.correlate(a, b, window=windows, step=steps, deformation_order=order)
 
     def openpiv_single(vectorized):
-        return pyprocess.extended_search_area_piv(
-            a, b, window_size=48, overlap=32, search_area_size=48, correlation_method="circular",
-            subpixel_method="gaussian", sig2noise_method="peak2peak", normalized_correlation=True,
-            use_vectorized=vectorized)
-
-    xo, yo = pyprocess.get_coordinates(a.shape, 48, 32, center_on_field=False)
-    rows = []
-    for vec in (False, True):
-        tt, (u, v, _) = timed(lambda vec=vec: openpiv_single(vec), max(1, args.repeat - 1))
-        rows.append((vec, tt, rms(xo - 0.5, yo - 0.5, u, v, size)))
-
-    # ---- multi-pass -----------------------------------------------------------------------
-    windows, steps = (96, 48, 48), (32, 16, 16)
-    t = time.perf_counter()
-    piv.correlate(a, b, window=windows, step=steps)
-    first = time.perf_counter() - t
-    warm, m = timed(lambda: piv.correlate(a, b, window=windows, step=steps), args.repeat)
-    ours_multi = (warm, first - warm, rms(m.x, m.y, m.u, m.v, size))
+        with contextlib.redirect_stdout(io.StringIO()):  # "Found 0 bad peak(s)"
+            return pyprocess.extended_search_area_piv(
+                a, b, window_size=48, overlap=32, search_area_size=48,
+                correlation_method="circular", subpixel_method="gaussian",
+                sig2noise_method="peak2peak", normalized_correlation=True,
+                use_vectorized=vectorized)
 
     settings = windef.PIVSettings()
     settings.windowsizes = windows
@@ -133,31 +130,76 @@ def main(argv=None):
     settings.subpixel_method = "gaussian"
     settings.sig2noise_method = "peak2peak"
     settings.deformation_method = "symmetric"
-    settings.interpolation_order = 3
+    settings.interpolation_order = 3  # windef's default
     settings.use_vectorized = True
     settings.show_all_plots = False
-    tt, out = timed(lambda: windef.simple_multipass(a, b, settings), max(1, args.repeat - 1))
-    x2, y2, u2, v2, _ = out
+
+    def openpiv_multi():
+        with contextlib.redirect_stdout(io.StringIO()):  # windef prints per pass
+            return windef.simple_multipass(a, b, settings)
+
+    # ---- compile (first calls), then check that warm calls do not compile again ---------
+    compile_time = {}
+    for name, fn in (("single", ours_single), ("multi", ours_multi),
+                     ("multi3", lambda: ours_multi(3))):
+        t = time.perf_counter()
+        fn()
+        compile_time[name] = time.perf_counter() - t
+    kernels = (_correlate._displacements_from_images, _deform.resample)
+    cached = [k._cache_size() for k in kernels]
+
+    methods = {
+        "ours_single": ours_single,
+        "openpiv_single_loop": lambda: openpiv_single(False),
+        "openpiv_single_vec": lambda: openpiv_single(True),
+        "ours_multi": ours_multi,
+        "ours_multi3": lambda: ours_multi(3),
+        "openpiv_multi": openpiv_multi,
+    }
+    best, out = interleaved(methods, args.repeat)
+    recompiled = [k._cache_size() for k in kernels] != cached
+    after = load()
+
+    f, m, m3 = out["ours_single"], out["ours_multi"], out["ours_multi3"]
+    xo, yo = pyprocess.get_coordinates(a.shape, 48, 32, center_on_field=False)
+    err = {"ours_single": rms(f.x, f.y, f.u, f.v, size),
+           "ours_multi": rms(m.x, m.y, m.u, m.v, size),
+           "ours_multi3": rms(m3.x, m3.y, m3.u, m3.v, size)}
+    for name in ("openpiv_single_loop", "openpiv_single_vec"):
+        u, v, _ = out[name]
+        err[name] = rms(xo - 0.5, yo - 0.5, u, v, size)
+    _, _, u2, v2, _ = out["openpiv_multi"]
     # simple_multipass returns transform_coordinates output: y reversed, v negated (y up)
     xg, yg = pyprocess.get_coordinates(a.shape, windows[-1], settings.overlap[-1],
                                        center_on_field=False)
-    openpiv_multi = (tt, rms(xg - 0.5, yg - 0.5, u2, -v2, size))
+    err["openpiv_multi"] = rms(xg - 0.5, yg - 0.5, u2, -v2, size)
 
     # ---- report ---------------------------------------------------------------------------
-    print(f"\n{'method':54s} {'warm [s]':>9s} {'compile [s]':>11s} {'RMS [px]':>9s}")
-    print(f"{'piv.correlate single pass 48/16':54s} {ours_single[0]:9.3f} {ours_single[1]:11.2f} "
-          f"{ours_single[2]:9.4f}")
-    for vec, tt, err in rows:
-        name = f"openpiv extended_search_area_piv 48/32 (vectorized={vec})"
-        print(f"{name:54s} {tt:9.3f} {'-':>11s} {err:9.4f}")
-    print(f"{'piv.correlate multi-pass (96,48,48)/(32,16,16)':54s} {ours_multi[0]:9.3f} "
-          f"{ours_multi[1]:11.2f} {ours_multi[2]:9.4f}")
-    print(f"{'openpiv windef.simple_multipass, same passes':54s} {openpiv_multi[0]:9.3f} "
-          f"{'-':>11s} {openpiv_multi[1]:9.4f}")
-    print("\nspeed ratio (OpenPIV time / ours, warm):")
-    for vec, tt, _ in rows:
-        print(f"  single pass vs vectorized={vec}: {tt / ours_single[0]:.1f}x")
-    print(f"  multi-pass: {openpiv_multi[0] / ours_multi[0]:.1f}x")
+    labels = {
+        "ours_single": "piv.correlate single pass 48/16",
+        "openpiv_single_loop": "openpiv extended_search_area_piv 48/32 (vectorized=False)",
+        "openpiv_single_vec": "openpiv extended_search_area_piv 48/32 (vectorized=True)",
+        "ours_multi": "piv.correlate (96,48,48)/(32,16,16), quintic (default)",
+        "ours_multi3": "piv.correlate (96,48,48)/(32,16,16), deformation_order=3",
+        "openpiv_multi": "openpiv windef.simple_multipass, same passes, cubic",
+    }
+    first = {"ours_single": compile_time["single"], "ours_multi": compile_time["multi"],
+             "ours_multi3": compile_time["multi3"]}
+    print(f"\n{'method':58s} {'best [s]':>9s} {'1st call [s]':>12s} {'RMS [px]':>9s}")
+    for name, label in labels.items():
+        fc = f"{first[name]:12.2f}" if name in first else f"{'-':>12s}"
+        print(f"{label:58s} {best[name]:9.3f} {fc} {err[name]:9.4f}")
+    print(f"recompiled during the timed calls: {recompiled}")
+    print("\nspeed ratio (OpenPIV time / ours, best of interleaved rounds):")
+    print(f"  single pass vs extended_search_area_piv vectorized=False: "
+          f"{best['openpiv_single_loop'] / best['ours_single']:.2f}x")
+    print(f"  single pass vs extended_search_area_piv vectorized=True:  "
+          f"{best['openpiv_single_vec'] / best['ours_single']:.2f}x")
+    print(f"  multi-pass vs windef (ours quintic, peer cubic):           "
+          f"{best['openpiv_multi'] / best['ours_multi']:.2f}x")
+    print(f"  multi-pass vs windef (both cubic, equal settings):         "
+          f"{best['openpiv_multi'] / best['ours_multi3']:.2f}x")
+    print(f"\nbefore: see above; after: {after}")
 
 
 if __name__ == "__main__":

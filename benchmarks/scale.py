@@ -19,7 +19,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import subprocess
 import sys
 import time
@@ -28,20 +27,12 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 _here = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, os.path.dirname(_here))
 
+from _common import machine  # noqa: E402
+
 PAPER_FILAMENT = dict(length=72.4e-6, radius=2.13e-6, bending_modulus=2.7e-21,
                       magnetization=3.3e-8)
 FIELD, HEIGHT, VISCOSITY = 3.44e-3, 11.6e-6, 1e-3
 RANGES = {"below": (0.05, 0.9), "across": (0.05, 1.3)}
-
-
-def machine_description():
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as f:
-            cpu = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
-    except (OSError, StopIteration):
-        pass
-    return f"{cpu}, {os.cpu_count()} logical cores, {platform.system()} {platform.release()}"
 
 
 def _worker(args):
@@ -156,7 +147,7 @@ def main():
     import jax
 
     accelerators = [] if args.no_accelerator else _accelerators()
-    print(f"machine: {machine_description()}")
+    print(f"machine: {machine()}")
     print(f"jax {jax.__version__}; accelerators: "
           f"{', '.join(sorted({kind for _, kind in accelerators})) or 'none'} "
           f"(x{len(accelerators)}); n_segments = {args.n_segments}")
@@ -191,7 +182,7 @@ def main():
     if args.json:
         tmp = args.json + ".tmp"
         with open(tmp, "w") as f:
-            json.dump(dict(machine=machine_description(), rows=rows), f, indent=1)
+            json.dump(dict(machine=machine(), rows=rows), f, indent=1)
         os.replace(tmp, args.json)
 
 

@@ -1,9 +1,11 @@
 """FFT cross-correlation PIV: window grid, batched correlation planes, peak search, multi-pass.
 
-The numeric core (all interrogation windows of an image pair correlated in one batched
-``jnp.fft`` call, peak search vectorised over windows) is jitted JAX; the image deformation between
-passes uses :func:`scipy.ndimage.map_coordinates` (cubic B-spline) and validation is plain numpy
-(:mod:`piv._validate`).
+The numeric core is jitted JAX: one compiled call per pass cuts the interrogation windows, FFT
+correlates them and searches the peaks, one row of the window grid at a time (batched ``jnp.fft``
+over the windows of a row), so that no stack of correlation planes is ever materialised. The image
+deformation between passes resamples both frames with B-splines (quintic by default) in jitted JAX
+(:mod:`piv._deform`, equal to :func:`scipy.ndimage.map_coordinates`, which does the even orders),
+and validation is plain numpy (:mod:`piv._validate`).
 
 Conventions: x along columns (right), y along rows (down), origin at the centre of pixel (0, 0),
 u > 0 when the pattern moves right in ``frame_b``, v > 0 when it moves down (increasing row).
@@ -18,8 +20,10 @@ from collections.abc import Sequence
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax import lax
 from scipy import ndimage
 
+from . import _deform
 from ._field import FLAG_INVALID, FLAG_MASKED, FLAG_REPLACED, FLAG_VALID, VectorField
 from ._validate import (
     global_std_filter,
@@ -61,7 +65,8 @@ def _check_pair(frame_a, frame_b) -> tuple[np.ndarray, np.ndarray]:
     a = _as_frame(frame_a, "frame_a")
     b = _as_frame(frame_b, "frame_b")
     if a.shape != b.shape:
-        raise ValueError(f"frame_a and frame_b must have the same shape, got {a.shape} and {b.shape}")
+        raise ValueError(f"frame_a and frame_b must have the same shape, got {a.shape} and "
+                         f"{b.shape}")
     return a, b
 
 
@@ -110,7 +115,7 @@ def _check_grid(shape, window, step, search=None) -> tuple[int, int, int]:
 
 
 def _grid_1d(n: int, size: int, step: int) -> tuple[int, int]:
-    """Number of windows along one axis and the first window's start (windows centred on the image)."""
+    """Number of windows along one axis and the first window's start (grid centred on the image)."""
     count = (n - size) // step + 1
     start = (n - ((count - 1) * step + size)) // 2
     return count, start
@@ -180,21 +185,59 @@ def _window_rows(n: int, size: int, step: int) -> np.ndarray:
     return start + step * np.arange(count)[:, None] + np.arange(size)[None]
 
 
+def _cut_window_row(img, first_row, cols, size):
+    """The windows of one row of the grid, (nx, size, size): rows ``first_row ...
+    first_row + size - 1`` of ``img``, columns ``cols`` (nx, size)."""
+    strip = lax.dynamic_slice_in_dim(img, first_row, size, axis=0)
+    return jnp.transpose(strip[:, cols], (1, 0, 2))
+
+
+def _over_window_rows(per_row, images, size, step):
+    """``per_row(*windows)`` for every row of the window grid, results stacked as (ny, ...).
+
+    One row of windows at a time (a compiled loop) instead of all windows at once: the working set
+    of one row (a few MB) stays in cache and the temporaries are small, where the stack of every
+    window (hundreds of MB at 1024x1024) cost more in memory traffic and page faults than the FFTs.
+    ``None`` images are passed through as ``None``.
+    """
+    ny, y0 = _grid_1d(images[0].shape[0], size, step)
+    cols = _window_rows(images[0].shape[1], size, step)
+
+    def body(i):
+        first = y0 + i * step
+        return per_row(*[None if img is None else _cut_window_row(img, first, cols, size)
+                         for img in images])
+
+    return lax.map(body, jnp.arange(ny))
+
+
+def _row_planes(wa, wb, fa, fb, *, window, linear, normalize):
+    if fa is None:
+        fa = fb = jnp.ones((1,) + wa.shape[1:])
+    return _planes_core(wa, wb, fa, fb, window=window, linear=linear, normalize=normalize)
+
+
 @functools.partial(jax.jit, static_argnames=("size", "step", "window", "linear", "normalize"))
 def _planes_from_images(a, b, fluid_a, fluid_b, *, size, step, window, linear, normalize):
-    """Correlation planes straight from the frames: the windows are cut inside the compiled code
-    (one fused gather instead of host-side copies of every window)."""
-    rows = _window_rows(a.shape[0], size, step)
-    cols = _window_rows(a.shape[1], size, step)
+    """Correlation planes (ny, nx, S, S) and blank flags (ny, nx) straight from the frames: the
+    windows are cut inside the compiled code, one row of the grid at a time."""
+    per_row = functools.partial(_row_planes, window=window, linear=linear, normalize=normalize)
+    return _over_window_rows(per_row, (a, b, fluid_a, fluid_b), size, step)
 
-    def cut(img):
-        return img[rows[:, None, :, None], cols[None, :, None, :]].reshape(-1, size, size)
 
-    if fluid_a is None:
-        fa = fb = jnp.ones((1, size, size))
-    else:
-        fa, fb = cut(fluid_a), cut(fluid_b)
-    return _planes_core(cut(a), cut(b), fa, fb, window=window, linear=linear, normalize=normalize)
+@functools.partial(jax.jit, static_argnames=("size", "step", "window", "linear", "normalize",
+                                             "gauss", "width"))
+def _displacements_from_images(a, b, fluid_a, fluid_b, *, size, step, window, linear, normalize,
+                               gauss, width):
+    """Peak displacement dx, dy, peak ratio and blank flags (each (ny, nx)) straight from the
+    frames: correlation and peak search fused per row of windows, so no plane leaves the cache."""
+
+    def per_row(wa, wb, fa, fb):
+        planes, blank = _row_planes(wa, wb, fa, fb, window=window, linear=linear,
+                                    normalize=normalize)
+        return _peak_search(planes, gauss=gauss, width=width) + (blank,)
+
+    return _over_window_rows(per_row, (a, b, fluid_a, fluid_b), size, step)
 
 
 def _planes_core(wa, wb, fluid_a, fluid_b, *, window, linear, normalize):
@@ -240,9 +283,17 @@ def _planes_core(wa, wb, fluid_a, fluid_b, *, window, linear, normalize):
 
 @functools.partial(jax.jit, static_argnames=("gauss", "width"))
 def _peak_core(planes, *, gauss, width):
+    return _peak_search(planes, gauss=gauss, width=width)
+
+
+def _peak_search(planes, *, gauss, width):
+    """Sub-pixel peak and peak ratio of planes (N, H, W); see :func:`peak_displacement`."""
     h, w = planes.shape[-2:]
     flat = planes.reshape(-1, h * w)
-    idx = jnp.argmax(flat, axis=-1)
+    # first index of the maximum, as jnp.argmax gives it, from two plain reductions: XLA's CPU
+    # argmax (a variadic reduction) is several times slower than max followed by a masked min
+    top = jnp.max(flat, axis=-1, keepdims=True)
+    idx = jnp.min(jnp.where(flat == top, jnp.arange(h * w), h * w), axis=-1)
     i, j = idx // w, idx % w
     rows = jnp.arange(flat.shape[0])
 
@@ -333,7 +384,8 @@ def _pixel_displacement(shape, predictor: VectorField) -> tuple[np.ndarray, np.n
         coords = (np.arange(n_out, dtype=float) - grid[0]) / (grid[1] - grid[0]) + pad
         n = grid.size + 2 * pad
         # Odd reflection of the padding is linear in the data: build it as a matrix too.
-        padding = np.pad(np.eye(grid.size), ((pad, pad), (0, 0)), mode="reflect", reflect_type="odd")
+        padding = np.pad(np.eye(grid.size), ((pad, pad), (0, 0)), mode="reflect",
+                         reflect_type="odd")
         basis = np.stack([ndimage.map_coordinates(np.eye(n)[j], coords[None], order=3,
                                                   mode="nearest") for j in range(n)], axis=1)
         return basis @ padding  # (n_out, grid.size)
@@ -355,33 +407,49 @@ def _fill_nan(u, v):
 
 
 class _Pair:
-    """An image pair with its spline coefficients, so each pass interpolates without re-filtering."""
+    """An image pair with its spline coefficients, so that each pass interpolates without
+    filtering again."""
 
     def __init__(self, a, b, mask, order=5):
         self.a, self.b, self.mask, self.order = a, b, mask, order
         self._coef = None
 
+    def prefilter(self):
+        """Compute the B-spline coefficients of both frames (once)."""
+        if self._coef is None:
+            order = self.order
+            if order in _deform.ORDERS:
+                self._coef = [_deform.spline_coefficients(f, order) for f in (self.a, self.b)]
+            else:
+                self._coef = [ndimage.spline_filter(f, order=order, mode="mirror")
+                              for f in (self.a, self.b)]
+
     def deformed(self, du, dv):
         """Frames sampled at p -+ d/2 (a at p - d/2, b at p + d/2), and the deformed masks."""
         order = self.order
-        if self._coef is None:
-            self._coef = [ndimage.spline_filter(f, order=order, mode="mirror") if order > 1 else f
-                          for f in (self.a, self.b)]
-        rows, cols = np.indices(self.a.shape, dtype=float)
-        out = []
+        self.prefilter()
+        frames = []
         for coef, sign in zip(self._coef, (-0.5, 0.5)):
-            coords = np.stack([rows + sign * dv, cols + sign * du])
-            out.append(ndimage.map_coordinates(coef, coords, order=order, mode="mirror",
-                                               prefilter=False))
-            if self.mask is not None:
-                m = ndimage.map_coordinates(self.mask.astype(float), coords, order=1, mode="nearest")
-                out.append(m > 0.5)
+            if order in _deform.ORDERS:  # dispatched asynchronously; the masks are done meanwhile
+                frames.append(_deform.resample(coef, sign * dv, sign * du, order=order))
             else:
-                out.append(None)
-        return out  # a, mask_a, b, mask_b
+                rows, cols = np.indices(self.a.shape, dtype=float)
+                frames.append(ndimage.map_coordinates(
+                    coef, np.stack([rows + sign * dv, cols + sign * du]), order=order,
+                    mode="mirror", prefilter=False))
+        masks = [None, None]
+        if self.mask is not None:
+            rows, cols = np.indices(self.a.shape, dtype=float)
+            masks = [ndimage.map_coordinates(self.mask.astype(float),
+                                             np.stack([rows + sign * dv, cols + sign * du]),
+                                             order=1, mode="nearest") > 0.5
+                     for sign in (-0.5, 0.5)]
+        return frames[0], masks[0], frames[1], masks[1]
 
 
-def _planes(pair: _Pair, window, step, search, correlation, normalize, predictor):
+def _pass_inputs(pair: _Pair, window, step, search, predictor):
+    """Frames (deformed by the predictor, if any), fluid weights (None without a mask) and the
+    masked fraction (ny, nx) of every interrogation window, for one pass."""
     a, b, mask = pair.a, pair.b, pair.mask
     mask_a = mask_b = mask
     if predictor is not None:
@@ -398,11 +466,16 @@ def _planes(pair: _Pair, window, step, search, correlation, normalize, predictor
         masked = inner.mean(axis=(-2, -1))
         fluid_a = (~mask_a).astype(float)
         fluid_b = (~mask_b).astype(float)
+    return a, b, fluid_a, fluid_b, masked  # float64 numpy arrays, or JAX arrays once deformed
+
+
+def _planes(pair: _Pair, window, step, search, correlation, normalize, predictor):
+    a, b, fluid_a, fluid_b, masked = _pass_inputs(pair, window, step, search, predictor)
     corr, blank = _planes_from_images(
-        np.asarray(a, dtype=float), np.asarray(b, dtype=float), fluid_a, fluid_b, size=search,
-        step=step, window=window, linear=correlation == "linear", normalize=bool(normalize))
+        a, b, fluid_a, fluid_b, size=search, step=step, window=window,
+        linear=correlation == "linear", normalize=bool(normalize))
     xc, yc = _centres(a.shape, search, step)
-    return xc, yc, corr.reshape(ny, nx, search, search), masked, np.asarray(blank).reshape(ny, nx)
+    return xc, yc, corr, masked, np.asarray(blank)
 
 
 def correlation_planes(frame_a, frame_b, window, step, *, mask=None, correlation="circular",
@@ -415,13 +488,14 @@ def correlation_planes(frame_a, frame_b, window, step, *, mask=None, correlation
     Contract: plane ``(i, j)`` belongs to the window centred at ``(x[i, j], y[i, j])`` (see
     :func:`window_centres`); its element ``[H//2 + dy, W//2 + dx]`` is the correlation at the
     integer displacement ``(dx, dy)`` of ``frame_b`` relative to ``frame_a`` (dx right, dy down), so
-    zero displacement sits at index ``[H//2, W//2]``. With ``normalize=True`` each plane is divided by
-    the product of the two windows' norms (after mean subtraction), so a perfect match at an integer
-    shift gives 1 and planes of different pairs carry equal weight when summed. Masked pixels
-    (``mask`` True) are set to the window mean, so they do not contribute. When a ``predictor`` is
-    given, both frames are first deformed by minus/plus half of the predicted displacement
-    (per pixel, cubic B-spline), so the planes measure the *residual* displacement about the
-    predictor; add the predictor at the window centres to get the total.
+    zero displacement sits at index ``[H//2, W//2]``. With ``normalize=True`` each plane is divided
+    by the product of the two windows' norms (after mean subtraction), so a perfect match at an
+    integer shift gives 1 and planes of different pairs carry equal weight when summed. Masked
+    pixels (``mask`` True) are set to the window mean, so they do not contribute. When a
+    ``predictor`` is given, both frames are first deformed by minus/plus half of the predicted
+    displacement (per pixel, B-spline of order ``deformation_order``), so the planes measure the
+    *residual* displacement about the predictor; add the predictor at the window centres to get
+    the total.
 
     Parameters
     ----------
@@ -446,9 +520,10 @@ def correlation_planes(frame_a, frame_b, window, step, *, mask=None, correlation
         Search-area size in ``frame_b`` (>= window, same parity). The window of ``frame_a`` is
         zero-padded to this size; the grid is laid out for the search area. Default: ``window``.
     deformation_order : int in 1..5
-        Order of the B-spline that resamples the frames when a ``predictor`` is given
-        (:func:`scipy.ndimage.map_coordinates`). The default 5 (quintic) keeps the interpolation's
-        phase error below ~0.003 px for 3 px particles; 3 (cubic) leaves a ~0.01 px over-estimate.
+        Order of the B-spline that resamples the frames when a ``predictor`` is given (as
+        :func:`scipy.ndimage.map_coordinates` with ``mode="mirror"``). The default 5 (quintic)
+        keeps the interpolation's phase error below ~0.003 px for 3 px particles; 3 (cubic)
+        leaves a ~0.01 px over-estimate.
 
     Returns
     -------
@@ -475,8 +550,8 @@ def correlation_planes(frame_a, frame_b, window, step, *, mask=None, correlation
     window, step, search = _check_grid(a.shape, window, step, search)
     _check_choice(correlation, "correlation", _CORRELATIONS)
     _check_choice(deformation_order, "deformation_order", (1, 2, 3, 4, 5))
-    xc, yc, planes, masked, _ = _planes(_Pair(a, b, m, deformation_order), window, step, search, correlation,
-                                        normalize, predictor)
+    xc, yc, planes, masked, _ = _planes(_Pair(a, b, m, deformation_order), window, step, search,
+                                        correlation, normalize, predictor)
     return xc, yc, np.asarray(planes), masked
 
 
@@ -571,15 +646,21 @@ def _validate_field(u, v, snr, usable, *, median_threshold, median_eps, std_thre
 
 
 def _one_pass(pair, window, step, search, predictor, *, correlation, normalize, subpixel,
-              mask_fraction, validate, replace, vopts):
-    xc, yc, planes, masked, blank = _planes(pair, window, step, search, correlation, normalize,
-                                            predictor)
-    dx, dy, snr = _peak_core(planes.reshape(-1, search, search), gauss=subpixel == "gauss",
-                             width=_EXCLUSION)
+              mask_fraction, validate, replace, vopts, while_waiting=None):
+    a, b, fluid_a, fluid_b, masked = _pass_inputs(pair, window, step, search, predictor)
+    # dispatched asynchronously: the host work of while_waiting overlaps the compiled pass
+    dx, dy, snr, blank = _displacements_from_images(
+        a, b, fluid_a, fluid_b, size=search, step=step, window=window,
+        linear=correlation == "linear", normalize=bool(normalize), gauss=subpixel == "gauss",
+        width=_EXCLUSION)
+    if while_waiting is not None:
+        while_waiting()
+    xc, yc = _centres(a.shape, search, step)
     shape = xc.shape
-    u = np.array(dx).reshape(shape)
-    v = np.array(dy).reshape(shape)
-    snr = np.array(snr).reshape(shape)
+    u = np.array(dx)
+    v = np.array(dy)
+    snr = np.array(snr)
+    blank = np.asarray(blank)
     if predictor is not None:
         pu, pv = _interpolate_predictor(predictor, xc, yc)
         u = u + pu
@@ -615,14 +696,19 @@ def correlate(frame_a, frame_b, window=48, step=16, mask=None, *, correlation="c
     """Particle image velocimetry of one image pair by FFT cross-correlation.
 
     With an int ``window`` this is a single pass: every interrogation window of ``frame_a`` is
-    correlated with the same window of ``frame_b`` (all windows in one batched FFT) and the peak is
-    located to sub-pixel precision. With tuples, e.g. ``window=(96, 48, 48), step=(32, 16, 16)``,
-    it is multi-pass window deformation: each pass interpolates the previous pass's validated and
-    replaced field to every pixel (cubic spline), deforms *both* frames symmetrically by minus/plus
-    half that displacement (:func:`scipy.ndimage.map_coordinates`, cubic B-spline), correlates and
-    adds the residual to the predictor. Validation and replacement run after every pass. Window
-    deformation removes the sub-pixel bias of single-pass FFT PIV (its peak is pulled towards
-    zero displacement by the loss of particle pairs, up to ~0.1 px) and resolves velocity gradients.
+    correlated with the same window of ``frame_b`` (batched FFTs in one compiled call) and the
+    peak is located to sub-pixel precision. With tuples, e.g.
+    ``window=(96, 48, 48), step=(32, 16, 16)``, it is multi-pass window deformation: each pass
+    interpolates the previous pass's validated and replaced field to every pixel (cubic spline),
+    deforms *both* frames symmetrically by minus/plus half that displacement (B-spline of order
+    ``deformation_order``, quintic by default, as :func:`scipy.ndimage.map_coordinates` with
+    ``mode="mirror"``), correlates and adds the residual to the predictor. Validation and
+    replacement run after every pass. Each pass is one compiled correlation call (and one
+    deformation call per frame) whose shapes depend only on the image shape, window, step and
+    search, so passes with equal settings and later calls on images of the same shape reuse the
+    compiled code. Window deformation removes the sub-pixel bias of single-pass FFT PIV (its peak
+    is pulled towards zero displacement by the loss of particle pairs, up to ~0.1 px) and resolves
+    velocity gradients.
 
     Parameters
     ----------
@@ -634,8 +720,9 @@ def correlate(frame_a, frame_b, window=48, step=16, mask=None, *, correlation="c
         Grid spacing per pass in pixels (> 0); an int applies to every pass.
     mask : bool array, shape (H, W), optional
         True where there is no fluid (e.g. the filament). Windows whose masked fraction exceeds
-        ``mask_fraction`` (and windows without any fluid) get ``FLAG_MASKED`` and NaN u, v; masked pixels of the other windows are
-        set to the window mean so they do not contribute to the correlation.
+        ``mask_fraction`` (and windows without any fluid) get ``FLAG_MASKED`` and NaN u, v; masked
+        pixels of the other windows are set to the window mean so they do not contribute to the
+        correlation.
     correlation : {"circular", "linear"}
         Plain FFT correlation or zero-padded (linear) correlation, see :func:`correlation_planes`.
     normalize : bool
@@ -661,15 +748,17 @@ def correlate(frame_a, frame_b, window=48, step=16, mask=None, *, correlation="c
         Search-area size in ``frame_b`` per pass (>= window). Default: the window size.
     deformation_order : int in 1..5
         B-spline order of the image deformation (passes after the first). Quintic by default:
-        cubic over-estimates displacements of small (3 px) particles by ~0.01 px through its phase
-        error, quintic by < 0.003 px.
+        cubic (the default of ``openpiv.windef``, ``interpolation_order=3``) over-estimates
+        displacements of small (3 px) particles by ~0.01 px through its phase error (up to
+        0.014 px bias in the sub-pixel sweep of the tests, beyond the 0.01 px target), quintic by
+        < 0.003 px. Cubic saves ~10 % of the time of a 1024x1024 three-pass run.
 
     Returns
     -------
     VectorField
-        ``unit="px"``: x, y the window centres in pixels, u, v in pixels per frame (u right, v down),
-        ``flags`` (``FLAG_VALID``, ``FLAG_REPLACED``, ``FLAG_MASKED``, ``FLAG_INVALID``) and ``snr``
-        (peak ratio of the last pass; NaN for masked windows).
+        ``unit="px"``: x, y the window centres in pixels, u, v in pixels per frame (u right,
+        v down), ``flags`` (``FLAG_VALID``, ``FLAG_REPLACED``, ``FLAG_MASKED``, ``FLAG_INVALID``)
+        and ``snr`` (peak ratio of the last pass; NaN for masked windows).
 
     Warns
     -----
@@ -713,9 +802,11 @@ def correlate(frame_a, frame_b, window=48, step=16, mask=None, *, correlation="c
             subpixel=subpixel, mask_fraction=mask_fraction,
             validate=validate if last else True, replace=replace if last else True,
             vopts=vopts if last or median_threshold is not None else
-            dict(vopts, median_threshold=2.0))
+            dict(vopts, median_threshold=2.0),
+            # the spline prefilter of the frames runs while the first pass computes
+            while_waiting=pair.prefilter if k == 0 and len(grids) > 1 else None)
     if n_blank:
-        warnings.warn(f"{n_blank} interrogation window(s) are blank (constant intensity, e.g. empty "
-                      "or saturated); their vectors are flagged invalid", RuntimeWarning,
+        warnings.warn(f"{n_blank} interrogation window(s) are blank (constant intensity, e.g. "
+                      "empty or saturated); their vectors are flagged invalid", RuntimeWarning,
                       stacklevel=2)
     return field

@@ -144,6 +144,62 @@ def test_closed_form_matches_quadrature_near_and_far():
     assert err.max() < 1e-10, err
 
 
+def _test_points(state, n_grid=9):
+    """A plane grid, points just outside the filament, near the wall, above it and far away."""
+    nodes = np.asarray(state.nodes)
+    h = float(nodes[0, 2])
+    normal = np.array([0.0, 1.0, 0.0])
+    close = np.concatenate([nodes[::2] + 1.05 * A_RAD * normal, nodes[1::3] - 1.6 * A_RAD * normal,
+                            nodes[::4] + [0.0, 0.0, 1.3 * A_RAD]])
+    return np.concatenate([plane_grid(n_grid, 0.9 * L, h), close,
+                           plane_grid(5, L, 0.2 * h), plane_grid(5, L, 3 * h),
+                           [[5 * L, -3 * L, h], [0.51 * L, 0.0, h]]])
+
+
+@pytest.mark.parametrize("n_segments, wall", [(80, True), (40, True), (20, True), (80, False)])
+def test_near_far_split_matches_the_closed_form(n_segments, wall):
+    """The default near/far evaluation (Gauss-Legendre far away, closed form or order-6 rules
+    close by) agrees with every segment in closed form. N = 40 and 20 are thinner than 1.5
+    segment lengths and use the closed-form branch next to the point; N = 80 does not."""
+    f = jaxfil.Filament(L, A_RAD, BEND, MAG, n_segments=n_segments)
+    st = jaxfil.steady_state(f, FIELD, 2.0, H if wall else jnp.inf, ETA)
+    pts = _test_points(st)
+    args = (pts, st.nodes, st.force_density, st.velocity, A_RAD, ETA, wall)
+    fast = np.asarray(filament_flow(*args))
+    exact = np.asarray(filament_flow(*args, exact=True))
+    assert np.all(np.isfinite(fast))
+    err = np.abs(fast - exact).max() / np.abs(exact).max()
+    assert err < 1e-9, err
+
+
+def test_no_jump_where_the_nearest_segment_changes(bent):
+    """The near window follows the nearest segment; its blend keeps the field continuous when the
+    window moves. Without the blend the step is ~1e-12 of the field here (measured 6.6e-13),
+    which would show in finite differences of fits."""
+    from jaxfil._flow import _nearest_on_centre_line
+
+    def nearest(p):
+        return int(_nearest_on_centre_line(jnp.asarray(p)[None], bent.nodes)[1][0])
+
+    nodes = np.asarray(bent.nodes)
+    k = len(nodes) // 3
+    t = (nodes[k + 1] - nodes[k - 1]) / np.linalg.norm(nodes[k + 1] - nodes[k - 1])
+    base = nodes[k] + 3 * A_RAD * np.array([-t[1], t[0], 0.0])
+    ell = L / (len(nodes) - 1)
+    lo, hi = base - 0.6 * ell * t, base + 0.6 * ell * t
+    k_lo = nearest(lo)
+    assert nearest(hi) != k_lo
+    for _ in range(60):  # bisect for the point where the nearest segment changes
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if nearest(mid) == k_lo else (lo, mid)
+    x0, step = 0.5 * (lo + hi), 1e-9 * L * t
+    pts = np.stack([x0 - step, x0 + step, x0 - 3 * step, x0 + 3 * step])
+    assert nearest(pts[0]) != nearest(pts[1])
+    u = np.asarray(jaxfil.velocity_field(bent, pts))
+    across, wide = np.abs(u[1] - u[0]).max(), np.abs(u[3] - u[2]).max()
+    assert abs(across - wide / 3) < 1e-14 * np.abs(u).max(), (across, wide)
+
+
 def test_rod_velocity_matches_quadrature():
     """Single straight segment (the paper's rod) in closed form vs quadrature, near and far."""
     omega = 2 * np.pi * 3.0

@@ -320,6 +320,80 @@ def test_summed_planes_ensemble():
     assert np.abs(np.median(rx)) < 0.03 and np.abs(np.median(ry)) < 0.03
 
 
+@pytest.mark.parametrize("kwargs", [
+    dict(correlation="circular", masked=True, subpixel="parabolic"),
+    dict(correlation="linear", search=48, normalize=False),
+])
+def test_fused_pass_equals_planes_then_peak(kwargs):
+    """correlate's fused pass (windows cut, correlated and peak-searched per row of the grid in one
+    compiled call) gives the vectors of the two public building blocks run one after the other."""
+    kwargs = dict(kwargs)
+    a, b = make_pair((128, 144), lambda x, y: (1.3 + 0.01 * y, -0.7 + 0.01 * x), seed=11)
+    mask = None
+    if kwargs.pop("masked", False):
+        mask = np.zeros(a.shape, bool)
+        mask[50:80, 40:100] = True
+    subpixel = kwargs.pop("subpixel", "gauss")
+    f = piv.correlate(a, b, window=32, step=16, mask=mask, validate=False, subpixel=subpixel,
+                      **kwargs)
+    x, y, planes, frac = piv.correlation_planes(a, b, 32, 16, mask=mask, **kwargs)
+    dx, dy, snr = piv.peak_displacement(planes, subpixel=subpixel)
+    np.testing.assert_array_equal(f.x, x)
+    np.testing.assert_array_equal(f.y, y)
+    keep = f.flags != FLAG_MASKED
+    assert keep.sum() > 0.8 * keep.size and np.all(np.isfinite(f.u[keep]))
+    np.testing.assert_allclose(f.u[keep], dx[keep], rtol=0, atol=1e-10)
+    np.testing.assert_allclose(f.v[keep], dy[keep], rtol=0, atol=1e-10)
+    np.testing.assert_allclose(f.snr[keep], snr[keep], rtol=1e-10)
+    if mask is not None:
+        assert np.any(f.flags == FLAG_MASKED) and np.all(frac[~keep] > 0.5)
+
+
+def test_warm_calls_do_not_recompile():
+    """Every pass is one compiled correlation call (and one deformation call per frame) with static
+    shapes: a three-pass run compiles one correlation kernel for the 64 px pass, one shared by both
+    32 px passes and one deformation kernel, and a second pair of the same shape compiles
+    nothing."""
+    from piv import _correlate, _deform
+
+    kernels = (_correlate._displacements_from_images, _deform.resample)
+    shape = (176, 160)  # a shape no other test uses, so the caches start without it
+    before = [k._cache_size() for k in kernels]
+    a, b = make_pair(shape, uniform(1.2, 0.4), seed=12)
+    piv.correlate(a, b, window=(64, 32, 32), step=(32, 16, 16))
+    # correlation: one for 64 px, one for both 32 px passes; deformation: one for every frame
+    assert [k._cache_size() - n for k, n in zip(kernels, before)] == [2, 1]
+    a, b = make_pair(shape, uniform(-0.5, 2.1), seed=13)
+    f = piv.correlate(a, b, window=(64, 32, 32), step=(32, 16, 16))
+    assert [k._cache_size() - n for k, n in zip(kernels, before)] == [2, 1]
+    np.testing.assert_allclose(np.median(f.u), -0.5, atol=0.05)
+    np.testing.assert_allclose(np.median(f.v), 2.1, atol=0.05)
+
+
+@pytest.mark.parametrize("order", [1, 3, 5])
+def test_deformation_equals_scipy_map_coordinates(order):
+    """piv._deform's B-spline resampling (JAX) against scipy.ndimage.map_coordinates on the same
+    coefficients (mode "mirror"), with shifts that leave the image far beyond its edges."""
+    from scipy import ndimage
+
+    from piv import _deform
+
+    rng = np.random.default_rng(order)
+    img = rng.random((37, 53))
+    rows, cols = np.indices(img.shape, dtype=float)
+    sy = 0.7 + 1.2 * np.cos(cols / 9) + rng.normal(0, 30, img.shape)
+    sx = -2.3 + 1.5 * np.sin(rows / 7) + rng.normal(0, 3, img.shape)
+    coef = ndimage.spline_filter(img, order=order, mode="mirror") if order > 1 else img
+    ref = ndimage.map_coordinates(coef, np.stack([rows + sy, cols + sx]), order=order,
+                                  mode="mirror", prefilter=False)
+    out = np.asarray(_deform.resample(_deform.spline_coefficients(img, order), sy, sx, order=order))
+    np.testing.assert_allclose(out, ref, rtol=0, atol=1e-13)
+    # integer shifts inside the image reproduce the pixels (interpolating spline)
+    out = _deform.resample(_deform.spline_coefficients(img, order), np.full(img.shape, 2.0),
+                           np.full(img.shape, -1.0), order=order)
+    np.testing.assert_allclose(np.asarray(out)[:-2, 1:], img[2:, :-1], rtol=0, atol=1e-12)
+
+
 def test_peak_displacement_subpixel_and_snr():
     yy, xx = np.mgrid[:32, :32]
     plane = np.exp(-((xx - 16.3) ** 2 + (yy - 14.8) ** 2) / 4.0)

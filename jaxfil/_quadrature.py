@@ -1,0 +1,143 @@
+"""Gauss-Legendre quadrature of the planar wall kernel, for segments that are not close to a point.
+
+The integral of ``(S + a^2/2 D) f`` along a straight segment is analytic in the field point away
+from the segment, so an order-q Gauss-Legendre rule converges like ``rho^(-2q)``, where
+``rho ~ 4 d / l`` for a point at distance d from a segment of length l (the Bernstein ellipse of
+the nearest singularity). At d = 3 l, order 4 is already at ~1e-9 of the segment's share; the
+closed form (:mod:`jaxfil._segments`) is only needed for the few segments next to the point.
+
+Every source lies in the plane z = h parallel to the wall and carries a force parallel to it, so
+the free and image parts share the in-plane separation and the kernel's coefficients depend only
+on the field point's height (:func:`jaxfil._kernels.planar_kernel_terms`). The sum over sources is
+done in tiles of field points, so that the intermediate arrays stay in cache: on a CPU that is
+about 2x faster than one (points x sources) array.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._kernels import planar_kernel_terms
+
+# Field points per tile: (tile x sources) intermediates of ~100 kB were fastest on this CPU.
+_TILE = 32
+
+
+def gauss_sources(start, end, f_start, f_end, order: int):
+    """Gauss-Legendre nodes of each segment and the force they carry, weight and length included.
+
+    **Arguments:** segment ends ``start``, ``end`` (..., 3) (m) and force densities ``f_start``,
+    ``f_end`` (..., 3) (N/m) at them; ``order`` nodes per segment.
+
+    **Returns:** node positions (..., order, 3) (m) and forces (..., order, 3) (N).
+    """
+    x, w = np.polynomial.legendre.leggauss(order)
+    t, w = 0.5 * (x + 1.0), 0.5 * w
+    seg = end - start
+    ell = jnp.linalg.norm(seg, axis=-1)
+    pos = start[..., None, :] + t[:, None] * seg[..., None, :]
+    force = f_start[..., None, :] + t[:, None] * (f_end - f_start)[..., None, :]
+    return pos, force * (w * ell[..., None])[..., None]
+
+
+def _coefficients(z, h, eps, wall):
+    """Per-point kernel coefficients (P, 12): free alpha1, alpha3, beta3, beta5; image alpha1,
+    alpha3, alpha5, beta3, beta5, beta7, gamma3, gamma5 (times ``wall``)."""
+    free, image = planar_kernel_terms(z, h, eps)
+    cols = [free[1][0], free[3][0], free[3][1], free[5][1]]
+    cols += [wall * c for c in (image[1][0], image[3][0], image[5][0], image[3][1], image[5][1],
+                                image[7][1], image[3][2], image[5][2])]
+    return jnp.stack([jnp.broadcast_to(c, z.shape) for c in cols], axis=-1)
+
+
+def _tile_sum(points, coef, h, src, force):
+    """Velocity (T, 3) (unit of force / m) at ``points`` (T, 3) of in-plane point forces ``force``
+    (T | 1, M, 2) at in-plane positions ``src`` (T | 1, M, 2) in the plane z = h."""
+    dx = points[:, 0:1] - src[..., 0]
+    dy = points[:, 1:2] - src[..., 1]
+    fx, fy = force[..., 0], force[..., 1]
+    dz = points[:, 2:3] - h
+    big_dz = points[:, 2:3] + h
+    c = [coef[:, i:i + 1] for i in range(coef.shape[1])]
+    rho2 = dx * dx + dy * dy
+    ir = jax.lax.rsqrt(rho2 + dz * dz)
+    big_ir = jax.lax.rsqrt(rho2 + big_dz * big_dz)
+    ir2, big_ir2 = ir * ir, big_ir * big_ir
+    ir3, big_ir3 = ir * ir2, big_ir * big_ir2
+    ir5, big_ir5 = ir3 * ir2, big_ir3 * big_ir2
+    big_ir7 = big_ir5 * big_ir2
+    alpha = (c[0] * ir + c[1] * ir3 + c[4] * big_ir + c[5] * big_ir3 + c[6] * big_ir5)
+    beta_free = c[2] * ir3 + c[3] * ir5
+    beta_image = c[7] * big_ir3 + c[8] * big_ir5 + c[9] * big_ir7
+    gamma = c[10] * big_ir3 + c[11] * big_ir5
+    d_dot_f = dx * fx + dy * fy
+    b = (beta_free + beta_image) * d_dot_f
+    ux = jnp.sum(alpha * fx + b * dx, axis=-1)
+    uy = jnp.sum(alpha * fy + b * dy, axis=-1)
+    uz = jnp.sum((beta_free * dz + beta_image * big_dz + gamma) * d_dot_f, axis=-1)
+    return jnp.stack([ux, uy, uz], axis=-1)
+
+
+def _map_tiles(fn, *per_point):
+    """``fn`` over tiles of _TILE points: arrays with a leading points axis in, (P, 3) out."""
+    n_pts = per_point[0].shape[0]
+    pad = (-n_pts) % _TILE
+    if pad:
+        # Padding rows repeat the first point: finite, computed and dropped.
+        rows = jnp.concatenate([jnp.arange(n_pts), jnp.zeros(pad, dtype=int)])
+        per_point = tuple(a[rows] for a in per_point)
+    tiles = tuple(a.reshape((-1, _TILE) + a.shape[1:]) for a in per_point)
+    # Rematerialised per tile: reverse mode recomputes the tile instead of storing its (tile x
+    # sources) intermediates, which made the gradient ~12x the forward cost (memory-bound).
+    fn = jax.checkpoint(fn)
+    return jax.lax.map(lambda t: fn(*t), tiles).reshape(-1, 3)[:n_pts]
+
+
+def point_force_sum(points, h, eps, wall, src, force):
+    """``sum_j (S + eps D)(x_i, y_j) F_j`` for in-plane forces at in-plane positions in z = h.
+
+    **Arguments:**
+    - `points`: (P, 3) field points (m).
+    - `h`: height of the source plane (m); `eps` = a^2/2 (m^2); `wall`: 1.0 with the wall's
+      images, 0.0 without.
+    - `src`, `force`: (M, 2) in-plane positions (m) and forces (N) shared by every point.
+
+    **Returns:** (P, 3), in N/m (divide by 8 pi eta for a velocity).
+    """
+    coef = _coefficients(points[:, 2], h, eps, wall)
+    return _map_tiles(lambda p, c: _tile_sum(p, c, h, src[None], force[None]), points, coef)
+
+
+def window_force_sum(points, h, eps, wall, start, end, f_start, f_end, weights):
+    """Gauss-Legendre sums over a separate set of segments for every point.
+
+    **Arguments:**
+    - `points`: (P, 3) field points (m); `h`, `eps`, `wall` as in :func:`point_force_sum`.
+    - `start`, `end`, `f_start`, `f_end`: (P, K, 2) in-plane segment ends (m) and force
+      densities (N/m) at them.
+    - `weights`: dict ``{order: (P, K) weight}``: each segment is integrated at every order given,
+      its result multiplied by the weight (orders may cancel each other: weights of any sign).
+
+    **Returns:** (P, 3), in N/m. The nodes are built inside each tile, so only the segment ends
+    travel through memory.
+    """
+    coef = _coefficients(points[:, 2], h, eps, wall)
+    orders = tuple(sorted(weights))
+
+    def tile(p, c, s0, s1, f0, f1, *ws):
+        ell = jnp.linalg.norm(s1 - s0, axis=-1)
+        src, frc = [], []
+        for order, w in zip(orders, ws):
+            x, gw = np.polynomial.legendre.leggauss(order)
+            t, gw = 0.5 * (x + 1.0), 0.5 * gw
+            src.append((s0[..., None, :] + t[:, None] * (s1 - s0)[..., None, :]).reshape(
+                p.shape[0], -1, 2))
+            f = (f0[..., None, :] + t[:, None] * (f1 - f0)[..., None, :]) * (
+                gw * (ell * w)[..., None])[..., None]
+            frc.append(f.reshape(p.shape[0], -1, 2))
+        return _tile_sum(p, c, h, jnp.concatenate(src, axis=1), jnp.concatenate(frc, axis=1))
+
+    return _map_tiles(tile, points, coef, start, end, f_start, f_end,
+                      *(weights[o] for o in orders))
