@@ -54,6 +54,18 @@ def drag_log_factors(length, radius, height):
     return c_par, c_perp, valid & (c_par > 0) & (c_perp > 0)
 
 
+def drag_law_valid(length, radius, height):
+    """Whether the near-wall slender-body drag law applies (a traced boolean, for use inside jit).
+
+    **Arguments:** rod length L, radius a and height h of the centre line (m; ``jnp.inf`` for an
+    unbounded fluid), broadcast together.
+
+    **Returns:** True where h > a > 0, L > 0 and both drag coefficients come out positive (the rod
+    is slender enough); :func:`drag_coefficients` raises where it is False.
+    """
+    return drag_log_factors(length, radius, height)[2]
+
+
 def drag_coefficients(length, radius, height, viscosity):
     """Resistive-force coefficients per unit length of a slender rod parallel to a no-slip wall.
 

@@ -157,3 +157,22 @@ def test_values_and_gradients_finite_over_the_valid_range():
     assert float(jac_inf[0, 2]) == 0.0 and float(jac_inf[1, 2]) == 0.0
     # d zeta / d eta = zeta / eta exactly (Stokes flow is linear in the viscosity).
     np.testing.assert_allclose(jac_inf[:, 3], np.array(unbounded(L, A_RAD)) / ETA, rtol=1e-13)
+
+
+def test_drag_law_valid_agrees_with_drag_coefficients():
+    """The traced validity flag is False exactly where drag_coefficients refuses the input
+    (viscosity aside, which the flag does not take), and works under jit and vmap."""
+    for change in BAD:
+        if "viscosity" in change:
+            continue
+        a = _args(**change)
+        assert not bool(jaxfil.drag_law_valid(a["length"], a["radius"], a["height"])), change
+    assert bool(jaxfil.drag_law_valid(L, A_RAD, 11.6e-6))
+    assert bool(jaxfil.drag_law_valid(L, A_RAD, jnp.inf))
+    # Not slender: ln(L/a) too small for a positive parallel coefficient.
+    assert not bool(jaxfil.drag_law_valid(1.5 * A_RAD, A_RAD, 11.6e-6))
+    with pytest.raises(ValueError):
+        jaxfil.drag_coefficients(1.5 * A_RAD, A_RAD, 11.6e-6, ETA)
+    heights = jnp.array([0.5, 1.0, 1.01, 5.0, jnp.inf]) * A_RAD
+    got = jax.jit(jax.vmap(lambda h: jaxfil.drag_law_valid(L, A_RAD, h)))(heights)
+    np.testing.assert_array_equal(got, [False, False, True, True, True])
