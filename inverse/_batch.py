@@ -1,17 +1,14 @@
 """Many independent joint fits (N experiments x K frequencies) as one vmapped, sharded job.
 
 Each experiment is what :func:`inverse.fit` takes: K averaged fields of one filament at K
-frequencies. The experiments are prepared on the host exactly as ``fit`` prepares one (same
-validation, initial heights, parameter coordinates), padded to a common number of data points and
-stacked. :func:`inverse._fit.fit_core` is then vmapped over them inside one jitted program whose
-batch axis is sharded over all devices (and hosts, after :func:`jaxfil.distributed.initialize`).
-Each experiment's result is assembled as ``fit`` assembles it. A failed model evaluation in one
-experiment rejects that experiment's trial steps only, so one failing experiment never stops the
-batch; its status is in ``BatchFit.code``.
-
-The host-side preparation mirrors ``inverse.fit`` (a subset of its options: no depth-of-correlation
-average, no focal plane, no profile likelihood). tests/test_batch_fit.py checks that every item
-equals a separate ``fit`` of it, so the two cannot drift apart unnoticed.
+frequencies. Each experiment is prepared on the host by :func:`inverse.prepare`, as ``fit``
+prepares one (validation, initial heights, parameter coordinates), padded to a common number of
+data points and stacked. :func:`inverse._fit.fit_core` is then vmapped over them inside one
+jitted program whose batch axis is sharded over all devices (and hosts, after
+:func:`jaxfil.distributed.initialize`). Each experiment's result is assembled as ``fit``
+assembles it. A failed model evaluation in one experiment rejects that experiment's trial steps
+only, so one failing experiment never stops the batch; its status is in ``BatchFit.code``.
+tests/test_batch_fit.py checks that every item equals a separate ``fit`` of it.
 """
 
 from __future__ import annotations
@@ -19,34 +16,24 @@ from __future__ import annotations
 import dataclasses
 import functools
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
-import jaxfil
 from jaxfil.distributed import BATCH_AXIS, batch_mesh, gather_to_all, place_global
 
-from . import _lsq
-from ._data import check_field, field_data, stack_padded
 from ._fit import (
     DEFAULT_FREE,
-    PARAMETERS,
-    UNITS,
-    JointModel,
     JointProblem,
-    SolveOptions,
-    _as_list,
+    Prepared,
     _assemble,
-    _initial_heights,
-    _layout,
     _parse_free,
-    _physical_bounds,
-    _transform,
     fit_core,
+    prepare,
 )
-from ._params import ParameterSpec, check_within_bounds
 
 
 @dataclasses.dataclass(frozen=True)
@@ -80,88 +67,13 @@ class BatchFit:
         return len(self.results)
 
 
-@dataclasses.dataclass(frozen=True)
-class _Prepared:
-    problem: JointProblem
-    model: JointModel
-    spec: ParameterSpec
-    datas: list
-    fields: list
-    freqs: np.ndarray
-    notes: list
-
-
-def _prepare(avgs, fil, field, frequencies, viscosity, *, free, initial, bounds, components,
-             height_lines, what) -> _Prepared:
-    """One experiment's arrays, exactly as :func:`inverse.fit` builds them (host side)."""
-    fields = _as_list(avgs)
-    for i, f in enumerate(fields):
-        check_field(f, f"{what}[{i}]")
-    k = len(fields)
-    freqs = np.atleast_1d(np.asarray(frequencies, dtype=float))
-    if freqs.shape != (k,):
-        raise ValueError(f"{what}: frequencies must have one entry per field ({k}), "
-                         f"got {freqs.shape}")
-    if not np.all(np.isfinite(freqs)) or np.any(freqs == 0):
-        raise ValueError(f"{what}: frequencies must be finite and non-zero, got {freqs}")
-    if not isinstance(fil, jaxfil.Filament):
-        raise ValueError(f"{what}: fil must be a jaxfil.Filament, got {type(fil).__name__}")
-    length, radius = float(fil.length), float(fil.radius)
-    datas = [field_data(f, components=components, what=f"{what}[{i}]")
-             for i, f in enumerate(fields)]
-    points, values, sigma, mask = stack_padded(datas)
-
-    phys = _physical_bounds(radius)
-    bnds = dict(phys)
-    for name, (lo, hi) in (bounds or {}).items():
-        if name not in PARAMETERS:
-            raise ValueError(f"unknown parameter {name!r} in bounds")
-        plo, phi = phys[name]
-        lo = plo if lo is None else float(lo)
-        hi = phi if hi is None else float(hi)
-        if lo < plo or hi > phi or not lo < hi:
-            raise ValueError(f"bounds for {name} ({lo}, {hi}) must lie within the physical "
-                             f"bounds ({plo}, {phi}) and be increasing")
-        bnds[name] = (lo, hi)
-
-    init = {"bending_modulus": float(fil.bending_modulus),
-            "magnetization": float(fil.magnetization), "field": field, "viscosity": viscosity,
-            "angle_offset": np.zeros(k), "centre_offset": np.zeros((k, 2))}
-    user = dict(initial or {})
-    unknown = [n for n in user if n not in PARAMETERS]
-    if unknown:
-        raise ValueError(f"unknown parameter(s) {unknown} in initial")
-    init.update({n: v for n, v in user.items() if n != "height"})
-    notes = []
-    if "height" in user:
-        init["height"] = np.broadcast_to(np.asarray(user["height"], dtype=float), (k,)).copy()
-    else:
-        init["height"], notes = _initial_heights(fields, freqs, length, radius, height_lines)
-        lo, hi = bnds["height"]
-        init["height"] = np.clip(init["height"], lo + 0.05 * (lo if np.isfinite(lo) else 1) + 1e-9,
-                                 hi * (1 - 1e-3) if np.isfinite(hi) else np.inf)
-    names, shapes = _layout(k)
-    for name, shape in zip(names, shapes):
-        v = np.asarray(init[name], dtype=float)
-        try:
-            init[name] = np.broadcast_to(v, shape).copy()
-        except ValueError:
-            raise ValueError(f"{what}: initial {name} must have shape {shape}, "
-                             f"got {v.shape}") from None
-        lo, hi = bnds[name]
-        reason = {"height": "the filament must stay above the wall, height > radius"}.get(
-            name, "physical bounds")
-        check_within_bounds(f"{what}: initial {name}", init[name], lo, hi, reason)
-
-    spec = ParameterSpec(names, shapes, tuple(UNITS[n] for n in names), free)
-    transform = _transform(spec, init, bnds, length)
-    free_index = tuple(int(i) for i in spec.free_index)
-    model = JointModel(fil.n_segments, free_index, k, 0, True)
-    problem = JointProblem(
-        jnp.asarray(points), jnp.asarray(values), jnp.asarray(sigma), jnp.asarray(mask),
-        jnp.asarray(freqs), jnp.asarray(np.full(k, np.nan)), jnp.asarray(0.0),
-        jnp.asarray(length), jnp.asarray(radius), jnp.zeros(spec.size), transform)
-    return _Prepared(problem, model, spec, datas, fields, freqs, notes)
+def _prepare(avgs, fil, field, frequencies, viscosity, *, what, **options) -> Prepared:
+    """One experiment's arrays, built by :func:`inverse.prepare` itself (host side); a bad input
+    raises ``ValueError`` naming the experiment."""
+    try:
+        return prepare(avgs, fil, field, frequencies, viscosity, **options)
+    except ValueError as err:
+        raise ValueError(f"{what}: {err}") from None
 
 
 def _pad_points(problem: JointProblem, n_points: int) -> JointProblem:
@@ -175,15 +87,14 @@ def _pad_points(problem: JointProblem, n_points: int) -> JointProblem:
         block = jnp.broadcast_to(fill, (a.shape[0], extra) + a.shape[2:])
         return jnp.concatenate([a, block.astype(a.dtype)], axis=1)
 
-    return JointProblem(
-        pad(problem.points, problem.points[:, :1]), pad(problem.values, 0.0),
-        pad(problem.sigma, 1.0), pad(problem.mask, False), problem.frequencies,
-        problem.focal_plane, problem.depth_sigma, problem.length, problem.radius,
-        problem.theta_fixed, problem.transform)
+    return eqx.tree_at(
+        lambda p: (p.points, p.values, p.sigma, p.mask), problem,
+        (pad(problem.points, problem.points[:, :1]), pad(problem.values, 0.0),
+         pad(problem.sigma, 1.0), pad(problem.mask, False)))
 
 
 @functools.lru_cache(maxsize=16)
-def _batched_fit_core(mesh, model: JointModel, options: SolveOptions):
+def _batched_fit_core(mesh, model, options):
     """``jit(vmap(fit_core))`` with the experiment axis sharded over ``mesh`` (cached)."""
     batch = NamedSharding(mesh, P(BATCH_AXIS))
 
@@ -218,7 +129,9 @@ def _per_item(value, n, name, item_ndim=None):
 
 def fit_batch(experiments, fil, field=3.44e-3, frequencies=(1.0,), viscosity=1e-3, *,
               free=DEFAULT_FREE, initial=None, bounds=None, components=(0, 1),
-              method: str = "lm", loss: str = "linear", f_scale: float = 1.0,
+              focal_plane=None, depth_of_correlation=None, depth_order: int = 5, window=None,
+              averaging_radius=None, window_order: int = 3, method: str = "lm",
+              loss: str = "linear", f_scale: float = 1.0,
               max_steps: int | None = None, absolute_sigma: bool = False,
               confidence: float = 0.95, height_lines=(-0.25, 0.25),
               identifiability_threshold: float = 1.0, devices=None) -> BatchFit:
@@ -237,9 +150,10 @@ def fit_batch(experiments, fil, field=3.44e-3, frequencies=(1.0,), viscosity=1e-
     - `field` (T), `viscosity` (Pa s): one value, or a list of N.
     - `frequencies`: (K,) Hz shared by all experiments, or a list of N such sequences.
     - `initial`, `bounds`: as in :func:`inverse.fit`; one dict, or a list of N dicts.
-    - `free`, `components`, `method`, `loss`, `f_scale`, `max_steps`, `absolute_sigma`,
-      `confidence`, `height_lines`, `identifiability_threshold`: as in :func:`inverse.fit`, the same
-      for all experiments.
+    - `free`, `components`, `focal_plane`, `depth_of_correlation`, `depth_order`, `window`,
+      `averaging_radius`, `window_order`, `method`, `loss`, `f_scale`, `max_steps`,
+      `absolute_sigma`, `confidence`, `height_lines`, `identifiability_threshold`: as in
+      :func:`inverse.fit`, the same for all experiments.
     - `devices`: devices to shard over; default all (``jax.devices()``).
 
     **Returns:** a :class:`BatchFit` with a :class:`FitResult` per experiment and (N,) status
@@ -250,8 +164,6 @@ def fit_batch(experiments, fil, field=3.44e-3, frequencies=(1.0,), viscosity=1e-
     n = len(experiments)
     if n == 0:
         raise ValueError("experiments is empty: give at least one experiment")
-    _lsq.check_method(method)
-    _lsq.check_loss(loss, f_scale)
     if not 0 < confidence < 1:
         raise ValueError(f"confidence must be in (0, 1), got {confidence}")
     free = _parse_free(free)
@@ -261,10 +173,14 @@ def fit_batch(experiments, fil, field=3.44e-3, frequencies=(1.0,), viscosity=1e-
     freq_lists = _per_item(frequencies, n, "frequencies", 1)
     initials = _per_item(initial, n, "initial")
     bounds_ = _per_item(bounds, n, "bounds")
+    options = dict(free=free, components=components, focal_plane=focal_plane,
+                   depth_of_correlation=depth_of_correlation, depth_order=depth_order,
+                   window=window, averaging_radius=averaging_radius, window_order=window_order,
+                   method=method, loss=loss, f_scale=f_scale, max_steps=max_steps,
+                   height_lines=height_lines)
     prepared = [
-        _prepare(experiments[i], fils[i], fields_[i], freq_lists[i], viscosities[i], free=free,
-                 initial=initials[i], bounds=bounds_[i], components=components,
-                 height_lines=height_lines, what=f"experiments[{i}]")
+        _prepare(experiments[i], fils[i], fields_[i], freq_lists[i], viscosities[i],
+                 initial=initials[i], bounds=bounds_[i], what=f"experiments[{i}]", **options)
         for i in range(n)]
     model = prepared[0].model
     for i, item in enumerate(prepared):
@@ -273,7 +189,7 @@ def fit_batch(experiments, fil, field=3.44e-3, frequencies=(1.0,), viscosity=1e-
                 f"experiments[{i}] differs in structure from experiments[0] (number of fields "
                 f"{item.model.n_fields} vs {model.n_fields}, n_segments {item.model.n_segments} "
                 f"vs {model.n_segments}): a batch needs the same K and n_segments throughout")
-    options = SolveOptions(method, loss, float(f_scale), max_steps)
+    options = prepared[0].options
 
     mesh = batch_mesh(devices)
     padded = -(-n // mesh.size) * mesh.size
@@ -296,7 +212,8 @@ def fit_batch(experiments, fil, field=3.44e-3, frequencies=(1.0,), viscosity=1e-
         # The padded points carry mask False, so item i of the stack is its own problem.
         problem_i = jax.tree_util.tree_map(lambda x, i=i: jnp.asarray(x[i]), stacked)
         results.append(_assemble(out_i, problem_i, model, options, item.spec, item.datas,
-                                 item.fields, item.freqs, absolute_sigma, confidence,
+                                 item.fields, np.asarray(item.frequencies), absolute_sigma,
+                                 confidence,
                                  identifiability_threshold, item.notes))
     return BatchFit(results=results,
                     converged=np.array([r.converged for r in results]),

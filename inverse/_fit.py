@@ -4,7 +4,8 @@ Model of field k (frequency f_k): the steady co-rotating shape :func:`jaxfil.ste
 filament with bending modulus A and magnetisation M at height h_k in a field of amplitude mu0 H,
 and the flow it drives, :func:`jaxfil.velocity_field`, sampled at the data's points in the
 measurement plane (the filament's plane z = h_k unless given; optionally averaged over z with a
-Gaussian depth-of-correlation weight). Nuisance parameters per field absorb the image-alignment
+Gaussian depth-of-correlation weight, and over the PIV window and averaging disk in the plane,
+:mod:`inverse._window`). Nuisance parameters per field absorb the image-alignment
 convention: the data are modelled as the model field rotated by ``angle_offset`` (rad,
 counter-clockwise seen from +z) about the origin and shifted by ``centre_offset`` (m).
 
@@ -27,7 +28,6 @@ from scipy import stats as sps
 
 import jaxfil
 import piv
-from jaxfil._drag import drag_log_factors
 
 from . import _lsq
 from ._data import check_field, field_data, stack_padded
@@ -43,6 +43,7 @@ from ._params import (
 )
 from ._result import FitResult, ParameterTable, ProfileLikelihood
 from ._stats import coordinate_labels, crossings, statistics
+from ._window import check_window, window_rule
 
 PARAMETERS = ("height", "bending_modulus", "magnetization", "field", "viscosity",
               "angle_offset", "centre_offset")
@@ -58,6 +59,8 @@ class JointModel(eqx.Module):
     - `free_index`: positions of the free components in the full parameter vector.
     - `n_fields`: number of averaged fields K.
     - `depth_order`: Gauss-Hermite order of the depth-of-correlation average (0: none).
+    - `window_order`: Gauss-Legendre nodes per side of the in-plane window average (0: none,
+      the model is sampled at the data points).
     - `vectorize`: vmap the model over the fields (True) or loop over them in Python (False).
     """
 
@@ -66,6 +69,7 @@ class JointModel(eqx.Module):
     n_fields: int = eqx.field(static=True)
     depth_order: int = eqx.field(static=True, default=0)
     vectorize: bool = eqx.field(static=True, default=True)
+    window_order: int = eqx.field(static=True, default=0)
 
 
 class SolveOptions(eqx.Module):
@@ -91,6 +95,8 @@ class JointProblem(eqx.Module):
     - `frequencies`: (K,) Hz. `focal_plane`: (K,) m, NaN = the filament's plane.
     - `depth_sigma`: standard deviation of the depth-of-correlation weight (m).
     - `length`, `radius`: the filament's (m).
+    - `window`: (K,) side of the square over which the model is averaged in the plane (m,
+      :func:`inverse._window.effective_window`); used when ``JointModel.window_order > 0``.
     - `theta_fixed`: full coordinate vector; free components are overwritten by the optimiser.
     - `transform`: the coordinate map of the full vector.
     """
@@ -106,6 +112,7 @@ class JointProblem(eqx.Module):
     radius: jax.Array
     theta_fixed: jax.Array
     transform: Transform
+    window: jax.Array
 
 
 def _layout(k: int):
@@ -130,11 +137,16 @@ def _depth_rule(order: int):
     return np.sqrt(2.0) * x, w / np.sqrt(np.pi)
 
 
-def _field_velocity(h, angle, centre, frequency, points, focal, problem, model, a_mod, m_mag,
-                    field, eta):
-    """Model in-plane velocity (P, 2) at ``points`` for one field, and whether it exists."""
+def _field_velocity(h, angle, centre, frequency, points, focal, window, problem, model, a_mod,
+                    m_mag, field, eta):
+    """Model in-plane velocity (P, 2) at ``points`` for one field, and whether it exists.
+
+    The mean over the depth rule (Gauss-Hermite in z) and the window rule (Gauss-Legendre over a
+    square of side ``window`` centred on each point, in the data's frame) of
+    :func:`jaxfil.velocity_field`.
+    """
     length, radius = problem.length, problem.radius
-    _, _, valid = drag_log_factors(length, radius, h)
+    valid = jaxfil.drag_law_valid(length, radius, h)
     # Outside the drag law's range (never for h > a in practice): a safe stand-in, flagged not ok.
     h_safe = jnp.where(valid, h, length)
     # A failed Newton solve returns a non-finite root, and the implicit-function-theorem
@@ -157,7 +169,13 @@ def _field_velocity(h, angle, centre, frequency, points, focal, problem, model, 
     state = jaxfil.steady_state(fil, pick(field, field_fb), pick(frequency, f_fb),
                                 pick(h_safe, length), pick(eta, eta_fb), throw=False)
     ok = ok & state.converged
-    q = _rotate(points - centre, -angle)
+    if model.window_order > 0:
+        offsets, w_window = window_rule(model.window_order)
+        sample = points[:, None, :] + window * jnp.asarray(offsets)[None]
+    else:
+        sample, w_window = points[:, None, :], np.ones(1)
+    n_pts, n_win = sample.shape[0], sample.shape[1]
+    q = _rotate(sample.reshape(-1, 2) - centre, -angle)
     z0 = jnp.where(jnp.isnan(focal), h_safe, focal)
     if model.depth_order > 0:
         nodes, weights = _depth_rule(model.depth_order)
@@ -168,11 +186,11 @@ def _field_velocity(h, angle, centre, frequency, points, focal, problem, model, 
         zz = jnp.where(z > 0, z, z0)
     else:
         zz, w = z0[None], jnp.ones(1)
-    n_pts = points.shape[0]
+    n_q = q.shape[0]
     pts3 = jnp.concatenate([jnp.tile(q, (zz.shape[0], 1)),
-                            jnp.repeat(zz, n_pts)[:, None]], axis=1)
-    u = jaxfil.velocity_field(state, pts3, eta)[:, :2].reshape(zz.shape[0], n_pts, 2)
-    u = jnp.tensordot(w, u, axes=1)
+                            jnp.repeat(zz, n_q)[:, None]], axis=1)
+    u = jaxfil.velocity_field(state, pts3, eta)[:, :2].reshape(zz.shape[0], n_pts, n_win, 2)
+    u = jnp.einsum("z,w,zpwc->pc", w, jnp.asarray(w_window), u)
     return _rotate(u, angle), ok
 
 
@@ -181,14 +199,15 @@ def model_fields(values, problem: JointProblem, model: JointModel):
     k = model.n_fields
     h, a_mod, m_mag, field, eta, angle, centre = _unpack(values, k)
 
-    def one(hk, ak, ck, fk, pk, zk):
-        return _field_velocity(hk, ak, ck, fk, pk, zk, problem, model, a_mod, m_mag, field, eta)
+    def one(hk, ak, ck, fk, pk, zk, wk):
+        return _field_velocity(hk, ak, ck, fk, pk, zk, wk, problem, model, a_mod, m_mag, field,
+                               eta)
 
     if model.vectorize:
         return jax.vmap(one)(h, angle, centre, problem.frequencies, problem.points,
-                             problem.focal_plane)
+                             problem.focal_plane, problem.window)
     outs = [one(h[i], angle[i], centre[i], problem.frequencies[i], problem.points[i],
-                problem.focal_plane[i]) for i in range(k)]
+                problem.focal_plane[i], problem.window[i]) for i in range(k)]
     return jnp.stack([o[0] for o in outs]), jnp.stack([o[1] for o in outs])
 
 
@@ -318,7 +337,8 @@ class Prepared:
 
 def prepare(avgs, fil, field=3.44e-3, frequencies=(1.0,), viscosity=1e-3, *, free=DEFAULT_FREE,
             initial=None, bounds=None, focal_plane=None, depth_of_correlation=None,
-            depth_order: int = 5, components=(0, 1), method: str = "lm", loss: str = "linear",
+            depth_order: int = 5, window=None, averaging_radius=None, window_order: int = 3,
+            components=(0, 1), method: str = "lm", loss: str = "linear",
             f_scale: float = 1.0, max_steps: int | None = None, vectorize: bool = True,
             height_lines=(-0.25, 0.25)) -> Prepared:
     """Validate the input of :func:`fit` and build the arrays of its per-item core.
@@ -402,15 +422,16 @@ def prepare(avgs, fil, field=3.44e-3, frequencies=(1.0,), viscosity=1e-3, *, fre
         order = int(depth_order)
         if order < 1:
             raise ValueError(f"depth_order must be >= 1, got {depth_order}")
+    side, w_order = check_window(window, averaging_radius, window_order, k)
 
     spec = ParameterSpec(names, shapes, tuple(UNITS[n] for n in names), free)
     transform = _transform(spec, init, bnds, length)
     free_index = tuple(int(i) for i in spec.free_index)
-    model = JointModel(fil.n_segments, free_index, k, order, bool(vectorize))
+    model = JointModel(fil.n_segments, free_index, k, order, bool(vectorize), w_order)
     problem = JointProblem(
         jnp.asarray(points), jnp.asarray(values), jnp.asarray(sigma), jnp.asarray(mask),
         jnp.asarray(freqs), jnp.asarray(focal), jnp.asarray(depth), jnp.asarray(length),
-        jnp.asarray(radius), jnp.zeros(spec.size), transform)
+        jnp.asarray(radius), jnp.zeros(spec.size), transform, jnp.asarray(side))
     options = SolveOptions(method, loss, float(f_scale), max_steps)
     theta0 = jnp.zeros(len(free_index))
     return Prepared(theta0, problem, model, options, spec, tuple(datas), tuple(fields),
@@ -419,7 +440,8 @@ def prepare(avgs, fil, field=3.44e-3, frequencies=(1.0,), viscosity=1e-3, *, fre
 
 def fit(avgs, fil, field=3.44e-3, frequencies=(1.0,), viscosity=1e-3, *, free=DEFAULT_FREE,
         initial=None, bounds=None, focal_plane=None, depth_of_correlation=None,
-        depth_order: int = 5, components=(0, 1), method: str = "lm", loss: str = "linear",
+        depth_order: int = 5, window=None, averaging_radius=None, window_order: int = 3,
+        components=(0, 1), method: str = "lm", loss: str = "linear",
         f_scale: float = 1.0, max_steps: int | None = None, absolute_sigma: bool = False,
         confidence: float = 0.95, profile=None, vectorize: bool = True,
         height_lines=(-0.25, 0.25), identifiability_threshold: float = 1.0) -> FitResult:
@@ -444,6 +466,20 @@ def fit(avgs, fil, field=3.44e-3, frequencies=(1.0,), viscosity=1e-3, *, free=DE
       plane over which the model velocity is averaged (µPIV does not measure a single plane);
       `depth_order` Gauss-Hermite nodes, those below the wall dropped and the weights of the
       others renormalised (a crude truncation: keep the focal plane a few sd above the wall).
+    - `window`: side (m) of the PIV interrogation window (the last pass's), one or one per
+      field: the model velocity at a data point is then its mean over a square centred there
+      (a PIV vector is the mean over its window, and the flow varies within a window close to
+      the filament), by a `window_order` x `window_order` Gauss-Legendre rule. None: the model
+      is sampled at the points.
+    - `averaging_radius`: radius (m) of the disk over which the co-rotating average pooled the
+      vectors (``piv.corotating_average``'s ``radius`` times the pixel size), one or one per
+      field; averaged over as well. The square's side is ``sqrt(window**2 +
+      3 averaging_radius**2)``, which has the second moment of the window convolved with the
+      disk (see :mod:`inverse._window`).
+    - `window_order`: Gauss-Legendre nodes per side (the cost of the model grows as its square).
+      On the demo's full fields (15.6 um window, 5.85 um disk, nodes >= 23 um from the
+      filament) the rules differ from a 10 x 10 one by, in standard errors rms (max): order 1
+      (the point) 0.16 (1.4), 2: 0.009 (0.08), 3: 0.0002 (0.003).
     - `components`: velocity components fitted (0 = u, 1 = v).
     - `method`: ``"lm"`` (Levenberg-Marquardt), ``"lbfgs"`` or ``"adam"`` (optax, scalar loss).
     - `loss`, `f_scale`: ``"linear"``, ``"huber"`` or ``"cauchy"`` with scale f_scale (in standard
@@ -468,6 +504,7 @@ def fit(avgs, fil, field=3.44e-3, frequencies=(1.0,), viscosity=1e-3, *, free=DE
     prep = prepare(avgs, fil, field, frequencies, viscosity, free=free, initial=initial,
                    bounds=bounds, focal_plane=focal_plane,
                    depth_of_correlation=depth_of_correlation, depth_order=depth_order,
+                   window=window, averaging_radius=averaging_radius, window_order=window_order,
                    components=components, method=method, loss=loss, f_scale=f_scale,
                    max_steps=max_steps, vectorize=vectorize, height_lines=height_lines)
     out = fit_core(prep.theta0, prep.problem, prep.model, prep.options)
@@ -624,7 +661,8 @@ def profile_likelihood(result: FitResult, name: str, values=None, *, n_points: i
     rest = tuple(i for i in free_index if i != full_j)
     if not rest:
         raise ValueError("profile_likelihood needs at least one other free parameter")
-    sub = JointModel(model.n_segments, rest, model.n_fields, model.depth_order, model.vectorize)
+    sub = JointModel(model.n_segments, rest, model.n_fields, model.depth_order, model.vectorize,
+                     model.window_order)
     tr = problem.transform
     theta_hat = np.asarray(ctx["theta_full"])
     centre = theta_hat[full_j]

@@ -2,7 +2,8 @@
 
 Model: :func:`jaxfil.rod_velocity` of a straight rod of the experiment's length L and radius a,
 rotating at the experiment's angular velocity omega at height h above the wall, sampled in the
-measurement plane (by default the rod's own plane z = h). Data: the y-component of the averaged
+measurement plane (by default the rod's own plane z = h), optionally averaged over the PIV window
+and averaging disk (:mod:`inverse._window`). Data: the y-component of the averaged
 co-rotating field along the lines x = +-L/4 (configurable), at the grid's actual node positions.
 Fit: ``ln(h - a)`` by Levenberg-Marquardt (``optimistix``), started from the best height of a
 logarithmic scan, so that the bound h > a holds by construction; uncertainties as
@@ -25,13 +26,13 @@ from scipy import stats as sps
 
 import jaxfil
 import piv
-from jaxfil._drag import drag_log_factors
 
 from . import _lsq
 from ._data import field_data
 from ._params import KIND_LOWER, Transform
 from ._result import FitResult, ParameterTable, ProfileLikelihood
 from ._stats import crossings, statistics
+from ._window import check_window, window_rule
 
 # Scan for the starting height: h - a from 1e-3 L to 30 L, and h = inf (the unbounded fluid). Every
 # scan (start, lower bound) has _N_SCAN heights, so the vmapped chi-square compiles once.
@@ -52,21 +53,30 @@ class HeightProblem(eqx.Module):
     length: jax.Array
     focal_plane: jax.Array  # m; NaN = the rod's plane
     transform: Transform
+    window: jax.Array  # side of the averaging square (m), inverse._window.effective_window
+    window_order: int = eqx.field(static=True, default=0)  # Gauss-Legendre nodes per side; 0 none
 
 
 def _rod_v(problem: HeightProblem, height):
     z = jnp.where(jnp.isnan(problem.focal_plane), height, problem.focal_plane)
     z = jnp.where(jnp.isfinite(z), z, 0.0)  # an unbounded fluid: measure in the rod's plane
-    pts = jnp.concatenate([problem.points, jnp.broadcast_to(z, problem.points[:, :1].shape)],
-                          axis=1)
-    return jaxfil.rod_velocity(pts, height, problem.omega, problem.radius, problem.length)[:, 1]
+    if problem.window_order > 0:
+        offsets, weights = window_rule(problem.window_order)
+        xy = (problem.points[:, None, :] + problem.window * jnp.asarray(offsets)[None])
+    else:
+        xy, weights = problem.points[:, None, :], np.ones(1)
+    n_pts, n_win = xy.shape[0], xy.shape[1]
+    xy = xy.reshape(-1, 2)
+    pts = jnp.concatenate([xy, jnp.broadcast_to(z, xy[:, :1].shape)], axis=1)
+    v = jaxfil.rod_velocity(pts, height, problem.omega, problem.radius, problem.length)[:, 1]
+    return v.reshape(n_pts, n_win) @ jnp.asarray(weights)
 
 
 def _height_residuals(theta, problem: HeightProblem):
     h = problem.transform.to_value(theta)[0]
     # Just above the radius the drag law has no positive solution; a trial step there is rejected
     # (evaluated at a harmless stand-in height, flagged not ok) instead of raising.
-    _, _, valid = drag_log_factors(problem.length, problem.radius, h)
+    valid = jaxfil.drag_law_valid(problem.length, problem.radius, h)
     h = jnp.where(valid, h, problem.length)
     model = _rod_v(problem, h)
     r = problem.weight * (model - problem.values) / problem.sigma
@@ -74,7 +84,7 @@ def _height_residuals(theta, problem: HeightProblem):
 
 
 def _chi2_at(problem: HeightProblem, height):
-    _, _, valid = drag_log_factors(problem.length, problem.radius, height)
+    valid = jaxfil.drag_law_valid(problem.length, problem.radius, height)
     model = _rod_v(problem, jnp.where(valid, height, problem.length))
     r = problem.weight * (model - problem.values) / problem.sigma
     return jnp.where(valid, jnp.sum(r**2), jnp.inf)
@@ -113,7 +123,8 @@ def _line_selection(field, length, lines):
 
 
 def fit_height(avg, length, radius, omega, *, lines=(-0.25, 0.25), focal_plane=None,
-               initial_height=None, absolute_sigma: bool = False, confidence: float = 0.95,
+               initial_height=None, window=None, averaging_radius=None, window_order: int = 3,
+               absolute_sigma: bool = False, confidence: float = 0.95,
                max_steps: int = 100) -> FitResult:
     """Fit the hovering height to the flow along lines across the filament (straight-rod model).
 
@@ -130,6 +141,10 @@ def fit_height(avg, length, radius, omega, *, lines=(-0.25, 0.25), focal_plane=N
       column to each is used (its nodes' actual positions enter the model).
     - `focal_plane`: height of the measurement plane (m); default the rod's plane, z = h.
     - `initial_height`: start of the fit (m); default the best height of a logarithmic scan.
+    - `window`, `averaging_radius`, `window_order`: average the model over the PIV
+      interrogation window (side, m) and the co-rotating averaging disk (radius, m) by a
+      Gauss-Legendre rule, as in :func:`inverse.fit`; None: the model at the points (the
+      paper's method).
     - `absolute_sigma`: take the standard errors at face value instead of scaling the covariance by
       the residual variance.
     - `confidence`: level of the confidence intervals and of the unbounded-fluid test.
@@ -155,6 +170,7 @@ def fit_height(avg, length, radius, omega, *, lines=(-0.25, 0.25), focal_plane=N
         raise ValueError(f"initial_height must exceed the radius {radius} m, got {initial_height}")
     from ._data import check_field
 
+    side, order = check_window(window, averaging_radius, window_order)
     check_field(avg, "avg")
     select, line_x = _line_selection(avg, length, lines)
     data = field_data(avg, components=(1,), select=select, what="avg")
@@ -175,7 +191,8 @@ def fit_height(avg, length, radius, omega, *, lines=(-0.25, 0.25), focal_plane=N
                        scale=jnp.array([1.0]))
         return HeightProblem(jnp.asarray(points), jnp.asarray(values), jnp.asarray(sigma),
                              jnp.asarray(weight), jnp.asarray(omega), jnp.asarray(radius),
-                             jnp.asarray(length), jnp.asarray(zf), tr)
+                             jnp.asarray(length), jnp.asarray(zf), tr, jnp.asarray(side),
+                             order)
 
     scan = np.append(radius + _SCAN * length, np.inf)
     base = problem_for(float(scan[0]))

@@ -618,7 +618,8 @@ def height_lines(avg, length):
 
 def fit_stage(averages: Sequence, frequencies: Sequence[float], *, params, n_segments=80,
               free=None, initial=None, joint=True, depth_of_correlation=None, distances=None,
-              near_cutoff=None, progress=True):
+              near_cutoff=None, window=None, averaging_radius=None, window_order=2,
+              progress=True):
     """Height fit per frequency and the joint (h, A, M) fit, with the fitted model's shapes.
 
     **Arguments:**
@@ -637,6 +638,10 @@ def fit_stage(averages: Sequence, frequencies: Sequence[float], *, params, n_seg
     - `near_cutoff`: nodes closer than this to the filament (m) are left out of the joint fit
       (:func:`exclude_near_filament`); None keeps all. The height fit, the paper's method, always
       uses the whole lines x = +-L/4.
+    - `window`: side (m) of the last PIV pass's interrogation window, and `averaging_radius`
+      (m) the co-rotating average's radius: the joint fit's model is averaged over them
+      (``inverse.fit``'s ``window``, ``averaging_radius``) by a `window_order` x `window_order`
+      Gauss-Legendre rule; None for both: the model at the nodes.
     - `progress`: show progress bars.
 
     **Returns:** dict with ``frequencies``, ``height`` (one :class:`inverse.FitResult` per
@@ -660,8 +665,11 @@ def fit_stage(averages: Sequence, frequencies: Sequence[float], *, params, n_seg
                              "(an average written with the filament footprint)")
         pairs = [exclude_near_filament(a, d, near_cutoff) for a, d in zip(averages, distances)]
         data, excluded = [p[0] for p in pairs], [p[1] for p in pairs]
+    windowed = window is not None or averaging_radius is not None
     out = {"frequencies": np.asarray(freqs), "height": [], "lines": [], "joint": None,
-           "excluded": excluded, "near_cutoff": near_cutoff}
+           "excluded": excluded, "near_cutoff": near_cutoff,
+           "window": dict(window=window, averaging_radius=averaging_radius,
+                          window_order=int(window_order)) if windowed else None}
     bar = _progress(desc="height fit", total=len(freqs), enabled=progress)
     # The paper's method uses the whole lines x = +-L/4, right up to the filament.
     for avg, f in zip(averages, freqs):
@@ -680,6 +688,9 @@ def fit_stage(averages: Sequence, frequencies: Sequence[float], *, params, n_seg
         fit = _inverse("fit")
         fil = _filament(start, n_segments)
         kwargs = {} if free is None else {"free": tuple(free)}
+        if windowed:
+            kwargs.update(window=window, averaging_radius=averaging_radius,
+                          window_order=int(window_order))
         bar = _progress(desc="joint fit (h, A, M)", total=1, enabled=progress)
         out["joint"] = fit(data, fil, field=params["field"], frequencies=freqs,
                            viscosity=params["viscosity"], initial={"height": heights0},
@@ -720,9 +731,9 @@ def _initial_heights(height_fits, freqs, start):
 def _fitted_models(averages, freqs, params, result, n_segments):
     """Fitted model shapes, fields at the averages' points and their line integrals, per frequency.
 
-    The full model in the plane z = h at the joint fit's (h, A, M) (without its nuisance offsets
-    and depth weighting, for display); with height fits only, at the fitted height and the starting
-    A and M.
+    The full model in the plane z = h at the joint fit's (h, A, M) (without its nuisance offsets,
+    depth weighting and window average, for display); with height fits only, at the fitted height
+    and the starting A and M.
     """
     import piv
     from piv import VectorField
@@ -771,6 +782,13 @@ def write_fit(path, result, params):
            "attrs": {"start": result["start"], "joint": result["joint"] is not None,
                      "near_cutoff": np.nan if result["near_cutoff"] is None
                      else float(result["near_cutoff"])}}
+    win = result.get("window")
+    if win is not None:
+        fit["attrs"].update(
+            window=np.nan if win["window"] is None else float(win["window"]),
+            averaging_radius=np.nan if win["averaging_radius"] is None
+            else float(win["averaging_radius"]),
+            window_order=int(win["window_order"]))
     height = {}
     for f, res, lines in zip(result["frequencies"], result["height"], result["lines"]):
         g = res.to_groups()["fit"]
@@ -1068,11 +1086,21 @@ def _summary(fit, truth, params, averages, figures, extra_lines):
             lines += [f"Left out of the joint fit: the nodes closer than {cutoff * 1e6:.3g} µm to "
                       f"the filament ({counts} per field), where the flow varies within an "
                       "interrogation window.", ""]
+        window = float(fit["attrs"].get("window", np.nan))
+        if joint is not None and np.isfinite(window):
+            disk = float(fit["attrs"].get("averaging_radius", np.nan))
+            order = int(fit["attrs"].get("window_order", 0))
+            disk_text = (f" convolved with the co-rotating average's {disk * 1e6:.3g} µm radius "
+                         "disk" if np.isfinite(disk) and disk > 0 else "")
+            lines += [f"The joint fit's model is what PIV measures: the steady-state flow "
+                      f"averaged over the {window * 1e6:.3g} µm interrogation window"
+                      f"{disk_text} (a {order} x {order} Gauss-Legendre rule over the square of "
+                      "the same second moment), not the flow at the nodes.", ""]
         lines += ["The height fit is the paper's method: the straight-rod model of v_y along "
-                  "x = ±L/4, right up to the filament. It ignores the filament's bending, so a "
-                  "bent filament biases it, and it relies on the vectors next to the filament, "
-                  "which PIV smooths over an interrogation window; the joint fit uses the full "
-                  "steady-state model and leaves those vectors out.", ""]
+                  "x = ±L/4, right up to the filament, at the nodes. It ignores the filament's "
+                  "bending, so a bent filament biases it, and it relies on the vectors next to "
+                  "the filament, which PIV smooths over an interrogation window; the joint fit "
+                  "uses the full steady-state model and leaves those vectors out.", ""]
         if unbounded:
             lines += [f"At {', '.join(unbounded)} the height fit finds the field along the lines "
                       "indistinguishable from that of a rod in an unbounded fluid and gives only "
@@ -1112,15 +1140,20 @@ def demo_settings(quick: bool):
     the full fit ended in a wrong minimum (h doubled at 5 Hz, M halved). The depth-of-correlation
     weighting is off too: with these optics (sd 0.53 um) it moved the fitted heights by less
     than 0.4 standard errors, at several times the cost. N = 80 with all nuisance offsets made
-    the full fit alone take over ten minutes on 2 cores.
+    the full fit alone take over ten minutes on 2 cores. The joint fit's model is averaged over
+    the last PIV window and the averaging disk by ``window_order`` = 2 Gauss-Legendre nodes per
+    side (within 0.01 SE rms of a 10 x 10 rule, 4 model evaluations per node): sampled at
+    the nodes instead, the full demo's fit put h at 1 Hz 13% (3.4 SE) too high.
     """
     if quick:
         return (Imaging(shape=(224, 224), n_frames=8),
                 PivSettings(window=(48, 24), step=(24, 12)), 32,
-                {"free": ("height", "bending_modulus", "magnetization"), "depth": False})
+                {"free": ("height", "bending_modulus", "magnetization"), "depth": False,
+                 "window_order": 2})
     return (Imaging(shape=(288, 288), n_frames=30),
             PivSettings(window=(48, 24), step=(24, 12)), 40,
-            {"free": ("height", "bending_modulus", "magnetization"), "depth": False})
+            {"free": ("height", "bending_modulus", "magnetization"), "depth": False,
+             "window_order": 2})
 
 
 def synthesize(state, frequency, imaging: Imaging, seed: int, length: float):
@@ -1227,8 +1260,11 @@ def run_demo(out_dir="jaxfil-demo", *, quick=False, seed=0, progress=True,
         stage(f"piv {name}")
         res = piv_stage(seq.frames, times=seq.times, settings=settings, progress=progress)
         res["times"], res["window"] = seq.times, settings.window
+        # The PIV window and averaging radius (px) go with the files: `jaxfil fit` reads them.
         case_params = dict(params, frequency=f, pixel_size=imaging.pixel_size, dt=seq.dt,
-                           view=imaging.view, frame_rate=imaging.frame_rate)
+                           view=imaging.view, frame_rate=imaging.frame_rate,
+                           window=list(np.atleast_1d(settings.window).tolist()),
+                           averaging_radius=float(settings.radius))
         piv_path = write_piv(os.path.join(out_dir, f"piv_{name}.h5"), res, case_params)
         err = np.abs((res["angles"] - seq.angles + 90) % 180 - 90)
         cerr = np.hypot(*(res["centres"] - seq.centres).T)
@@ -1260,7 +1296,9 @@ def run_demo(out_dir="jaxfil-demo", *, quick=False, seed=0, progress=True,
                            free=fit_options["free"], depth_of_correlation=depth,
                            distances=distances, near_cutoff=near_cutoff(settings.window,
                                                                         imaging.pixel_size),
-                           progress=progress)
+                           window=window * imaging.pixel_size,
+                           averaging_radius=settings.radius * imaging.pixel_size,
+                           window_order=fit_options["window_order"], progress=progress)
         fit_path = write_fit(os.path.join(out_dir, "fit.h5"), result, params)
         done("fit", f"height fit and joint fit -> {fit_path}")
     except StageMissing as err:

@@ -210,6 +210,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="leave the nodes closer than this to the filament (m) out of the joint "
                         "fit, where PIV smooths the flow over its windows; 0 keeps all "
                         "[default: 1.5 interrogation windows, from the files]")
+    p.add_argument("--window-order", type=int, default=0, metavar="N",
+                   help="average the joint fit's model over the last PIV interrogation window "
+                        "and the co-rotating averaging disk (sizes read from the files) by an "
+                        "N x N Gauss-Legendre rule, as PIV measures it; 0: the model at the "
+                        "nodes [default: %(default)s]")
     p.add_argument("--height-only", action="store_true", help="only the straight-rod height fit")
     p.add_argument("--out", default="fit.h5", metavar="FILE", help="[default: %(default)s]")
     _add_config(p)
@@ -469,15 +474,18 @@ def _cmd_average(args):
 
 
 def _cmd_fit(args):
+    import numpy as np
+
     from ._demo import estimate, fit_stage, near_cutoff, read_average, write_fit
 
     if not args.averages:
         raise UserError("no averaged fields given (outputs of 'jaxfil average')")
     params = _filament_params(args)
-    averages, freqs, distances, cutoffs = [], [], [], []
+    averages, freqs, distances, cutoffs, file_params = [], [], [], [], []
     for path in args.averages:
         avg, info, p = read_average(path)
         averages.append(avg)
+        file_params.append(p)
         freqs.append(p.get("frequency"))
         distances.append(info["distance"])
         if p.get("window") is not None and isinstance(p.get("pixel_size"), (int, float)):
@@ -505,9 +513,25 @@ def _cmd_fit(args):
     if cutoff is not None and any(d is None for d in distances):
         raise UserError("--near-filament needs averages written by 'jaxfil average' from a "
                         "'jaxfil piv' file (they hold the filament's footprint)")
+    window = {}
+    if args.window_order < 0:
+        raise UserError(f"--window-order must be >= 0, got {args.window_order}")
+    if args.window_order > 0:
+        lacking = [f for f, p in zip(args.averages, file_params)
+                   if p.get("window") is None
+                   or not isinstance(p.get("pixel_size"), (int, float))]
+        if lacking:
+            raise UserError("--window-order needs the PIV window and pixel size in the files "
+                            "(written by 'jaxfil piv' and 'jaxfil average'): "
+                            + ", ".join(lacking))
+        window = dict(
+            window=[float(np.atleast_1d(p["window"])[-1]) * p["pixel_size"] for p in file_params],
+            averaging_radius=[float(p.get("averaging_radius", 0.0)) * p["pixel_size"]
+                              for p in file_params],
+            window_order=args.window_order)
     res = fit_stage(averages, freqs, params=params, n_segments=args.n_segments, free=free,
                     joint=not args.height_only, depth_of_correlation=args.depth_of_correlation,
-                    distances=distances, near_cutoff=cutoff)
+                    distances=distances, near_cutoff=cutoff, **window)
     path = write_fit(args.out, res, dict(params, n_segments=args.n_segments,
                                          files=list(args.averages)))
     for f, r in zip(freqs, res["height"]):

@@ -174,3 +174,23 @@ def test_images_are_reproducible_from_the_seed(demo):
     assert not np.array_equal(a.frames, c.frames)
     stored = piv.read_images(str(out / "images_3Hz.tif"))[:4].reshape(a.frames.shape)
     np.testing.assert_allclose(stored, np.rint(np.clip(a.frames, 0, 1) * 4095), atol=0)
+
+
+def test_joint_fit_averages_the_model_over_the_piv_window(demo, capsys):
+    """The demo's joint fit uses the window-averaged model; the files carry the PIV sizes."""
+    out, _ = demo
+    groups, _ = read_hdf5(out / "fit.h5")
+    attrs = groups["fit"]["attrs"]
+    imaging, settings, _, options = _demo.demo_settings(quick=True)
+    last = np.atleast_1d(settings.window)[-1]
+    assert float(attrs["window"]) == pytest.approx(last * imaging.pixel_size)
+    assert float(attrs["averaging_radius"]) == pytest.approx(settings.radius * imaging.pixel_size)
+    assert int(attrs["window_order"]) == options["window_order"] >= 2
+    assert "averaged over the 15.6 µm interrogation window" in (out / "summary.md").read_text()
+    _, params = read_hdf5(out / "average_1Hz.h5")
+    assert list(params["window"]) == list(np.atleast_1d(settings.window))
+    assert params["averaging_radius"] == settings.radius
+    # jaxfil fit reads the sizes from these files; a negative order is a user error (exit 2)
+    code = main(["fit", str(out / "average_1Hz.h5"), "--window-order", "-1",
+                 "--out", str(out / "unused.h5")])
+    assert code == 2 and "--window-order" in capsys.readouterr().err

@@ -1,0 +1,77 @@
+"""The PIV observation window: the model velocity averaged over the area a vector stands for.
+
+A PIV vector is the mean displacement of the tracers in its interrogation window (a square of
+side ``window``), and the co-rotating average of :func:`piv.corotating_average` is the mean of
+the vectors within ``averaging_radius`` of a node; both were evaluated at a point by the plain
+model. Where the flow varies on the scale of the window (within a few heights h of the
+filament, and h is ~3 um at 1 Hz against a 15.6 um window) the point value is biased: the fit
+then moves h and M to make up for it.
+
+The observation model here is the mean of the model velocity over a square centred on the data
+point, by a tensor-product Gauss-Legendre rule of static order. The square's side is
+``sqrt(window**2 + 3 averaging_radius**2)``: a square of side w has the second moment w^2 / 12
+in every direction whatever its orientation (so the PIV window, square in the image, which turns
+against the co-rotating frame from frame to frame, is represented), and a disk of radius R has
+R^2 / 4; the convolution of the two has the sum, which this one square matches, so the
+remaining error is of fourth order in the window size.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def effective_window(window, averaging_radius=0.0):
+    """Side (m) of the square whose second moment equals that of the PIV window convolved with
+    the averaging disk.
+
+    **Arguments:**
+    - `window`: side of the PIV interrogation window (m), 0 for none.
+    - `averaging_radius`: radius of the co-rotating averaging disk (m), 0 for none.
+
+    **Returns:** ``sqrt(window**2 + 3 averaging_radius**2)`` (m), same shape as the inputs.
+    """
+    window = np.asarray(window, dtype=float)
+    averaging_radius = np.asarray(averaging_radius, dtype=float)
+    return np.sqrt(window**2 + 3.0 * averaging_radius**2)
+
+
+def window_rule(order: int):
+    """Tensor-product Gauss-Legendre rule on the unit square [-1/2, 1/2]^2.
+
+    **Arguments:**
+    - `order`: nodes per side (static; >= 1).
+
+    **Returns:** ``(offsets, weights)``: (order^2, 2) nodes (units of the square's side) and
+    (order^2,) weights summing to 1 (numpy, so they are constants under jit).
+    """
+    x, w = np.polynomial.legendre.leggauss(int(order))
+    gx, gy = np.meshgrid(0.5 * x, 0.5 * x, indexing="xy")
+    return np.column_stack([gx.ravel(), gy.ravel()]), np.outer(0.5 * w, 0.5 * w).ravel()
+
+
+def check_window(window, averaging_radius, order, n_fields=None, what="window"):
+    """Validate the window options; the effective side (m) per field (or scalar) and the order.
+
+    **Returns:** ``(side, order)``: ``side`` (n_fields,) or scalar (m); ``order`` 0 when there
+    is no window (``window`` and ``averaging_radius`` both None).
+    """
+    if window is None and averaging_radius is None:
+        return (np.zeros(n_fields) if n_fields is not None else 0.0), 0
+    shape = () if n_fields is None else (n_fields,)
+    sides = []
+    for name, value in ((what, window), ("averaging_radius", averaging_radius)):
+        v = np.asarray(0.0 if value is None else value, dtype=float)
+        try:
+            v = np.broadcast_to(v, shape).copy()
+        except ValueError:
+            raise ValueError(f"{name} must be one length or one per field {shape}, got shape "
+                             f"{v.shape}") from None
+        if not np.all(np.isfinite(v) & (v >= 0)):
+            raise ValueError(f"{name} must be non-negative lengths (m), got {value}")
+        sides.append(v)
+    order = int(order)
+    if order < 1:
+        raise ValueError(f"window_order must be >= 1, got {order}")
+    side = effective_window(*sides)
+    return (float(side) if n_fields is None else side), order
