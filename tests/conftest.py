@@ -8,3 +8,18 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
+
+import pytest  # noqa: E402
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _free_compiled_code():
+    """Drop JAX's compiled executables after each test module.
+
+    Every executable keeps its code in memory mappings of its own; the whole suite in one process
+    compiled enough of them to approach the kernel's limit (vm.max_map_count, 65530 here), and the
+    next compilation then crashed inside XLA (a segfault, not an error). Modules rarely share
+    compiled functions, so clearing between them costs little.
+    """
+    yield
+    jax.clear_caches()
