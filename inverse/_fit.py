@@ -43,7 +43,7 @@ from ._params import (
 )
 from ._result import FitResult, ParameterTable, ProfileLikelihood
 from ._stats import coordinate_labels, crossings, statistics
-from ._window import check_window, window_rule
+from ._window import check_window, window_points
 
 PARAMETERS = ("height", "bending_modulus", "magnetization", "field", "viscosity",
               "angle_offset", "centre_offset")
@@ -169,11 +169,7 @@ def _field_velocity(h, angle, centre, frequency, points, focal, window, problem,
     state = jaxfil.steady_state(fil, pick(field, field_fb), pick(frequency, f_fb),
                                 pick(h_safe, length), pick(eta, eta_fb), throw=False)
     ok = ok & state.converged
-    if model.window_order > 0:
-        offsets, w_window = window_rule(model.window_order)
-        sample = points[:, None, :] + window * jnp.asarray(offsets)[None]
-    else:
-        sample, w_window = points[:, None, :], np.ones(1)
+    sample, w_window = window_points(points, window, model.window_order)
     n_pts, n_win = sample.shape[0], sample.shape[1]
     q = _rotate(sample.reshape(-1, 2) - centre, -angle)
     z0 = jnp.where(jnp.isnan(focal), h_safe, focal)

@@ -32,7 +32,7 @@ from ._data import field_data
 from ._params import KIND_LOWER, Transform
 from ._result import FitResult, ParameterTable, ProfileLikelihood
 from ._stats import crossings, statistics
-from ._window import check_window, window_rule
+from ._window import check_window, window_points
 
 # Scan for the starting height: h - a from 1e-3 L to 30 L, and h = inf (the unbounded fluid). Every
 # scan (start, lower bound) has _N_SCAN heights, so the vmapped chi-square compiles once.
@@ -60,11 +60,7 @@ class HeightProblem(eqx.Module):
 def _rod_v(problem: HeightProblem, height):
     z = jnp.where(jnp.isnan(problem.focal_plane), height, problem.focal_plane)
     z = jnp.where(jnp.isfinite(z), z, 0.0)  # an unbounded fluid: measure in the rod's plane
-    if problem.window_order > 0:
-        offsets, weights = window_rule(problem.window_order)
-        xy = (problem.points[:, None, :] + problem.window * jnp.asarray(offsets)[None])
-    else:
-        xy, weights = problem.points[:, None, :], np.ones(1)
+    xy, weights = window_points(problem.points, problem.window, problem.window_order)
     n_pts, n_win = xy.shape[0], xy.shape[1]
     xy = xy.reshape(-1, 2)
     pts = jnp.concatenate([xy, jnp.broadcast_to(z, xy[:, :1].shape)], axis=1)

@@ -50,6 +50,21 @@ def window_rule(order: int):
     return np.column_stack([gx.ravel(), gy.ravel()]), np.outer(0.5 * w, 0.5 * w).ravel()
 
 
+def window_points(points, side, order: int):
+    """The rule's sample points around each data point.
+
+    **Arguments:** `points` (P, 2) (m); `side` of the square (m); `order` nodes per side, 0 for
+    none (the points themselves).
+
+    **Returns:** ``(samples, weights)``: (P, order^2, 2) positions (m) and (order^2,) weights
+    summing to 1 (numpy); with order 0, (P, 1, 2) and ``[1.0]``.
+    """
+    if order <= 0:
+        return points[:, None, :], np.ones(1)
+    offsets, weights = window_rule(order)
+    return points[:, None, :] + side * offsets[None], weights
+
+
 def check_window(window, averaging_radius, order, n_fields=None, what="window"):
     """Validate the window options; the effective side (m) per field (or scalar) and the order.
 

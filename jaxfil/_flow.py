@@ -6,9 +6,9 @@ The segments next to a field point are integrated in closed form (:mod:`jaxfil._
 for a filament thicker than 1.5 segment lengths, by an order-6 Gauss-Legendre rule that is as exact
 there; all other segments by order-4 Gauss-Legendre (:mod:`jaxfil._quadrature`), whose error
 falls like (4 d / l)^-8 with the distance d. Together they agree with the all-closed-form sum
-(``exact=True``) to 1e-10 of the field, about 10x faster. Points closer than the radius a to the
-centre line lie inside the filament and get its own velocity. The centre line lies in a plane
-z = const (always so for :class:`SteadyState`).
+(``exact=True``) to 1e-10 of the field, 2.5x faster warm and ~4x in reverse mode. Points
+closer than the radius a to the centre line lie inside the filament and get its own velocity.
+The centre line lies in a plane z = const (always so for :class:`SteadyState`).
 """
 
 from __future__ import annotations
@@ -181,7 +181,7 @@ def filament_flow(points, nodes, force_density, node_velocity, radius, viscosity
     ``wall``: a boolean scalar, whether the no-slip wall z = 0 is present (the centre line then lies
     at z = height > radius). Points within ``radius`` of the centre line get ``node_velocity``
     interpolated to the nearest point of the centre line. ``exact``: every segment in closed form
-    (about 10x slower) instead of the near/far split, which agrees with it to ~1e-9 of the field.
+    (~2.5x slower) instead of the near/far split, which agrees with it to 1e-10 of the field.
     """
     points = jnp.asarray(points, dtype=float)
     dist, k, s = _nearest_on_centre_line(points, nodes)
@@ -223,8 +223,8 @@ def velocity_field(state: SteadyState, points: Float[Array, "... 3"], viscosity=
     - `points`: field points (m), shape (..., 3), z >= 0 when there is a wall.
     - `viscosity`: eta (Pa s); default the state's own. The force densities scale with it, so
       a different value rescales the flow.
-    - `exact`: integrate every segment in closed form (the reference, ~3x slower warm and ~5x in
-      reverse mode) instead of only those next to each point (the default; 1e-10 of the field
+    - `exact`: integrate every segment in closed form (the reference, ~2.5x slower warm and ~4x
+      in reverse mode) instead of only those next to each point (the default; 1e-10 of the field
       away from it).
 
     **Returns:** the lab-frame fluid velocity (m/s) at the points, shape (..., 3), expressed in the

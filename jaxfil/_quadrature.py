@@ -25,6 +25,12 @@ from ._kernels import planar_kernel_terms
 _TILE = 32
 
 
+def _unit_rule(order: int):
+    """Gauss-Legendre nodes and weights on [0, 1] (numpy: constants under jit)."""
+    x, w = np.polynomial.legendre.leggauss(order)
+    return 0.5 * (x + 1.0), 0.5 * w
+
+
 def gauss_sources(start, end, f_start, f_end, order: int):
     """Gauss-Legendre nodes of each segment and the force they carry, weight and length included.
 
@@ -33,8 +39,7 @@ def gauss_sources(start, end, f_start, f_end, order: int):
 
     **Returns:** node positions (..., order, 3) (m) and forces (..., order, 3) (N).
     """
-    x, w = np.polynomial.legendre.leggauss(order)
-    t, w = 0.5 * (x + 1.0), 0.5 * w
+    t, w = _unit_rule(order)
     seg = end - start
     ell = jnp.linalg.norm(seg, axis=-1)
     pos = start[..., None, :] + t[:, None] * seg[..., None, :]
@@ -130,8 +135,7 @@ def window_force_sum(points, h, eps, wall, start, end, f_start, f_end, weights):
         ell = jnp.linalg.norm(s1 - s0, axis=-1)
         src, frc = [], []
         for order, w in zip(orders, ws):
-            x, gw = np.polynomial.legendre.leggauss(order)
-            t, gw = 0.5 * (x + 1.0), 0.5 * gw
+            t, gw = _unit_rule(order)
             src.append((s0[..., None, :] + t[:, None] * (s1 - s0)[..., None, :]).reshape(
                 p.shape[0], -1, 2))
             f = (f0[..., None, :] + t[:, None] * (f1 - f0)[..., None, :]) * (
