@@ -16,7 +16,8 @@ mu0 H = 3.44 mT, eta = 1e-3 Pa s, h = 11.6 um) at f = 3 Hz:
 - ``velocity_field`` on the 37 x 37 grid in the plane z = h: warm time of the default near/far
   evaluation against every segment in closed form (``exact=True``), with their difference.
 
-Wall-clock times on this machine (named in the output), medians over ``--repeat`` calls; no
+Wall-clock times on this machine (named in the output), medians over ``--repeat`` calls (the flow
+field and the loss: interleaved with their peer, medians and minima); no
 assertions. Other processes on a shared machine inflate the absolute times.
 """
 
@@ -35,6 +36,7 @@ import numpy as np  # noqa: E402
 import optimistix as optx  # noqa: E402
 
 import jaxfil  # noqa: E402
+import jaxfil._quadrature as quadrature  # noqa: E402
 from _common import machine  # noqa: E402
 from jaxfil._dynamics import _field_direction, _projected_velocity  # noqa: E402
 from jaxfil._model import model_scales  # noqa: E402
@@ -52,6 +54,16 @@ def timed(fn, *args):
 def warm_time(fn, *args, repeat):
     times = [timed(fn, *args)[0] for _ in range(repeat)]
     return float(np.median(times))
+
+
+def interleaved(calls, repeat):
+    """Median and minimum warm times of several (fn, args) calls, timed in alternation so that
+    a change in the machine's load affects each alike."""
+    times = [[] for _ in calls]
+    for _ in range(repeat):
+        for t, (fn, args) in zip(times, calls):
+            t.append(timed(fn, *args)[0])
+    return [(float(np.median(t)), float(np.min(t))) for t in times]
 
 
 def original_simulate(fil, t1, max_steps):
@@ -155,17 +167,32 @@ def main():
     points = jnp.asarray(np.stack([gx.ravel(), gy.ravel(), np.full(gx.size, HEIGHT)], -1))
     field_fn = jax.jit(jaxfil.velocity_field)
     t_first_field, u = timed(field_fn, st, points)
-    t_field = warm_time(field_fn, st, points, repeat=args.repeat)
     exact_fn = jax.jit(lambda s, p: jaxfil.velocity_field(s, p, exact=True))
     t_first_exact, u_exact = timed(exact_fn, st, points)
-    t_exact = warm_time(exact_fn, st, points, repeat=args.repeat)
+    # The same near/far evaluation with one plain sum per velocity component instead of the fused
+    # variadic reduction (jaxfil._quadrature._sum_sources), traced while it is swapped in.
+    unfused_fn = jax.jit(lambda s, p: jaxfil.velocity_field(s, p))
+    fused_sum = quadrature._sum_sources
+    quadrature._sum_sources = lambda *u: tuple(jnp.sum(c, axis=-1) for c in u)
+    try:
+        u_unfused = unfused_fn(st, points)
+    finally:
+        quadrature._sum_sources = fused_sum
+    (t_field, min_field), (t_exact, min_exact), (t_unfused, min_unfused) = interleaved(
+        [(field_fn, (st, points)), (exact_fn, (st, points)), (unfused_fn, (st, points))],
+        repeat=5 * args.repeat)
     row("velocity_field 37x37: first call", t_first_field, "s")
-    row("velocity_field 37x37: warm", t_field * 1e3, "ms", "(target < 5)")
+    row("velocity_field 37x37: warm", t_field * 1e3, "ms",
+        f"(target < 5; minimum {min_field * 1e3:.2f})")
     row("velocity_field 37x37, every segment closed form: warm", t_exact * 1e3, "ms",
-        f"(first call {t_first_exact:.1f} s)")
+        f"(first call {t_first_exact:.1f} s; minimum {min_exact * 1e3:.2f})")
     row("ratio closed form / near-far", t_exact / t_field, "x",
         f"(max difference {float(jnp.abs(u - u_exact).max() / jnp.abs(u_exact).max()):.1e} "
         "of the field)")
+    row("velocity_field 37x37, plain sums, not fused: warm", t_unfused * 1e3, "ms",
+        f"(minimum {min_unfused * 1e3:.2f}; max difference "
+        f"{float(jnp.abs(u - u_unfused).max() / jnp.abs(u).max()):.1e})")
+    row("ratio unfused / fused", t_unfused / t_field, "x")
 
     target = jaxfil.velocity_field(
         jaxfil.steady_state(fil.replace(bending_modulus=1.2 * BENDING), FIELD, FREQUENCY,
@@ -181,13 +208,14 @@ def main():
     loss_jit, grad_jit = jax.jit(loss), jax.jit(jax.grad(loss))
     t_first_loss, _ = timed(loss_jit, p)
     t_first_grad, _ = timed(grad_jit, p)
-    t_loss = warm_time(loss_jit, p, repeat=args.repeat)
-    t_grad = warm_time(grad_jit, p, repeat=args.repeat)
+    (t_loss, min_loss), (t_grad, min_grad) = interleaved(
+        [(loss_jit, (p,)), (grad_jit, (p,))], repeat=2 * args.repeat)
     row("field loss: first call", t_first_loss, "s")
     row("field loss gradient (h, A, M): first call", t_first_grad, "s")
     row("field loss: warm", t_loss * 1e3, "ms")
     row("field loss gradient (h, A, M): warm", t_grad * 1e3, "ms")
-    row("ratio gradient / loss", t_grad / t_loss, "x", "(target <= 3)")
+    row("ratio gradient / loss", t_grad / t_loss, "x",
+        f"(target <= 3; ratio of the minima {min_grad / min_loss:.2f})")
 
 
 if __name__ == "__main__":

@@ -6,7 +6,7 @@ The segments next to a field point are integrated in closed form (:mod:`jaxfil._
 for a filament thicker than 1.5 segment lengths, by an order-6 Gauss-Legendre rule that is as exact
 there; all other segments by order-4 Gauss-Legendre (:mod:`jaxfil._quadrature`), whose error
 falls like (4 d / l)^-8 with the distance d. Together they agree with the all-closed-form sum
-(``exact=True``) to 1e-10 of the field, 2.5x faster warm and ~4x in reverse mode. Points
+(``exact=True``) to 3e-10 of the field, ~4x faster warm and ~5x in reverse mode. Points
 closer than the radius a to the centre line lie inside the filament and get its own velocity.
 The centre line lies in a plane z = const (always so for :class:`SteadyState`).
 """
@@ -21,7 +21,7 @@ from jaxtyping import Array, Float
 from ._checks import check
 from ._drag import drag_log_factors
 from ._kernels import planar_kernel_terms
-from ._quadrature import gauss_sources, point_force_sum, window_force_sum
+from ._quadrature import NEAR_TILE, gauss_sources, map_tiles, point_force_sum, window_sum
 from ._segments import segment_moments
 from ._steady import SteadyState
 
@@ -107,7 +107,7 @@ def _closed_form_all(points, start, end, f_start, f_end, eps, wall):
 #   1.5 l to the centre line and order 6 is exact to ~1e-11 there; for thinner (coarser)
 #   filaments the nearest segment and its two neighbours are done in closed form (a hard switch
 #   as the nearest segment changes, measured to step the field by < 1e-12).
-# Measured against every segment in closed form: < 1e-10 of the field's maximum (N = 20...80).
+# Measured against every segment in closed form: < 3e-10 of the field's maximum (N = 20...80).
 _FAR_ORDER, _NEAR_ORDER = 4, 6
 _HALF_WINDOW, _BLEND_START, _BLEND_END = 4, 3.0, 4.0
 _CLOSED_FORM_BELOW = 1.5  # radius / segment length
@@ -119,8 +119,9 @@ def _blend(d):
     return t**3 * (10.0 - 15.0 * t + 6.0 * t * t)
 
 
-def _near_far(points, nearest, start, end, f_start, f_end, eps, wall, radius):
-    """The near/far evaluation, (P, 3) in N/m; ``nearest`` (P,) the nearest segment's index."""
+def _near_far(points, nearest, dist, start, end, f_start, f_end, eps, wall, radius):
+    """The near/far evaluation, (P, 3) in N/m; ``nearest`` (P,) the nearest segment's index and
+    ``dist`` (P,) the distance to the centre line (m)."""
     n_seg = start.shape[0]
     width = 2 * _HALF_WINDOW + 1
     h = start[0, 2]
@@ -129,32 +130,39 @@ def _near_far(points, nearest, start, end, f_start, f_end, eps, wall, radius):
     far = point_force_sum(points, h, eps, wall, pos[..., :2].reshape(-1, 2),
                           force[..., :2].reshape(-1, 2))
 
-    first = jnp.clip(nearest - _HALF_WINDOW, 0, n_seg - width)
-    window = first[:, None] + jnp.arange(width)[None]  # (P, width)
     # One gather of all the per-segment data (its reverse is one scatter-add, not six).
     segments = jnp.concatenate([start, end, f_start, f_end], axis=-1)
+    coarse = radius < _CLOSED_FORM_BELOW * jnp.max(ell)
 
-    def pick(idx):
+    def pick(p, idx):
         rows = segments[idx]
         ends = tuple(rows[..., 3 * i:3 * i + 3] for i in range(4))
-        d = jnp.linalg.norm(points[:, None, :] - 0.5 * (ends[0] + ends[1]), axis=-1)
+        d = jnp.linalg.norm(p[:, None, :] - 0.5 * (ends[0] + ends[1]), axis=-1)
         return ends, _blend(d / jnp.linalg.norm(ends[1] - ends[0], axis=-1))
 
-    ends, weight = pick(window)
-    coarse = radius < _CLOSED_FORM_BELOW * jnp.max(ell)
-    centre = jnp.clip(nearest, 1, n_seg - 2)  # the closed-form triple stays inside the filament
-    closest = coarse & (jnp.abs(window - centre[:, None]) <= 1)
-    fine_weight = jnp.where(closest, 0.0, weight)
-    near = window_force_sum(points, h, eps, wall, *(v[..., :2] for v in ends),
-                            {_NEAR_ORDER: fine_weight, _FAR_ORDER: -weight})
+    def near_tile(p, k):
+        first = jnp.clip(k - _HALF_WINDOW, 0, n_seg - width)
+        window = first[:, None] + jnp.arange(width)[None]  # (T, width)
+        ends, weight = pick(p, window)
+        centre = jnp.clip(k, 1, n_seg - 2)  # the closed-form triple stays inside the filament
+        closest = coarse & (jnp.abs(window - centre[:, None]) <= 1)
+        fine_weight = jnp.where(closest, 0.0, weight)
+        u = window_sum(p, h, eps, wall, *(v[..., :2] for v in ends),
+                       {_NEAR_ORDER: fine_weight, _FAR_ORDER: -weight})
 
-    def closed_form(_):
-        triple, w = pick(centre[:, None] + jnp.arange(-1, 2)[None])
-        # Same blend weights as the quadrature they replace.
-        return jnp.sum(_pair_integrals(points, *triple, eps, wall) * w[..., None], axis=1)
+        def closed_form(_):
+            triple, w = pick(p, centre[:, None] + jnp.arange(-1, 2)[None])
+            # Same blend weights as the quadrature they replace.
+            return jnp.sum(_pair_integrals(p, *triple, eps, wall) * w[..., None], axis=1)
 
-    exact = jax.lax.cond(coarse, closed_form, jnp.zeros_like, points)
-    return far + near + exact
+        return u + jax.lax.cond(coarse, closed_form, jnp.zeros_like, p)
+
+    # Every blend weight is exactly 0 beyond _BLEND_END segment lengths from the centre line
+    # (a midpoint is never nearer than the line), so tiles without such a point are skipped: on
+    # the benchmark's 37 x 37 field of view only 6 of 43 tiles are computed.
+    active = dist < _BLEND_END * jnp.max(ell)
+    near = map_tiles(near_tile, points, nearest, active=active, tile=NEAR_TILE)
+    return far + near
 
 
 def _nearest_on_centre_line(points, nodes):
@@ -181,14 +189,17 @@ def filament_flow(points, nodes, force_density, node_velocity, radius, viscosity
     ``wall``: a boolean scalar, whether the no-slip wall z = 0 is present (the centre line then lies
     at z = height > radius). Points within ``radius`` of the centre line get ``node_velocity``
     interpolated to the nearest point of the centre line. ``exact``: every segment in closed form
-    (~2.5x slower) instead of the near/far split, which agrees with it to 1e-10 of the field.
+    (~4x slower) instead of the near/far split, which agrees with it to 3e-10 of the field.
     """
     points = jnp.asarray(points, dtype=float)
     dist, k, s = _nearest_on_centre_line(points, nodes)
     inside = dist < radius
     # Points inside the filament are moved far away for the integrals (no singular evaluations, no
     # NaN in gradients); their velocity is replaced below.
-    far = nodes[0] + jnp.array([0.0, 0.0, 1.0e3]) * jnp.max(jnp.abs(nodes[-1] - nodes[0]))
+    # stop_gradient: the stand-in position is a constant, so reverse mode needs no cotangent for
+    # the field points (~2 fewer reductions per point-source pair).
+    far = jax.lax.stop_gradient(
+        nodes[0] + jnp.array([0.0, 0.0, 1.0e3]) * jnp.max(jnp.abs(nodes[-1] - nodes[0])))
     safe = jnp.where(inside[:, None], far, points)
     eps = 0.5 * radius**2
     start, end = nodes[:-1], nodes[1:]
@@ -197,7 +208,8 @@ def filament_flow(points, nodes, force_density, node_velocity, radius, viscosity
     if exact or start.shape[0] <= 2 * _HALF_WINDOW + 1:
         u = _closed_form_all(safe, start, end, f_start, f_end, eps, wall)
     else:
-        u = _near_far(safe, k, start, end, f_start, f_end, eps, wall, radius)
+        u = _near_far(safe, k, jnp.where(inside, jnp.inf, dist), start, end, f_start, f_end,
+                      eps, wall, radius)
     u = u / (8.0 * jnp.pi * viscosity)
     v_inside = node_velocity[k] * (1.0 - s[:, None]) + node_velocity[k + 1] * s[:, None]
     return jnp.where(inside[:, None], v_inside, u)
@@ -223,8 +235,8 @@ def velocity_field(state: SteadyState, points: Float[Array, "... 3"], viscosity=
     - `points`: field points (m), shape (..., 3), z >= 0 when there is a wall.
     - `viscosity`: eta (Pa s); default the state's own. The force densities scale with it, so
       a different value rescales the flow.
-    - `exact`: integrate every segment in closed form (the reference, ~2.5x slower warm and ~4x
-      in reverse mode) instead of only those next to each point (the default; 1e-10 of the field
+    - `exact`: integrate every segment in closed form (the reference, ~4x slower warm and ~5x in
+      reverse mode) instead of only those next to each point (the default; 3e-10 of the field
       away from it).
 
     **Returns:** the lab-frame fluid velocity (m/s) at the points, shape (..., 3), expressed in the

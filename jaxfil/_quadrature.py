@@ -8,9 +8,12 @@ closed form (:mod:`jaxfil._segments`) is only needed for the few segments next t
 
 Every source lies in the plane z = h parallel to the wall and carries a force parallel to it, so
 the free and image parts share the in-plane separation and the kernel's coefficients depend only
-on the field point's height (:func:`jaxfil._kernels.planar_kernel_terms`). The sum over sources is
-done in tiles of field points, so that the intermediate arrays stay in cache: on a CPU that is
-about 2x faster than one (points x sources) array.
+on the field point's height (:func:`jaxfil._kernels.planar_kernel_terms`).
+
+Speed on a CPU: the sum over sources is one variadic reduction (:func:`_sum_sources`), which XLA
+fuses with every per-pair expression into a single loop that it splits over the cores, instead of
+writing a dozen (points x sources) intermediates to memory (1.8x faster for ``velocity_field``,
+``benchmarks/forward.py``). It runs over tiles of field points, rematerialised in reverse mode.
 """
 
 from __future__ import annotations
@@ -21,8 +24,9 @@ import numpy as np
 
 from ._kernels import planar_kernel_terms
 
-# Field points per tile: (tile x sources) intermediates of ~100 kB were fastest on this CPU.
-_TILE = 32
+# Field points per tile. The far sum over all sources: 128 (its gradient is ~15 % faster than at
+# 32, the forward pass the same). The near windows: 32, so that skipping is finer grained.
+_TILE, NEAR_TILE = 128, 32
 
 
 def _unit_rule(order: int):
@@ -48,24 +52,45 @@ def gauss_sources(start, end, f_start, f_end, order: int):
 
 
 def _coefficients(z, h, eps, wall):
-    """Per-point kernel coefficients (P, 12): free alpha1, alpha3, beta3, beta5; image alpha1,
-    alpha3, alpha5, beta3, beta5, beta7, gamma3, gamma5 (times ``wall``)."""
+    """The 12 kernel coefficients at heights ``z`` (any shape): free alpha1, alpha3, beta3,
+    beta5; image alpha1, alpha3, alpha5, beta3, beta5, beta7, gamma3, gamma5 (times ``wall``)."""
     free, image = planar_kernel_terms(z, h, eps)
     cols = [free[1][0], free[3][0], free[3][1], free[5][1]]
-    cols += [wall * c for c in (image[1][0], image[3][0], image[5][0], image[3][1], image[5][1],
-                                image[7][1], image[3][2], image[5][2])]
-    return jnp.stack([jnp.broadcast_to(c, z.shape) for c in cols], axis=-1)
+    return cols + [wall * c for c in (image[1][0], image[3][0], image[5][0], image[3][1],
+                                      image[5][1], image[7][1], image[3][2], image[5][2])]
 
 
-def _tile_sum(points, coef, h, src, force):
+@jax.custom_jvp
+def _sum_sources(ux, uy, uz):
+    """``(sum(ux, -1), sum(uy, -1), sum(uz, -1))`` as one variadic reduction.
+
+    XLA:CPU then fuses every per-pair expression into a single loop over the (points x sources)
+    pairs (see the module docstring). JAX differentiates a general variadic reduction only
+    through a slow tree of pads, so the tangents are given here: the sum is linear, and ordinary
+    sums of the tangents are what JAX can transpose for reverse mode.
+    """
+    zero = jnp.zeros((), ux.dtype)
+    return jax.lax.reduce((ux, uy, uz), (zero, zero, zero),
+                          lambda a, b: (a[0] + b[0], a[1] + b[1], a[2] + b[2]),
+                          (ux.ndim - 1,))
+
+
+@_sum_sources.defjvp
+def _sum_sources_jvp(primals, tangents):
+    return _sum_sources(*primals), tuple(jnp.sum(t, axis=-1) for t in tangents)
+
+
+def _tile_sum(points, h, eps, wall, src, force):
     """Velocity (T, 3) (unit of force / m) at ``points`` (T, 3) of in-plane point forces ``force``
     (T | 1, M, 2) at in-plane positions ``src`` (T | 1, M, 2) in the plane z = h."""
+    # The coefficients are formed here, per point of the tile, rather than passed in: XLA then
+    # folds the constant ones (the forward pass is a few per cent faster).
+    c = _coefficients(points[:, 2:3], h, eps, wall)
     dx = points[:, 0:1] - src[..., 0]
     dy = points[:, 1:2] - src[..., 1]
     fx, fy = force[..., 0], force[..., 1]
     dz = points[:, 2:3] - h
     big_dz = points[:, 2:3] + h
-    c = [coef[:, i:i + 1] for i in range(coef.shape[1])]
     rho2 = dx * dx + dy * dy
     ir = jax.lax.rsqrt(rho2 + dz * dz)
     big_ir = jax.lax.rsqrt(rho2 + big_dz * big_dz)
@@ -79,25 +104,37 @@ def _tile_sum(points, coef, h, src, force):
     gamma = c[10] * big_ir3 + c[11] * big_ir5
     d_dot_f = dx * fx + dy * fy
     b = (beta_free + beta_image) * d_dot_f
-    ux = jnp.sum(alpha * fx + b * dx, axis=-1)
-    uy = jnp.sum(alpha * fy + b * dy, axis=-1)
-    uz = jnp.sum((beta_free * dz + beta_image * big_dz + gamma) * d_dot_f, axis=-1)
-    return jnp.stack([ux, uy, uz], axis=-1)
+    u = _sum_sources(alpha * fx + b * dx, alpha * fy + b * dy,
+                     (beta_free * dz + beta_image * big_dz + gamma) * d_dot_f)
+    return jnp.stack(u, axis=-1)
 
 
-def _map_tiles(fn, *per_point):
-    """``fn`` over tiles of _TILE points: arrays with a leading points axis in, (P, 3) out."""
+def map_tiles(fn, *per_point, active=None, tile=_TILE):
+    """``fn`` over tiles of ``tile`` points: arrays with a leading points axis in, (P, 3) out.
+
+    ``active``: optional (P,) booleans; a tile with no active point is skipped (zeros), so ``fn``
+    must give exactly zero for inactive points. Under ``vmap`` the skip becomes a select and every
+    tile is computed.
+    """
     n_pts = per_point[0].shape[0]
-    pad = (-n_pts) % _TILE
+    pad = (-n_pts) % tile
+    if active is not None:
+        per_point = per_point + (active,)
     if pad:
         # Padding rows repeat the first point: finite, computed and dropped.
         rows = jnp.concatenate([jnp.arange(n_pts), jnp.zeros(pad, dtype=int)])
         per_point = tuple(a[rows] for a in per_point)
-    tiles = tuple(a.reshape((-1, _TILE) + a.shape[1:]) for a in per_point)
+    tiles = tuple(a.reshape((-1, tile) + a.shape[1:]) for a in per_point)
     # Rematerialised per tile: reverse mode recomputes the tile instead of storing its (tile x
     # sources) intermediates, which made the gradient ~12x the forward cost (memory-bound).
     fn = jax.checkpoint(fn)
-    return jax.lax.map(lambda t: fn(*t), tiles).reshape(-1, 3)[:n_pts]
+    if active is None:
+        body = lambda t: fn(*t)  # noqa: E731
+    else:
+        def body(t):
+            return jax.lax.cond(jnp.any(t[-1]), lambda a: fn(*a),
+                                lambda a: jnp.zeros((tile, 3), a[0].dtype), t[:-1])
+    return jax.lax.map(body, tiles).reshape(-1, 3)[:n_pts]
 
 
 def point_force_sum(points, h, eps, wall, src, force):
@@ -111,37 +148,30 @@ def point_force_sum(points, h, eps, wall, src, force):
 
     **Returns:** (P, 3), in N/m (divide by 8 pi eta for a velocity).
     """
-    coef = _coefficients(points[:, 2], h, eps, wall)
-    return _map_tiles(lambda p, c: _tile_sum(p, c, h, src[None], force[None]), points, coef)
+    return map_tiles(lambda p: _tile_sum(p, h, eps, wall, src[None], force[None]), points)
 
 
-def window_force_sum(points, h, eps, wall, start, end, f_start, f_end, weights):
-    """Gauss-Legendre sums over a separate set of segments for every point.
+def window_sum(points, h, eps, wall, start, end, f_start, f_end, weights):
+    """Gauss-Legendre sums over a separate set of segments for every point of one tile.
 
     **Arguments:**
-    - `points`: (P, 3) field points (m); `h`, `eps`, `wall` as in :func:`point_force_sum`.
-    - `start`, `end`, `f_start`, `f_end`: (P, K, 2) in-plane segment ends (m) and force
+    - `points`: (T, 3) field points (m); `h`, `eps`, `wall` as in :func:`point_force_sum`.
+    - `start`, `end`, `f_start`, `f_end`: (T, K, 2) in-plane segment ends (m) and force
       densities (N/m) at them.
-    - `weights`: dict ``{order: (P, K) weight}``: each segment is integrated at every order given,
+    - `weights`: dict ``{order: (T, K) weight}``: each segment is integrated at every order given,
       its result multiplied by the weight (orders may cancel each other: weights of any sign).
 
-    **Returns:** (P, 3), in N/m. The nodes are built inside each tile, so only the segment ends
-    travel through memory.
+    **Returns:** (T, 3), in N/m. The nodes are built here, per tile, so that only the segment
+    ends travel through memory.
     """
-    coef = _coefficients(points[:, 2], h, eps, wall)
-    orders = tuple(sorted(weights))
-
-    def tile(p, c, s0, s1, f0, f1, *ws):
-        ell = jnp.linalg.norm(s1 - s0, axis=-1)
-        src, frc = [], []
-        for order, w in zip(orders, ws):
-            t, gw = _unit_rule(order)
-            src.append((s0[..., None, :] + t[:, None] * (s1 - s0)[..., None, :]).reshape(
-                p.shape[0], -1, 2))
-            f = (f0[..., None, :] + t[:, None] * (f1 - f0)[..., None, :]) * (
-                gw * (ell * w)[..., None])[..., None]
-            frc.append(f.reshape(p.shape[0], -1, 2))
-        return _tile_sum(p, c, h, jnp.concatenate(src, axis=1), jnp.concatenate(frc, axis=1))
-
-    return _map_tiles(tile, points, coef, start, end, f_start, f_end,
-                      *(weights[o] for o in orders))
+    ell = jnp.linalg.norm(end - start, axis=-1)
+    src, frc = [], []
+    for order in sorted(weights):
+        t, gw = _unit_rule(order)
+        src.append((start[..., None, :] + t[:, None] * (end - start)[..., None, :]).reshape(
+            points.shape[0], -1, 2))
+        f = (f_start[..., None, :] + t[:, None] * (f_end - f_start)[..., None, :]) * (
+            gw * (ell * weights[order])[..., None])[..., None]
+        frc.append(f.reshape(points.shape[0], -1, 2))
+    return _tile_sum(points, h, eps, wall, jnp.concatenate(src, axis=1),
+                     jnp.concatenate(frc, axis=1))

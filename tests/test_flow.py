@@ -200,6 +200,39 @@ def test_no_jump_where_the_nearest_segment_changes(bent):
     assert abs(across - wide / 3) < 1e-14 * np.abs(u).max(), (across, wide)
 
 
+def test_skipped_near_tiles_change_nothing(bent):
+    """Tiles of points farther than the blend from the centre line skip the near correction.
+    Skipping must give exactly what computing every tile gives (the blend weights vanish there),
+    on a grid where some tiles are skipped and some are not; and under vmap over states, where
+    the skip becomes a select, the result is the same again."""
+    from jaxfil._flow import _BLEND_END, _near_far, _nearest_on_centre_line
+    from jaxfil._quadrature import NEAR_TILE
+
+    close = np.asarray(bent.nodes[::4]) + 1.6 * A_RAD * np.array([0.0, 1.0, 0.0])
+    pts = jnp.asarray(np.concatenate([plane_grid(12, L, H), close]))
+    dist, k, _ = _nearest_on_centre_line(pts, bent.nodes)
+    ell = L / (bent.nodes.shape[0] - 1)
+    n_tiles = -(-len(pts) // NEAR_TILE)
+    padded = np.concatenate([np.asarray(dist), np.full(n_tiles * NEAR_TILE - len(pts), dist[0])])
+    near_tiles = np.any(padded.reshape(n_tiles, NEAR_TILE) < _BLEND_END * ell, axis=1)
+    assert near_tiles.any() and not near_tiles.all(), near_tiles
+
+    nodes, f = bent.nodes, bent.force_density
+    args = (nodes[:-1], nodes[1:], f[:-1], f[1:], 0.5 * A_RAD**2, 1.0, A_RAD)
+    skipping = _near_far(pts, k, dist, *args)
+    every_tile = _near_far(pts, k, jnp.zeros_like(dist), *args)
+    np.testing.assert_allclose(skipping, every_tile, rtol=0,
+                               atol=1e-15 * float(jnp.abs(every_tile).max()))
+
+    other = jaxfil.steady_state(jaxfil.Filament(L, A_RAD, BEND, MAG, n_segments=40), FIELD, 1.0,
+                                H, ETA)
+    both = jax.tree.map(lambda a, b: jnp.stack([a, b]), bent, other)
+    batched = jax.vmap(jaxfil.velocity_field, (0, None))(both, pts)
+    for state, u_batched in zip((bent, other), batched):
+        u = jaxfil.velocity_field(state, pts)
+        np.testing.assert_allclose(u_batched, u, rtol=0, atol=1e-13 * float(jnp.abs(u).max()))
+
+
 def test_rod_velocity_matches_quadrature():
     """Single straight segment (the paper's rod) in closed form vs quadrature, near and far."""
     omega = 2 * np.pi * 3.0
