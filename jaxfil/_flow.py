@@ -6,7 +6,7 @@ The segments next to a field point are integrated in closed form (:mod:`jaxfil._
 for a filament thicker than 1.5 segment lengths, by an order-6 Gauss-Legendre rule that is as exact
 there; all other segments by order-4 Gauss-Legendre (:mod:`jaxfil._quadrature`), whose error
 falls like (4 d / l)^-8 with the distance d. Together they agree with the all-closed-form sum
-(``exact=True``) to 3e-10 of the field, ~4x faster warm and ~5x in reverse mode. Points
+(``exact=True``) to 3e-10 of the field, ~4x faster warm and in reverse mode. Points
 closer than the radius a to the centre line lie inside the filament and get its own velocity.
 The centre line lies in a plane z = const (always so for :class:`SteadyState`).
 """
@@ -21,7 +21,7 @@ from jaxtyping import Array, Float
 from ._checks import check
 from ._drag import drag_log_factors
 from ._kernels import planar_kernel_terms
-from ._quadrature import NEAR_TILE, gauss_sources, map_tiles, point_force_sum, window_sum
+from ._quadrature import gauss_sources, map_tiles, point_force_sum, window_sum
 from ._segments import segment_moments
 from ._steady import SteadyState
 
@@ -140,29 +140,36 @@ def _near_far(points, nearest, dist, start, end, f_start, f_end, eps, wall, radi
         d = jnp.linalg.norm(p[:, None, :] - 0.5 * (ends[0] + ends[1]), axis=-1)
         return ends, _blend(d / jnp.linalg.norm(ends[1] - ends[0], axis=-1))
 
-    def near_tile(p, k):
+    def window(k):
         first = jnp.clip(k - _HALF_WINDOW, 0, n_seg - width)
-        window = first[:, None] + jnp.arange(width)[None]  # (T, width)
-        ends, weight = pick(p, window)
-        centre = jnp.clip(k, 1, n_seg - 2)  # the closed-form triple stays inside the filament
-        closest = coarse & (jnp.abs(window - centre[:, None]) <= 1)
+        return first[:, None] + jnp.arange(width)[None]  # (T, width)
+
+    def centre(k):
+        return jnp.clip(k, 1, n_seg - 2)  # the closed-form triple stays inside the filament
+
+    def near_tile(p, k):
+        idx = window(k)
+        ends, weight = pick(p, idx)
+        closest = coarse & (jnp.abs(idx - centre(k)[:, None]) <= 1)
         fine_weight = jnp.where(closest, 0.0, weight)
-        u = window_sum(p, h, eps, wall, *(v[..., :2] for v in ends),
-                       {_NEAR_ORDER: fine_weight, _FAR_ORDER: -weight})
-
-        def closed_form(_):
-            triple, w = pick(p, centre[:, None] + jnp.arange(-1, 2)[None])
-            # Same blend weights as the quadrature they replace.
-            return jnp.sum(_pair_integrals(p, *triple, eps, wall) * w[..., None], axis=1)
-
-        return u + jax.lax.cond(coarse, closed_form, jnp.zeros_like, p)
+        return window_sum(p, h, eps, wall, *(v[..., :2] for v in ends),
+                          {_NEAR_ORDER: fine_weight, _FAR_ORDER: -weight})
 
     # Every blend weight is exactly 0 beyond _BLEND_END segment lengths from the centre line
     # (a midpoint is never nearer than the line), so tiles without such a point are skipped: on
     # the benchmark's 37 x 37 field of view only 6 of 43 tiles are computed.
     active = dist < _BLEND_END * jnp.max(ell)
-    near = map_tiles(near_tile, points, nearest, active=active, tile=NEAR_TILE)
-    return far + near
+    near = map_tiles(near_tile, points, nearest, active=active)
+
+    def closed_form(_):
+        triple, w = pick(points, centre(nearest)[:, None] + jnp.arange(-1, 2)[None])
+        # Same blend weights as the quadrature they replace.
+        return jnp.sum(_pair_integrals(points, *triple, eps, wall) * w[..., None], axis=1)
+
+    # Outside the tiles: under vmap over states `coarse` is batched, the cond becomes a select, and
+    # XLA:CPU runs such elementwise work ~3x faster outside a loop body than inside one.
+    exact = jax.lax.cond(coarse, closed_form, jnp.zeros_like, points)
+    return far + near + exact
 
 
 def _nearest_on_centre_line(points, nodes):
@@ -235,7 +242,7 @@ def velocity_field(state: SteadyState, points: Float[Array, "... 3"], viscosity=
     - `points`: field points (m), shape (..., 3), z >= 0 when there is a wall.
     - `viscosity`: eta (Pa s); default the state's own. The force densities scale with it, so
       a different value rescales the flow.
-    - `exact`: integrate every segment in closed form (the reference, ~4x slower warm and ~5x in
+    - `exact`: integrate every segment in closed form (the reference, ~4x slower warm and in
       reverse mode) instead of only those next to each point (the default; 3e-10 of the field
       away from it).
 

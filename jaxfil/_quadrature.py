@@ -12,7 +12,7 @@ on the field point's height (:func:`jaxfil._kernels.planar_kernel_terms`).
 
 Speed on a CPU: the sum over sources is one variadic reduction (:func:`_sum_sources`), which XLA
 fuses with every per-pair expression into a single loop that it splits over the cores, instead of
-writing a dozen (points x sources) intermediates to memory (1.8x faster for ``velocity_field``,
+writing a dozen (points x sources) intermediates to memory (1.4x faster for ``velocity_field``,
 ``benchmarks/forward.py``). It runs over tiles of field points, rematerialised in reverse mode.
 """
 
@@ -24,9 +24,10 @@ import numpy as np
 
 from ._kernels import planar_kernel_terms
 
-# Field points per tile. The far sum over all sources: 128 (its gradient is ~15 % faster than at
-# 32, the forward pass the same). The near windows: 32, so that skipping is finer grained.
-_TILE, NEAR_TILE = 128, 32
+# Field points per tile. 32 against 128: the forward pass the same, reverse mode ~15 % slower, but
+# forward-mode Jacobians of a model vmapped over frequencies (the joint fits) 1.6x faster; and
+# skipping near-window tiles is finer grained.
+TILE = 32
 
 
 def _unit_rule(order: int):
@@ -109,22 +110,22 @@ def _tile_sum(points, h, eps, wall, src, force):
     return jnp.stack(u, axis=-1)
 
 
-def map_tiles(fn, *per_point, active=None, tile=_TILE):
-    """``fn`` over tiles of ``tile`` points: arrays with a leading points axis in, (P, 3) out.
+def map_tiles(fn, *per_point, active=None):
+    """``fn`` over tiles of TILE points: arrays with a leading points axis in, (P, 3) out.
 
     ``active``: optional (P,) booleans; a tile with no active point is skipped (zeros), so ``fn``
     must give exactly zero for inactive points. Under ``vmap`` the skip becomes a select and every
     tile is computed.
     """
     n_pts = per_point[0].shape[0]
-    pad = (-n_pts) % tile
+    pad = (-n_pts) % TILE
     if active is not None:
         per_point = per_point + (active,)
     if pad:
         # Padding rows repeat the first point: finite, computed and dropped.
         rows = jnp.concatenate([jnp.arange(n_pts), jnp.zeros(pad, dtype=int)])
         per_point = tuple(a[rows] for a in per_point)
-    tiles = tuple(a.reshape((-1, tile) + a.shape[1:]) for a in per_point)
+    tiles = tuple(a.reshape((-1, TILE) + a.shape[1:]) for a in per_point)
     # Rematerialised per tile: reverse mode recomputes the tile instead of storing its (tile x
     # sources) intermediates, which made the gradient ~12x the forward cost (memory-bound).
     fn = jax.checkpoint(fn)
@@ -133,7 +134,7 @@ def map_tiles(fn, *per_point, active=None, tile=_TILE):
     else:
         def body(t):
             return jax.lax.cond(jnp.any(t[-1]), lambda a: fn(*a),
-                                lambda a: jnp.zeros((tile, 3), a[0].dtype), t[:-1])
+                                lambda a: jnp.zeros((TILE, 3), a[0].dtype), t[:-1])
     return jax.lax.map(body, tiles).reshape(-1, 3)[:n_pts]
 
 

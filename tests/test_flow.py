@@ -206,15 +206,15 @@ def test_skipped_near_tiles_change_nothing(bent):
     on a grid where some tiles are skipped and some are not; and under vmap over states, where
     the skip becomes a select, the result is the same again."""
     from jaxfil._flow import _BLEND_END, _near_far, _nearest_on_centre_line
-    from jaxfil._quadrature import NEAR_TILE
+    from jaxfil._quadrature import TILE
 
     close = np.asarray(bent.nodes[::4]) + 1.6 * A_RAD * np.array([0.0, 1.0, 0.0])
     pts = jnp.asarray(np.concatenate([plane_grid(12, L, H), close]))
     dist, k, _ = _nearest_on_centre_line(pts, bent.nodes)
     ell = L / (bent.nodes.shape[0] - 1)
-    n_tiles = -(-len(pts) // NEAR_TILE)
-    padded = np.concatenate([np.asarray(dist), np.full(n_tiles * NEAR_TILE - len(pts), dist[0])])
-    near_tiles = np.any(padded.reshape(n_tiles, NEAR_TILE) < _BLEND_END * ell, axis=1)
+    n_tiles = -(-len(pts) // TILE)
+    padded = np.concatenate([np.asarray(dist), np.full(n_tiles * TILE - len(pts), dist[0])])
+    near_tiles = np.any(padded.reshape(n_tiles, TILE) < _BLEND_END * ell, axis=1)
     assert near_tiles.any() and not near_tiles.all(), near_tiles
 
     nodes, f = bent.nodes, bent.force_density
