@@ -353,19 +353,31 @@ def test_warm_calls_do_not_recompile():
     """Every pass is one compiled correlation call (and one deformation call per frame) with static
     shapes: a three-pass run compiles one correlation kernel for the 64 px pass, one shared by both
     32 px passes and one deformation kernel, and a second pair of the same shape compiles
-    nothing."""
-    from piv import _correlate, _deform
+    nothing. Compilations are counted through JAX's public monitoring events."""
+    import jax.monitoring
 
-    kernels = (_correlate._displacements_from_images, _deform.resample)
+    kernels = ("_displacements_from_images", "resample")
+    compiled = []
+
+    def listener(event, duration, **kwargs):
+        if event == "/jax/core/compile/backend_compile_duration":
+            compiled.append(kwargs.get("fun_name", ""))
+
+    def counts():
+        return [sum(name == f"jit({k})" for name in compiled) for k in kernels]
+
     shape = (176, 160)  # a shape no other test uses, so the caches start without it
-    before = [k._cache_size() for k in kernels]
-    a, b = make_pair(shape, uniform(1.2, 0.4), seed=12)
-    piv.correlate(a, b, window=(64, 32, 32), step=(32, 16, 16))
-    # correlation: one for 64 px, one for both 32 px passes; deformation: one for every frame
-    assert [k._cache_size() - n for k, n in zip(kernels, before)] == [2, 1]
-    a, b = make_pair(shape, uniform(-0.5, 2.1), seed=13)
-    f = piv.correlate(a, b, window=(64, 32, 32), step=(32, 16, 16))
-    assert [k._cache_size() - n for k, n in zip(kernels, before)] == [2, 1]
+    jax.monitoring.register_event_duration_secs_listener(listener)
+    try:
+        a, b = make_pair(shape, uniform(1.2, 0.4), seed=12)
+        piv.correlate(a, b, window=(64, 32, 32), step=(32, 16, 16))
+        # correlation: one for 64 px, one for both 32 px passes; deformation: one for every frame
+        assert counts() == [2, 1], compiled
+        a, b = make_pair(shape, uniform(-0.5, 2.1), seed=13)
+        f = piv.correlate(a, b, window=(64, 32, 32), step=(32, 16, 16))
+        assert counts() == [2, 1], compiled
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listener)
     np.testing.assert_allclose(np.median(f.u), -0.5, atol=0.05)
     np.testing.assert_allclose(np.median(f.v), 2.1, atol=0.05)
 
