@@ -203,8 +203,8 @@ def filament_flow(points, nodes, force_density, node_velocity, radius, viscosity
     inside = dist < radius
     # Points inside the filament are moved far away for the integrals (no singular evaluations, no
     # NaN in gradients); their velocity is replaced below.
-    # stop_gradient: the stand-in position is a constant, so reverse mode needs no cotangent for
-    # the field points (~2 fewer reductions per point-source pair).
+    # stop_gradient: the stand-in position is a constant, so reverse mode computes no cotangents
+    # for the field points unless the caller differentiates with respect to them.
     far = jax.lax.stop_gradient(
         nodes[0] + jnp.array([0.0, 0.0, 1.0e3]) * jnp.max(jnp.abs(nodes[-1] - nodes[0])))
     safe = jnp.where(inside[:, None], far, points)

@@ -39,10 +39,11 @@ def _unit_rule(order: int):
 def gauss_sources(start, end, f_start, f_end, order: int):
     """Gauss-Legendre nodes of each segment and the force they carry, weight and length included.
 
-    **Arguments:** segment ends ``start``, ``end`` (..., 3) (m) and force densities ``f_start``,
-    ``f_end`` (..., 3) (N/m) at them; ``order`` nodes per segment.
+    **Arguments:** segment ends ``start``, ``end`` (..., D) (m) and force densities ``f_start``,
+    ``f_end`` (..., D) (N/m) at them, D = 3, or 2 for in-plane segments of a planar centre line;
+    ``order`` nodes per segment.
 
-    **Returns:** node positions (..., order, 3) (m) and forces (..., order, 3) (N).
+    **Returns:** node positions (..., order, D) (m) and forces (..., order, D) (N).
     """
     t, w = _unit_rule(order)
     seg = end - start
@@ -165,14 +166,10 @@ def window_sum(points, h, eps, wall, start, end, f_start, f_end, weights):
     **Returns:** (T, 3), in N/m. The nodes are built here, per tile, so that only the segment
     ends travel through memory.
     """
-    ell = jnp.linalg.norm(end - start, axis=-1)
     src, frc = [], []
     for order in sorted(weights):
-        t, gw = _unit_rule(order)
-        src.append((start[..., None, :] + t[:, None] * (end - start)[..., None, :]).reshape(
-            points.shape[0], -1, 2))
-        f = (f_start[..., None, :] + t[:, None] * (f_end - f_start)[..., None, :]) * (
-            gw * (ell * weights[order])[..., None])[..., None]
-        frc.append(f.reshape(points.shape[0], -1, 2))
+        pos, force = gauss_sources(start, end, f_start, f_end, order)
+        src.append(pos.reshape(points.shape[0], -1, 2))
+        frc.append((force * weights[order][..., None, None]).reshape(points.shape[0], -1, 2))
     return _tile_sum(points, h, eps, wall, jnp.concatenate(src, axis=1),
                      jnp.concatenate(frc, axis=1))
