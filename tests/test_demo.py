@@ -12,8 +12,8 @@ import pytest
 
 import jaxfil
 import piv
-from jaxfil import _demo
-from jaxfil.cli import main
+from jaxfil import app
+from jaxfil.app.cli import main
 from jaxfil.io import read_hdf5
 
 FREQS = ("1Hz", "3Hz", "5Hz")
@@ -70,12 +70,12 @@ def test_averaged_field_matches_the_true_flow(demo):
     fil = jaxfil.Filament(params["length"], params["radius"], params["bending_modulus"],
                           params["magnetization"], n_segments=32)
     for f, freq, h in zip(FREQS, (1.0, 3.0, 5.0), truth["truth"]["heights"]):
-        avg, info, _ = _demo.read_average(out / f"average_{f}.h5")
+        avg, info, _ = app.read_average(out / f"average_{f}.h5")
         st = jaxfil.steady_state(fil, params["field"], freq, h, params["viscosity"])
         se = np.hypot(*np.asarray(avg.stderr))
         ok = np.isfinite(avg.u) & np.isfinite(se) & (info["distance"] >= cutoff)
         pts = np.column_stack([avg.x[ok], avg.y[ok], np.full(ok.sum(), h)])
-        model = np.asarray(_demo.flow(st, pts))
+        model = np.asarray(app.flow(st, pts))
         err = np.hypot(avg.u[ok] - model[:, 0], avg.v[ok] - model[:, 1])
         tip = 2 * np.pi * freq * params["length"] / 2
         assert ok.sum() > 80
@@ -164,12 +164,12 @@ def test_images_are_reproducible_from_the_seed(demo):
     out, _ = demo
     fil = jaxfil.Filament(72.4e-6, 2.13e-6, 2.7e-21, 3.3e-8, n_segments=32)
     st = jaxfil.steady_state(fil, 3.44e-3, 3.0, 11.6e-6, 1e-3)
-    imaging = _demo.demo_settings(quick=True)[0]
+    imaging = app.demo_settings(quick=True)[0]
     imaging = imaging.__class__(**{**imaging.__dict__, "n_frames": 2})
     seed = int(np.random.SeedSequence(0).generate_state(3)[1])
-    a = _demo.synthesize(st, 3.0, imaging, seed, 72.4e-6)
-    b = _demo.synthesize(st, 3.0, imaging, seed, 72.4e-6)
-    c = _demo.synthesize(st, 3.0, imaging, seed + 1, 72.4e-6)
+    a = app.synthesize(st, 3.0, imaging, seed, 72.4e-6)
+    b = app.synthesize(st, 3.0, imaging, seed, 72.4e-6)
+    c = app.synthesize(st, 3.0, imaging, seed + 1, 72.4e-6)
     np.testing.assert_array_equal(a.frames, b.frames)
     assert not np.array_equal(a.frames, c.frames)
     stored = piv.read_images(str(out / "images_3Hz.tif"))[:4].reshape(a.frames.shape)
@@ -181,7 +181,7 @@ def test_joint_fit_averages_the_model_over_the_piv_window(demo, capsys):
     out, _ = demo
     groups, _ = read_hdf5(out / "fit.h5")
     attrs = groups["fit"]["attrs"]
-    imaging, settings, _, options = _demo.demo_settings(quick=True)
+    imaging, settings, _, options = app.demo_settings(quick=True)
     last = np.atleast_1d(settings.window)[-1]
     assert float(attrs["window"]) == pytest.approx(last * imaging.pixel_size)
     assert float(attrs["averaging_radius"]) == pytest.approx(settings.radius * imaging.pixel_size)

@@ -17,7 +17,7 @@ import jaxfil
 import piv
 from inverse import _fit as fitmod
 from inverse._window import effective_window
-from jaxfil import _demo
+from jaxfil import app
 
 L, RADIUS = 72.4e-6, 2.13e-6
 A_TRUE, M_TRUE, FIELD, ETA = 2.7e-21, 3.3e-8, 3.44e-3, 1e-3
@@ -37,7 +37,7 @@ def _state(height=H_TRUE):
 
 def _flow(state, xy, z):
     # jaxfil.velocity_field in fixed-size chunks: one compilation for every number of points.
-    return _demo.flow(state, np.column_stack([xy, np.full(len(xy), z)]), ETA)[:, :2]
+    return app.flow(state, np.column_stack([xy, np.full(len(xy), z)]), ETA)[:, :2]
 
 
 def _midpoint_average(fn, xy, side, disk=0.0, n=8, n_disk=(3, 6)):

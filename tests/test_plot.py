@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import piv
-from jaxfil import plot
+from jaxfil.app import plot
 
 
 def _swirl(n=21, half=40e-6, omega=10.0):

@@ -1,0 +1,127 @@
+"""The average stage (``jaxfil average``): co-rotating average of the PIV fields, conversion to
+metres and m/s, circulation and flux on circles, each node's distance to the filament.
+
+Its file: ``/average`` (m) and ``/average_px`` (:func:`piv.save`'s layout), ``/integrals`` and
+``/filament`` (:data:`SCHEMA`).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+import piv
+from jaxfil.io import write_hdf5
+
+from ._shared import Group, PivSettings, group_content, read_hdf5, required
+
+__all__ = ["SCHEMA", "average_stage", "write_average", "read_average", "default_radii"]
+
+#: The layout of an ``average_<f>Hz.h5``.
+SCHEMA = {
+    "average": Group({"x": "m", "y": "m", "u": "m/s", "v": "m/s", "stderr": "m/s", "count": "1"},
+                     required=("x", "y", "u", "v"),
+                     meaning="co-rotating average, centre of rotation at the origin, mid-part "
+                             "along +x"),
+    "average_px": Group({"x": "px", "y": "px", "u": "px/frame", "v": "px/frame"}, optional=True,
+                        meaning="the same average in image units"),
+    "integrals": Group({"radii": "m", "circulation": "m^2/s", "flux": "m^2/s"}, optional=True,
+                       meaning="line integrals on circles about the centre of rotation"),
+    "filament": Group({"distance": "m"}, optional=True,
+                      meaning="each /average node's distance to the filament's footprint"),
+}
+
+
+def default_radii(length, max_radius=np.inf, n=9):
+    """Circle radii (m) for the line integrals: from 1.1 half-lengths (outside the filament) to
+    1.9 half-lengths or ``max_radius``, whichever is smaller."""
+    top = min(1.9 * length / 2, max_radius)
+    if top <= 1.1 * length / 2:
+        raise ValueError(f"the averaged field reaches only {max_radius * 1e6:.3g} µm from the "
+                         f"centre: no circle around the whole filament (L/2 = "
+                         f"{length / 2 * 1e6:.3g} µm) fits in it")
+    return np.linspace(1.1 * length / 2, top, n)
+
+
+def average_stage(fields, angles, centres, *, pixel_size, dt, view="below", frequency=None,
+                  settings: PivSettings = PivSettings(), extent=None, radii=None,
+                  length=None, footprint=None):
+    """Co-rotating average of PIV fields, in metres, and its line integrals.
+
+    **Arguments:**
+    - `fields`, `angles`, `centres`: from :func:`piv_stage`.
+    - `pixel_size` (m), `dt` (s), `view`: the imaging, for :func:`piv.to_physical`.
+    - `frequency`: the field frequency (Hz), when known. A PIV vector is the mean velocity over
+      the inter-frame time, during which the filament turns by 360 f dt degrees; its orientation
+      at mid-exposure, the frame-a angle plus half that turn, is the one the vectors are rotated
+      by (without it the averaged field is turned by 180 f dt degrees against the filament).
+    - `settings`: averaging grid and radius (px).
+    - `extent`: half-width of the averaging grid (px); default that of the data.
+    - `radii`: circle radii (m) for :func:`piv.line_integrals`; None: :func:`default_radii`
+      within the field when `length` (m) is given, else none.
+    - `length`: filament length L (m), for the default radii.
+    - `footprint`: (M, 2) co-rotating pixel positions of the filament (from :func:`piv_stage`);
+      gives each node's distance to the filament.
+
+    **Returns:** dict with ``average_px``, ``average`` (m, m/s, co-rotating frame with the centre of
+    rotation at the origin and the mid-part along +x), with radii ``radii``, ``circulation``,
+    ``flux`` (m^2/s), and with a footprint ``distance`` (m, per node, to the nearest filament
+    pixel).
+    """
+    import piv
+
+    angles = np.asarray(angles, float)
+    if frequency is not None and np.isfinite(frequency):
+        # A counter-clockwise turn (seen from +z) is a growing image angle in the mirrored view
+        # from below, a shrinking one from above.
+        sense = 1.0 if view == "below" else -1.0
+        angles = angles + sense * 0.5 * 360.0 * float(frequency) * float(dt)
+    avg_px = piv.corotating_average(fields, angles, centres, grid=settings.grid,
+                                    radius=settings.radius, extent=extent)
+    avg = piv.to_physical(avg_px, pixel_size=pixel_size, dt=dt, view=view)
+    out = {"average_px": avg_px, "average": avg}
+    if radii is None and length is not None:
+        # Circles must stay 1.5 grid spacings inside the averaged field to be sampled everywhere.
+        reach = min(np.nanmax(np.abs(avg.x)), np.nanmax(np.abs(avg.y)))
+        radii = default_radii(length, reach - 1.5 * settings.grid * pixel_size)
+    if radii is not None:
+        r = np.asarray(radii, float)
+        # line_integrals' default sampling radius (1.25 grid spacings) always reaches a node.
+        circ, flux = piv.line_integrals(avg, r)
+        out.update(radii=r, circulation=circ, flux=flux)
+    if footprint is not None and len(footprint):
+        nodes = np.column_stack([np.ravel(avg_px.x), np.ravel(avg_px.y)])
+        d, _ = cKDTree(np.asarray(footprint, float)).query(nodes)
+        out["distance"] = d.reshape(avg_px.shape) * pixel_size
+    return out
+
+
+def write_average(path, result, params):
+    """``/average`` (m), ``/average_px``, ``/integrals`` and ``/filament`` (:data:`SCHEMA`)."""
+    piv.save(path, {"average": result["average"], "average_px": result["average_px"]},
+             params=params)
+    if "radii" in result:
+        integrals = group_content(
+            SCHEMA, "integrals", {k: result[k] for k in ("radii", "circulation", "flux")},
+            attrs={"sense": "circulation counter-clockwise seen from +z; flux outward"})
+        write_hdf5(path, {"integrals": integrals}, mode="update")
+    if "distance" in result:
+        meaning = ("distance of each /average node to the filament's co-rotating footprint "
+                   "(masked pixels of all frames)")
+        near = group_content(SCHEMA, "filament", {"distance": result["distance"]},
+                             attrs={"meaning": meaning})
+        write_hdf5(path, {"filament": near}, mode="update")
+    return path
+
+
+def read_average(path):
+    """``(average, info, params)`` of an average file: the field in metres, ``info`` with the
+    ``integrals`` group (or None) and the nodes' ``distance`` to the filament (m, or None)."""
+    groups, params = read_hdf5(path, required=required(SCHEMA))
+    avg = piv.load(path, group="average")
+    if avg.unit != "m":
+        raise ValueError(f"{path}: /average is in {avg.unit!r}; expected metres")
+    info = {"integrals": groups.get("integrals"),
+            "distance": groups["filament"]["distance"] if "filament" in groups else None}
+    return avg, info, params
+

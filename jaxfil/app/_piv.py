@@ -1,0 +1,105 @@
+"""The PIV stage (``jaxfil piv``): double frames -> filament mask, rotation angles, centre of
+rotation (with drift) -> PIV of every double frame, all in pixels.
+
+Its file: ``/piv`` (the fields, :func:`piv.save`'s layout) and ``/geometry`` (:data:`SCHEMA`).
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+
+import piv
+from jaxfil.io import write_hdf5
+
+from ._shared import Group, PivSettings, group_content, progress_bar, read_hdf5, required
+
+__all__ = ["SCHEMA", "piv_stage", "write_piv", "read_piv"]
+
+#: The layout of a ``piv.h5`` (``/piv`` is :func:`piv.save`'s list of fields in px, px/frame).
+SCHEMA = {
+    "piv": Group({}, meaning="one field per double frame (subgroups 00000, ...), px, px/frame"),
+    "geometry": Group({"angles": "deg", "centres": "px", "common_centre": "px",
+                       "masked_fraction": "1", "footprint": "px", "times": "s"},
+                      required=("angles", "centres"),
+                      meaning="filament angle and centre of rotation per double frame"),
+}
+
+
+def piv_stage(frames, *, times=None, settings: PivSettings = PivSettings(), fields=None,
+              progress=True):
+    """From double frames to PIV fields, filament angles and centres of rotation (pixels).
+
+    **Arguments:**
+    - `frames`: (n, 2, H, W) double frames (frame a, frame b).
+    - `times`: (n,) frame-a times (s), for the drift model of the centre; default the index.
+    - `settings`: PIV settings.
+    - `fields`: vectors measured elsewhere (e.g. PIVlab), one field in px per double frame; the
+      frames then only give the geometry.
+    - `progress`: show progress bars.
+
+    **Returns:** dict with ``fields`` (list of :class:`piv.VectorField` in px), ``angles`` (n,)
+    degrees in the image frame, ``centres`` (n, 2) px, ``common_centre`` (2,) px,
+    ``masked_fraction`` (n,).
+    """
+    frames = np.asarray(frames, dtype=float)
+    if frames.ndim != 4 or frames.shape[1] != 2:
+        raise ValueError(f"frames must be double frames of shape (n, 2, H, W), got {frames.shape}")
+    first = frames[:, 0]
+    bar = progress_bar(desc="geometry (angles, centre)", total=2, enabled=progress)
+    angles = piv.rotation_angles(first)
+    bar.update()
+    common, centres = piv.rotation_centre(first, angles, times=times)
+    bar.update()
+    bar.close()
+    given = fields is not None
+    fields = list(fields) if given else []
+    masked, footprint = [], []
+    for k, (a, b) in enumerate(progress_bar(frames, desc="PIV" if not given else "masks",
+                                         enabled=progress)):
+        mask = piv.filament_mask(a, dilation_radius=settings.dilation_radius)
+        if not given:
+            fields.append(piv.correlate(a, b, window=settings.window, step=settings.step,
+                                        mask=mask))
+        masked.append(float(mask.mean()))
+        footprint.append(_corotating_pixels(mask, angles[k], centres[k]))
+    # The filament's footprint in the co-rotating frame: every masked pixel of every frame, on a
+    # 1 px lattice (duplicates removed).
+    footprint = np.unique(np.rint(np.concatenate(footprint)), axis=0)
+    return {"fields": fields, "angles": np.asarray(angles), "centres": np.asarray(centres),
+            "common_centre": np.asarray(common), "masked_fraction": np.asarray(masked),
+            "footprint": footprint}
+
+
+def _corotating_pixels(mask, angle_deg, centre):
+    """Image positions of the True pixels of ``mask`` in the co-rotating frame (px)."""
+    rows, cols = np.nonzero(mask)
+    t = np.deg2rad(angle_deg)
+    rot = np.array([[np.cos(t), -np.sin(t)], [np.sin(t), np.cos(t)]])
+    return np.column_stack([cols - centre[0], rows - centre[1]]) @ rot  # R(-angle) (p - c)
+
+
+def write_piv(path, result, params):
+    """Write :func:`piv_stage`'s result: ``/piv`` (fields) and ``/geometry`` (angles, centres)."""
+    piv.save(path, result["fields"], group="piv", params=params)
+    names = ("angles", "centres", "common_centre", "masked_fraction", "footprint")
+    values = {k: result[k] for k in names if k in result}
+    if result.get("times") is not None:
+        values["times"] = np.asarray(result["times"])
+    attrs = {"angles": "image frame, from +x towards +y (clockwise as displayed), filament "
+                       "mid-part, modulo 180",
+             "footprint": "masked pixels of all frames, co-rotating image frame",
+             "window": json.dumps(np.atleast_1d(result.get("window", 0)).tolist())}
+    geometry = group_content(SCHEMA, "geometry", values, attrs=attrs)
+    return write_hdf5(path, {"geometry": geometry}, mode="update")
+
+
+def read_piv(path):
+    """Read what :func:`write_piv` wrote: ``(fields, geometry dict, params)``."""
+    groups, params = read_hdf5(path, required=required(SCHEMA))
+    fields = piv.load(path, group="piv")
+    if not isinstance(fields, list):
+        fields = [fields]
+    return fields, groups["geometry"], params
+

@@ -1,0 +1,294 @@
+"""The report stage (``jaxfil report``): figures and ``summary.md`` from the stages' files.
+
+It reads what the other stages wrote (``average_*.h5``, ``fit.h5``, and when present
+``simulation.h5`` and the demo's ``truth.h5``) with their readers; it computes nothing but the
+fitted straight-rod curves drawn over the height-fit data.
+"""
+
+from __future__ import annotations
+
+import glob
+import os
+
+import jax.numpy as jnp
+import numpy as np
+
+from piv import VectorField
+
+from . import plot
+from ._average import read_average
+from ._fit import SCHEMA as FIT_SCHEMA
+from ._shared import FILAMENT_0, case_name, jitted, json_list, read_optional, required, write_text
+from ._simulate import SCHEMA as SIMULATION_SCHEMA
+from ._simulate import simulation_figures
+
+__all__ = ["report_stage", "summary_text"]
+
+
+def _fmt(value, se=None, scale=1.0, unit=""):
+    if value is None or not np.isfinite(value):
+        return "—"
+    text = f"{value / scale:.4g}"
+    if se is not None and np.isfinite(se):
+        text += f" ± {se / scale:.2g}"
+    return text + (f" {unit}" if unit else "")
+
+
+def _fit_estimate(group, name):
+    """(values, stderr) of ``name`` from a stored fit group (the to_groups layout)."""
+    if group is None or name not in group.get("params", {}):
+        return None, None
+    value = np.atleast_1d(np.asarray(group["params"][name], float))
+    se = np.atleast_1d(np.asarray(group["stderr"][name], float))
+    return value, se
+
+
+def report_stage(folder, out_dir=None, *, extra_lines=()):
+    """Figures and ``summary.md`` from the result files in ``folder``.
+
+    Reads ``average_*.h5`` (measured fields and line integrals), ``fit.h5`` (fits and fitted
+    models), and when present ``truth.h5`` (demo truth) and ``simulation.h5`` (model shapes,
+    flow maps, rod fields, tracer paths).
+
+    **Arguments:**
+    - `folder`: where the result files are.
+    - `out_dir`: where figures and summary go (default `folder`).
+    - `extra_lines`: Markdown lines appended to the summary (e.g. stage timings).
+
+    **Returns:** path of ``summary.md``.
+    """
+    out_dir = folder if out_dir is None else out_dir
+    if not os.path.isdir(folder):
+        raise FileNotFoundError(f"no such folder: {folder}")
+    avg_files = sorted(glob.glob(os.path.join(folder, "average_*.h5")))
+    fit_groups, fit_params = read_optional(os.path.join(folder, "fit.h5"),
+                                           required(FIT_SCHEMA))
+    truth_groups, truth_params = read_optional(os.path.join(folder, "truth.h5"), {"truth": []})
+    sim_groups, sim_params = read_optional(os.path.join(folder, "simulation.h5"),
+                                           required(SIMULATION_SCHEMA))
+    if not avg_files and fit_groups is None and sim_groups is None:
+        raise FileNotFoundError(f"{folder} holds no average_*.h5, fit.h5 or simulation.h5")
+    params = dict(sim_params or {})
+    params.update(truth_params or {})
+    params.update(fit_params or {})
+    length = float(params.get("length", FILAMENT_0["length"]))
+    figures = []
+    averages = []
+    for path in avg_files:
+        avg, info, p = read_average(path)
+        averages.append((float(p.get("frequency", np.nan)), avg, info["integrals"], p))
+        for key in ("pixel_size", "frame_rate"):
+            if isinstance(p.get(key), (int, float)):
+                params.setdefault(key, p[key])
+    averages.sort(key=lambda t: t[0])
+
+    def speed_scale(f):
+        return 2 * np.pi * abs(f) * length / 2 if np.isfinite(f) else None
+
+    def save(fig, name):
+        figures.append(plot.save_figure(fig, os.path.join(out_dir, name)))
+
+    fit = None if fit_groups is None else fit_groups["fit"]
+    models = {} if fit is None else {k: v for k, v in fit.get("model", {}).items()
+                                     if isinstance(v, dict) and "nodes" in v}
+    if averages:
+        save(plot.plot_fields([a for _, a, _, _ in averages],
+                              [f"measured average, {f:g} Hz" for f, *_ in averages],
+                              speed_scales=[speed_scale(f) for f, *_ in averages],
+                              nodes=[models.get(case_name(f), {}).get("nodes")
+                                     for f, *_ in averages]),
+             "fields_measured.png")
+    for f, avg, _, _ in averages:
+        m = models.get(case_name(f))
+        if m is None or "u" not in m:
+            continue
+        model = VectorField(x=m["x"], y=m["y"], u=m["u"], v=m["v"], unit="m")
+        save(plot.plot_model_vs_measured(avg, model, speed_scale=speed_scale(f), nodes=m["nodes"],
+                                         title=f"{f:g} Hz: fitted model vs measured"),
+             f"model_vs_measured_{case_name(f)}.png")
+    with_int = [(f, i) for f, _, i, _ in averages if i is not None]
+    if with_int:
+        mods = [models.get(case_name(f)) for f, _ in with_int]
+        save(plot.plot_line_integrals(
+            with_int[0][1]["radii"], [i["circulation"] for _, i in with_int],
+            [i["flux"] for _, i in with_int],
+            model_radii=[None if m is None else m["radii"] for m in mods],
+            model_circulation=[None if m is None else m["circulation"] for m in mods],
+            model_flux=[None if m is None else m["flux"] for m in mods],
+            labels=[f"{f:g} Hz" for f, _ in with_int], length=length), "line_integrals.png")
+    truth = None if truth_groups is None else truth_groups["truth"]
+    if fit is not None:
+        freqs = np.asarray(fit["frequencies"], float)
+        heights, errors = [], []
+        for f in freqs:
+            g = fit["height"].get(case_name(f))
+            h, se = _fit_estimate(g, "height")
+            heights.append(h[0])
+            errors.append(se[0])
+            lines = [dict(label=str(g[k]["attrs"].get("label", k)), y=g[k]["y"], v=g[k]["v"],
+                          stderr=g[k].get("stderr"), x=float(g[k]["x"]))
+                     for k in sorted(g) if k.startswith("line")]
+            _add_rod_model(lines, h[0], f, params)
+            save(plot.plot_height_fit(lines, title=f"{f:g} Hz: straight-rod height fit, "
+                                                   f"h = {h[0] * 1e6:.3g} µm"),
+                 f"height_fit_{case_name(f)}.png")
+        estimates = {"height fit (rod)": (heights, errors)}
+        if "joint" in fit:
+            estimates["joint fit"] = _fit_estimate(fit["joint"], "height")
+        save(plot.plot_height_vs_frequency(freqs, estimates,
+                                           true=None if truth is None else truth["heights"]),
+             "height_vs_frequency.png")
+    if sim_groups is not None:
+        sim = sim_groups["simulation"]
+        simulation_figures(out_dir, sim, params)
+        figures += sorted(glob.glob(os.path.join(out_dir, "flow_*.png")))
+        figures += [os.path.join(out_dir, n) for n in ("shapes.png", "rod_fields.png",
+                                                       "tracer_paths.png")
+                    if os.path.exists(os.path.join(out_dir, n))]
+    summary = summary_text(fit, truth, params, averages, figures, extra_lines)
+    path = os.path.join(out_dir, "summary.md")
+    write_text(path, summary)
+    return path
+
+
+def _add_rod_model(lines, height, frequency, params):
+    """The fitted straight-rod model v_y along each height-fit line, for the figure."""
+    if not np.isfinite(height):
+        return
+    rod = jitted("rod_velocity")
+    # Arrays, not floats: one compilation for every line, height and frequency.
+    args = [jnp.asarray(float(v)) for v in (height, 2 * np.pi * frequency, params["radius"],
+                                            params["length"])]
+    for line in lines:
+        y = np.linspace(np.nanmin(line["y"]), np.nanmax(line["y"]), 200)
+        pts = np.column_stack([np.full_like(y, line["x"]), y, np.full_like(y, height)])
+        line["y_model"], line["v_model"] = y, np.asarray(rod(pts, *args))[:, 1]
+
+
+def _relative(value, truth):
+    if truth is None or not np.isfinite(value) or truth == 0:
+        return "—"
+    return f"{100 * (value - truth) / truth:+.1f} %"
+
+
+def _zscore(value, se, truth):
+    if truth is None or not (np.isfinite(value) and np.isfinite(se) and se > 0):
+        return "—"
+    return f"{(value - truth) / se:+.2f}"
+
+
+def summary_text(fit, truth, params, averages, figures, extra_lines=()):
+    """The Markdown of ``summary.md`` (see :func:`report_stage` for what the arguments are)."""
+    lines = ["# jaxfil report", ""]
+    if truth is not None:
+        lines += ["Synthetic µPIV of the paper's filament 0 (Table 1) with known truth "
+                  "(`jaxfil demo`).", ""]
+    shown = [k for k in ("length", "radius", "field", "bending_modulus", "magnetization",
+                         "viscosity", "pixel_size", "frame_rate")
+             if isinstance(params.get(k), (int, float))]
+    if shown:
+        lines += ["## Parameters", "", "| parameter | value (SI) |", "|---|---|"]
+        lines += [f"| {k} | {params[k]:.4g} |" for k in shown]
+        lines.append("")
+        if all(isinstance(params.get(k), (int, float))
+               for k in ("magnetization", "field", "length", "bending_modulus")):
+            cm = params["magnetization"] * params["field"] * params["length"]**2 / params[
+                "bending_modulus"]
+            lines += [f"Magnetoelastic number Cm = µ0 M H L² / A = {cm:.3g}: for Cm ≫ 1 the "
+                      "shape is set by the magnetic tension except in layers of width about "
+                      f"L / √Cm = {params['length'] / np.sqrt(cm) * 1e6:.2g} µm at the tips, so "
+                      "the flow says little about A.", ""]
+    if fit is None:
+        lines += ["## Fits", "", "No fit.h5 in this folder: the fit stage did not run.", ""]
+    else:
+        freqs = np.asarray(fit["frequencies"], float)
+        th = None if truth is None else np.asarray(truth["heights"], float)
+        joint = fit.get("joint")
+        lines += ["## Fitted vs true parameters", "",
+                  "Estimates ± one standard error; z = (estimate − truth) / SE; error = "
+                  "(estimate − truth) / truth.", "",
+                  "| parameter | true | height fit (rod) | joint fit | z (rod) | z (joint) | "
+                  "error (joint) |",
+                  "|---|---|---|---|---|---|---|"]
+        jh, js = _fit_estimate(joint, "height")
+        unbounded = []
+        for k, f in enumerate(freqs):
+            g = fit["height"][case_name(f)]
+            h, se = _fit_estimate(g, "height")
+            t = None if th is None else float(th[k])
+            jv = np.nan if jh is None else float(jh[k])
+            jsk = np.nan if js is None else float(js[k])
+            rod = _fmt(h[0], se[0], 1e-6)
+            if bool(g["attrs"].get("unbounded", False)):
+                lower = float(g["attrs"].get("lower_bound", np.nan))
+                rod = f"unbounded (h > {lower * 1e6:.3g})"
+                unbounded.append(f"{f:g} Hz")
+            lines.append(f"| h at {f:g} Hz (µm) | {_fmt(t, None, 1e-6)} | {rod} | "
+                         f"{_fmt(jv, jsk, 1e-6)} | {_zscore(h[0], se[0], t)} | "
+                         f"{_zscore(jv, jsk, t)} | {_relative(jv, t)} |")
+        for name, unit in (("bending_modulus", "J m"), ("magnetization", "A m")):
+            t = None if truth is None else float(truth[name])
+            v, se = _fit_estimate(joint, name)
+            fitted = joint is not None and name in json_list(joint["attrs"].get("free"))
+            text = _fmt(v[0], se[0]) if (v is not None and fitted) else "not fitted"
+            z = _zscore(v[0], se[0], t) if (v is not None and fitted) else "—"
+            rel = _relative(v[0], t) if (v is not None and fitted) else "—"
+            lines.append(f"| {name} ({unit}) | {_fmt(t)} | — | {text} | — | {z} | {rel} |")
+        lines.append("")
+        if joint is not None:
+            a = joint["attrs"]
+            lines += [f"Joint fit: converged = {bool(a.get('converged'))} "
+                      f"({a.get('message')}); chi2 = {float(a.get('chi2', np.nan)):.4g} on "
+                      f"{a.get('dof')} degrees of freedom; free: "
+                      f"{', '.join(json_list(a.get('free')))}; started from "
+                      f"{fit['attrs'].get('start')}.", ""]
+        else:
+            lines += ["Joint fit: not run.", ""]
+        cutoff = float(fit["attrs"].get("near_cutoff", np.nan))
+        if joint is not None and np.isfinite(cutoff):
+            counts = ", ".join(str(int(n)) for n in fit["excluded"])
+            lines += [f"Left out of the joint fit: the nodes closer than {cutoff * 1e6:.3g} µm to "
+                      f"the filament ({counts} per field), where the flow varies within an "
+                      "interrogation window.", ""]
+        window = float(fit["attrs"].get("window", np.nan))
+        if joint is not None and np.isfinite(window):
+            disk = float(fit["attrs"].get("averaging_radius", np.nan))
+            order = int(fit["attrs"].get("window_order", 0))
+            disk_text = (f" convolved with the co-rotating average's {disk * 1e6:.3g} µm radius "
+                         "disk" if np.isfinite(disk) and disk > 0 else "")
+            lines += [f"The joint fit's model is what PIV measures: the steady-state flow "
+                      f"averaged over the {window * 1e6:.3g} µm interrogation window"
+                      f"{disk_text} (a {order} x {order} Gauss-Legendre rule over the square of "
+                      "the same second moment), not the flow at the nodes.", ""]
+        lines += ["The height fit is the paper's method: the straight-rod model of v_y along "
+                  "x = ±L/4, right up to the filament, at the nodes. It ignores the filament's "
+                  "bending, so a bent filament biases it, and it relies on the vectors next to "
+                  "the filament, which PIV smooths over an interrogation window; the joint fit "
+                  "uses the full steady-state model and leaves those vectors out.", ""]
+        if unbounded:
+            lines += [f"At {', '.join(unbounded)} the height fit finds the field along the lines "
+                      "indistinguishable from that of a rod in an unbounded fluid and gives only "
+                      "a lower bound.", ""]
+        if joint is not None:
+            undetermined = json_list(joint.get("fisher", {}).get("attrs", {}).get(
+                "undetermined"))
+            if undetermined:
+                lines += ["Not determined by these data (Fisher information): "
+                          + "; ".join(undetermined) + ". The estimate along such a direction "
+                          "wanders to wherever the optimiser stops, and its standard error is "
+                          "correspondingly huge.", ""]
+    if averages:
+        lines += ["## Averaged fields", "", "| frequency | vectors | max speed (µm/s) |",
+                  "|---|---|---|"]
+        for f, avg, _, _ in averages:
+            n = int(np.isfinite(np.asarray(avg.u, float)).sum())
+            vmax = float(np.nanmax(np.hypot(avg.u, avg.v))) * 1e6
+            lines.append(f"| {f:g} Hz | {n} | {vmax:.3g} |")
+        lines.append("")
+    if figures:
+        lines += ["## Figures", ""]
+        lines += [f"![{os.path.basename(p)}]({os.path.basename(p)})" for p in figures]
+        lines.append("")
+    lines += list(extra_lines)
+    return "\n".join(lines) + "\n"
+

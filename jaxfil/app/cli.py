@@ -1,0 +1,693 @@
+"""The ``jaxfil`` command line: ``demo``, ``simulate``, ``piv``, ``average``, ``fit``, ``report``.
+
+Every subcommand is a thin layer over one stage function of :mod:`jaxfil.app` (the same ones the
+demo chains): it parses its options, checks them, calls the stage and writes the stage's file.
+The options of each subcommand are one table (:data:`OPTIONS`: name, type, unit, default, help)
+that builds the parser, its ``--help`` and the keys of the TOML configuration
+(:mod:`jaxfil.app.config`). SI units (metres, seconds, tesla, J m, A m, Pa s; pixels where it says
+px). A user error (missing file, wrong units, unreadable image, parameter out of range) is one
+line on stderr with exit status 2; ``JAXFIL_DEBUG=1`` gives the full traceback instead.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+# One BLAS thread, before numpy or jax is loaded: on few cores OpenBLAS's threads fight JAX's own
+# thread pool (a diffrax solve ran ~46x slower). OpenBLAS reads this once, when it is loaded; the
+# console script imports the jaxfil package (and so numpy) before this module, in which case
+# main() restarts the interpreter once with the variable set.
+_BLAS_LOADED_UNLIMITED = "OPENBLAS_NUM_THREADS" not in os.environ and "numpy" in sys.modules
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import argparse  # noqa: E402
+import dataclasses  # noqa: E402
+import glob  # noqa: E402
+import math  # noqa: E402
+from collections.abc import Callable  # noqa: E402
+from typing import Any  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+import jaxfil  # noqa: E402
+from jaxfil.io import SchemaError  # noqa: E402
+
+from . import config as cfg  # noqa: E402
+from ._shared import PivSettings, StageMissing  # noqa: E402
+
+# The stage modules (and with them piv, inverse, matplotlib) are imported by the subcommand that
+# needs them, so that --help and argument errors come back at once.
+
+__all__ = ["main", "build_parser", "Option", "OPTIONS"]
+
+USER_ERROR = 2
+MISSING_STAGE = 3
+
+_FREE = ("height", "bending_modulus", "magnetization", "field", "viscosity", "angle_offset",
+         "centre_offset")
+_FREE_DEFAULT = ("height", "bending_modulus", "magnetization", "angle_offset", "centre_offset")
+_TABLE1 = dict(length=72.4e-6, radius=2.13e-6, field=3.44e-3, bending_modulus=2.7e-21,
+               magnetization=3.3e-8, viscosity=1e-3)
+
+
+class UserError(ValueError):
+    """A mistake in the command line or configuration: one line, exit status 2."""
+
+
+# ------------------------------------------------------------------------------ value types
+def floats(text) -> list[float]:
+    """A comma- or space-separated list of numbers (also accepts a single number)."""
+    try:
+        return [float(t) for t in str(text).replace(",", " ").split()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number or list of numbers: {text!r}") from None
+
+
+def ints(text) -> int | tuple[int, ...]:
+    """One integer, or a comma-separated tuple of them (one per PIV pass)."""
+    try:
+        values = [int(t) for t in str(text).replace(",", " ").split()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer or list of integers: {text!r}") from None
+    return values[0] if len(values) == 1 else tuple(values)
+
+
+def names(text) -> tuple[str, ...]:
+    """A comma-separated list of names."""
+    return tuple(s.strip() for s in str(text).split(",") if s.strip())
+
+
+#: The type of an on/off switch (``--quick``): absent False, given True.
+FLAG = bool
+_METAVARS = {"m": "M", "m per px": "M", "Hz": "HZ", "px": "PX", "s": "S", "T": "T",
+             "J m": "JM", "A m": "AM", "Pa s": "PAS"}
+
+
+# ---------------------------------------------------------------------------- option tables
+@dataclasses.dataclass(frozen=True)
+class Option:
+    """One option of a subcommand: a flag on the command line and a key of the TOML config.
+
+    **Fields:**
+    - `name`: the long flag without its dashes (``"pixel-size"``); the config key is the same
+      with dashes or underscores (``pixel_size``).
+    - `type`: converts one command-line string: ``float``, ``int``, ``str``, :func:`floats`,
+      :func:`ints`, :func:`names`, or :data:`FLAG` for an on/off switch.
+    - `unit`: shown in ``--help`` as ``(unit)`` right after `help`.
+    - `default`: the value when neither flag nor config gives one.
+    - `help`: what it is (before the unit); `more`: what follows the unit.
+    - `required`: the subcommand checks it is given (shown as ``[required]``).
+    - `default_text`: how ``--help`` shows the default, when not just the value ("" for none).
+    - `choices`, `metavar`: as in argparse (`metavar` defaults from the unit).
+    - `positional`: a positional argument (`nargs` ``"*"`` or ``"?"``), not a flag.
+    """
+
+    name: str
+    type: Callable = float
+    unit: str = ""
+    default: Any = None
+    help: str = ""
+    more: str = ""
+    required: bool = False
+    default_text: str | None = None
+    choices: tuple | None = None
+    metavar: str | None = None
+    positional: bool = False
+    nargs: str | None = None
+
+    @property
+    def dest(self) -> str:
+        return self.name.replace("-", "_")
+
+    def help_text(self) -> str:
+        text = self.help + (f" ({self.unit})" if self.unit else "") + self.more
+        shown = self.default_text
+        if shown is None:
+            shown = "" if self.default is None or self.type is FLAG else _show(self.default)
+        if self.required:
+            text += " [required]"
+        elif shown:
+            text += f" [default: {shown}]"
+        return text.replace("%", "%%")  # argparse formats help strings with %
+
+    def add_to(self, parser: argparse.ArgumentParser) -> None:
+        if self.type is FLAG:
+            parser.add_argument(f"--{self.name}", action="store_true", help=self.help_text())
+            return
+        kwargs = dict(default=self.default, help=self.help_text(), choices=self.choices,
+                      metavar=self.metavar or (None if self.choices else _METAVARS.get(self.unit)))
+        if self.type is not str:
+            kwargs["type"] = self.type
+        if self.nargs is not None:
+            kwargs["nargs"] = self.nargs
+        if self.positional:
+            parser.add_argument(self.dest, **kwargs)
+        else:
+            parser.add_argument(f"--{self.name}", **kwargs)
+
+    def from_config(self, value, source: str):
+        """A value from the TOML file as the command line would have given it."""
+        if self.type is FLAG:
+            if not isinstance(value, bool):
+                raise UserError(f"{source}: {self.dest} must be true or false, got {value!r}")
+            return value
+        items = value if isinstance(value, list) else [value]
+        try:
+            if self.nargs in ("*", "+"):
+                return [self.type(v) if self.type is not str else str(v) for v in items]
+            if self.type is floats:
+                return [float(v) for v in items]
+            if self.type is ints:
+                out = [int(v) for v in items]
+                return out[0] if len(out) == 1 else tuple(out)
+            if self.type is names:
+                return tuple(str(v) for v in items) if isinstance(value, list) else names(value)
+            if isinstance(value, list):
+                raise TypeError
+            out = self.type(value)
+        except (TypeError, ValueError, argparse.ArgumentTypeError):
+            raise UserError(f"{source}: {self.dest} = {value!r} is not valid for "
+                            f"--{self.name}") from None
+        if self.choices is not None and out not in self.choices:
+            raise UserError(f"{source}: {self.dest} must be one of {list(self.choices)}")
+        return out
+
+
+def _show(value) -> str:
+    if isinstance(value, (list, tuple)):
+        return ",".join(_show(v) for v in value)
+    return f"{value:g}" if isinstance(value, float) else str(value)
+
+
+def _out(default, what=""):
+    kind = "DIR" if "." not in default else "FILE"
+    return Option("out", str, default=default, metavar=kind,
+                  help=f"output {'folder' if kind == 'DIR' else 'file'}{what}")
+
+
+def _filament_options(starting: bool = False) -> tuple[Option, ...]:
+    start = " (starting value of the joint fit)" if starting else ""
+    return (
+        Option("length", unit="m", default=_TABLE1["length"], help="filament length L",
+               default_text=f"{_TABLE1['length']:g}, Table 1 filament 0"),
+        Option("radius", unit="m", default=_TABLE1["radius"], help="filament (bead) radius a"),
+        Option("field", unit="T", default=_TABLE1["field"],
+               help="rotating field amplitude mu0 H"),
+        Option("bending-modulus", unit="J m", default=_TABLE1["bending_modulus"],
+               help="bending modulus A", more=start),
+        Option("magnetization", unit="A m", default=_TABLE1["magnetization"],
+               help="magnetisation per length M", more=start),
+        Option("viscosity", unit="Pa s", default=_TABLE1["viscosity"],
+               help="fluid viscosity eta"),
+        Option("n-segments", int, default=80, metavar="N",
+               help="segments of the model centre line"),
+    )
+
+
+#: Every subcommand's options, in ``--help`` order (``--config`` is added to each).
+OPTIONS: dict[str, tuple[Option, ...]] = {
+    "demo": (
+        _out("jaxfil-demo", " for the report"),
+        Option("quick", FLAG, help="small images, few frames, N = 32 (about a minute)"),
+        Option("seed", int, default=0, help="random seed"),
+        Option("no-progress", FLAG, help="no progress bars"),
+    ),
+    "simulate": (
+        Option("frequencies", floats, "Hz", [1.0, 3.0, 5.0], "field frequencies f",
+               ", comma-separated"),
+        Option("heights", floats, "m", [2.95e-6, 11.6e-6, 20e-6], "height h above the wall",
+               ", one for all or one per frequency"),
+        *_filament_options(),
+        Option("grid-points", int, default=41, metavar="N", help="flow grid points per side"),
+        Option("extent", unit="m", help="half-width of the flow grid", default_text="0.8 L"),
+        Option("rod-heights", floats, "m", help="also straight-rod fields at these heights"),
+        Option("tracers", FLAG, help="also tracer paths near a rod and near the bent filament"),
+        Option("no-figures", FLAG, help="HDF5 only, no PNG"),
+        _out("jaxfil-simulation", ": simulation.h5, shapes.png, flow_<f>Hz.png"),
+    ),
+    "piv": (
+        Option("images", str, nargs="*", positional=True, metavar="IMAGE",
+               help="image files or a quoted glob pattern, frames a, b, a, b, ..."),
+        Option("pixel-size", unit="m per px", required=True, help="object-plane pixel size"),
+        Option("dt", unit="s", required=True,
+               help="time between the two frames of a double frame"),
+        Option("frame-rate", unit="Hz", help="double frames per second",
+               more=", for the drift of the centre", default_text="the frame index"),
+        Option("frequency", unit="Hz", help="field frequency f",
+               more=", stored for the later stages"),
+        Option("view", str, default="below", choices=("below", "above"),
+               help="imaged from below through the wall (inverted microscope, mirrored) or from "
+                    "above"),
+        Option("window", ints, "px", 32, "interrogation window",
+               "; several (e.g. 64,32) for multi-pass"),
+        Option("step", ints, "px", 16, "window step", ", one or one per pass"),
+        Option("dilation-radius", int, "px", 3, "growth of the filament mask"),
+        Option("vectors", str, nargs="*", metavar="FILE",
+               help="take the vectors from PIVlab or OpenPIV exports (in px, one file per double "
+                    "frame, or one PIVlab MAT file) instead of correlating; the images still give "
+                    "the angles and centres"),
+        Option("vectors-format", str, default="pivlab", choices=("pivlab", "openpiv"),
+               help="format of --vectors"),
+        _out("piv.h5"),
+    ),
+    "average": (
+        Option("piv-file", str, nargs="?", positional=True, metavar="PIV_H5",
+               help="output of 'jaxfil piv'"),
+        Option("grid", unit="px", default=16.0, help="averaging grid spacing"),
+        Option("radius", unit="px", default=9.0, help="averaging radius"),
+        Option("extent", unit="px", help="half-width of the grid", default_text="that of the data"),
+        Option("radii", floats, "m", help="circle radii", more=" for the line integrals",
+               default_text="1.1 to 1.9 L/2"),
+        Option("length", unit="m", default=_TABLE1["length"], help="filament length L",
+               more=", for the default radii"),
+        _out("average.h5"),
+    ),
+    "fit": (
+        Option("averages", str, nargs="*", positional=True, metavar="AVERAGE_H5",
+               help="outputs of 'jaxfil average', one per frequency"),
+        Option("frequencies", floats, "Hz", help="field frequency of each file",
+               default_text="read from the files"),
+        *_filament_options(starting=True),
+        Option("free", names, default=_FREE_DEFAULT, metavar="NAMES",
+               help="parameters of the joint fit, comma-separated, from " + ", ".join(_FREE)
+                    + "; the offsets are nuisance parameters of the frame convention"),
+        Option("depth-of-correlation", unit="m", default_text="none",
+               help="sd of a Gaussian weight in z over which the model velocity is averaged",
+               more=" (µPIV measures a slab, not a plane)"),
+        Option("near-filament", unit="m",
+               help="leave the nodes closer than this to the filament out of the joint fit",
+               more=", where PIV smooths the flow over its windows; 0 keeps all",
+               default_text="1.5 interrogation windows, from the files"),
+        Option("window-order", int, default=0, metavar="N",
+               help="average the joint fit's model over the last PIV interrogation window and "
+                    "the co-rotating averaging disk (sizes read from the files) by an N x N "
+                    "Gauss-Legendre rule, as PIV measures it; 0: the model at the nodes"),
+        Option("height-only", FLAG, help="only the straight-rod height fit"),
+        _out("fit.h5"),
+    ),
+    "report": (
+        Option("folder", str, nargs="?", positional=True, metavar="DIR",
+               help="where the result files are"),
+        Option("out", str, metavar="DIR", help="output folder", default_text="the folder itself"),
+    ),
+}
+
+#: One line (``jaxfil --help``) and a paragraph (``jaxfil <command> --help``) per subcommand.
+DESCRIPTIONS = {
+    "demo": ("the whole pipeline on synthetic µPIV data with known truth",
+             "Filament 0 of Table 1 at 1, 3 and 5 Hz (h = 2.95, 11.6, 20 µm): steady shapes and "
+             "flows -> synthetic µPIV double frames (6.1 Hz camera, drift, noise, 0.53 µm "
+             "tracers) -> mask, angles, centre, PIV -> co-rotating average, line integrals -> "
+             "height fit -> joint (h, A, M) fit -> report folder (HDF5 per stage, PNG figures, "
+             "summary.md with true vs fitted ± SE)."),
+    "simulate": ("steady shapes and flows of a filament (HDF5 + PNG)",
+                 "Steady co-rotating states at several field frequencies: shapes, force "
+                 "densities, tension, and the flow on a grid in the plane z = h. Without "
+                 "arguments: filament 0 of Table 1 at 1, 3, 5 Hz."),
+    "piv": ("double-frame images -> angles, centres, PIV fields (HDF5)",
+            "Reads a double-frame sequence (TIFF stack or pages a, b, a, b, ...; PNG/BMP files in "
+            "that order), finds the filament mask, rotation angles and the centre of rotation "
+            "(with linear drift), and correlates every double frame. Writes /piv (fields in px, "
+            "px/frame) and /geometry."),
+    "average": ("co-rotating average and line integrals (HDF5)",
+                "Rotates every PIV field of a piv.h5 into the filament's frame (centre of "
+                "rotation at the origin, mid-part along +x), averages on a grid, converts to "
+                "metres and m/s, and computes circulation and flux on circles. Writes /average "
+                "(m), /average_px and /integrals."),
+    "fit": ("height fit and joint (h, A, M) fit (HDF5)",
+            "Fits averaged fields (outputs of 'jaxfil average', one per frequency): the "
+            "straight-rod height fit along x = ±L/4 per field, then the joint fit of "
+            "per-frequency heights and shared A and M with the full model."),
+    "report": ("figures and summary.md from result files",
+               "Reads average_*.h5, fit.h5 and (when present) simulation.h5 and truth.h5 in a "
+               "folder and writes PNG figures and summary.md."),
+}
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with one-line errors (and the hint where to find help) and exit status 2."""
+
+    def error(self, message):
+        self.exit(USER_ERROR, f"{self.prog}: error: {message} (see '{self.prog} --help')\n")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of ``jaxfil`` and all its subcommands, from :data:`OPTIONS`."""
+    top = _Parser(prog="jaxfil", description=(
+        "Flexible ferromagnetic filaments rotating above a wall: simulate, process µPIV images, "
+        "average, fit, report. SI units throughout (m, s, T, J m, A m, Pa s); image quantities "
+        "in px. Positive frequency = counter-clockwise seen from +z (into the fluid)."))
+    top.add_argument("--version", action="store_true", help="print the version and exit")
+    sub = top.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    for command, options in OPTIONS.items():
+        summary, description = DESCRIPTIONS[command]
+        p = sub.add_parser(command, help=summary, description=description)
+        for option in options:
+            option.add_to(p)
+        p.add_argument("--config", metavar="TOML",
+                       help="TOML file with any of these options as keys (dashes or "
+                            f"underscores; a [{command}] table overrides top-level keys); flags "
+                            "win")
+    return top
+
+
+# ------------------------------------------------------------------------------ configuration
+def _parse(argv):
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command is None or getattr(args, "config", None) is None:
+        return parser, args
+    table = {o.dest: o for o in OPTIONS[args.command]}
+    values = cfg.config_for(cfg.load_config(args.config), args.command,
+                            {name: [o.dest for o in opts] for name, opts in OPTIONS.items()},
+                            source=args.config)
+    values = {k: table[k].from_config(v, args.config) for k, v in values.items()}
+    sub = next(a for a in parser._actions
+               if isinstance(a, argparse._SubParsersAction)).choices[args.command]
+    sub.set_defaults(**values)
+    args = parser.parse_args(argv)
+    # Positional lists given only in the file: argparse's nargs="*" default is [] otherwise.
+    for k, v in values.items():
+        if table[k].nargs == "*" and getattr(args, k) == [] and v:
+            setattr(args, k, v)
+    return parser, args
+
+
+# ------------------------------------------------------------------------------- validation
+def _positive(args, *names):
+    for name in names:
+        value = getattr(args, name)
+        if value is None:
+            raise UserError(f"--{name.replace('_', '-')} is required (give it as a flag or in "
+                            "the --config file)")
+        values = value if isinstance(value, (list, tuple)) else [value]
+        for v in values:
+            if not (math.isfinite(v) and v > 0):
+                raise UserError(f"--{name.replace('_', '-')} must be positive, got {v:g}")
+
+
+def _filament_params(args):
+    _positive(args, "length", "radius", "field", "bending_modulus", "magnetization", "viscosity")
+    if args.radius * 2 >= args.length:
+        raise UserError(f"--radius ({args.radius:g} m) must be much smaller than --length "
+                        f"({args.length:g} m)")
+    if args.n_segments < 2:
+        raise UserError(f"--n-segments must be at least 2, got {args.n_segments}")
+    return {k: float(getattr(args, k)) for k in _TABLE1}
+
+
+def _check_heights(heights, n, radius):
+    if len(heights) not in (1, n):
+        raise UserError(f"give one height or one per frequency ({n}), got {len(heights)}")
+    for h in heights:
+        if not h > radius:
+            raise UserError(f"height {h:g} m must exceed the radius {radius:g} m (the filament "
+                            "would touch the wall); heights are in metres, e.g. 11.6e-6")
+
+
+def _progress_enabled(args):
+    return not getattr(args, "no_progress", False)
+
+
+# --------------------------------------------------------------------------------- commands
+def _cmd_demo(args):
+    from ._demo import run_demo
+
+    res = run_demo(args.out, quick=args.quick, seed=args.seed, progress=_progress_enabled(args))
+    print(f"report: {res['summary']}")
+    if res["missing"]:
+        for stage, why in res["missing"].items():
+            print(f"stage '{stage}' did not run: {why}", file=sys.stderr)
+        return MISSING_STAGE
+    return 0
+
+
+def _cmd_simulate(args):
+    from ._simulate import simulate_stage
+
+    params = _filament_params(args)
+    freqs = args.frequencies
+    if not freqs:
+        raise UserError("--frequencies needs at least one frequency (Hz)")
+    for f in freqs:
+        if not f == f or f == 0 or abs(f) == float("inf"):
+            raise UserError(f"frequencies must be finite and non-zero (Hz), got {f:g}")
+    _check_heights(args.heights, len(freqs), params["radius"])
+    if args.grid_points < 2:
+        raise UserError(f"--grid-points must be at least 2, got {args.grid_points}")
+    if args.extent is not None:
+        _positive(args, "extent")
+    if args.rod_heights is not None:
+        _check_heights(args.rod_heights, len(args.rod_heights), params["radius"])
+    path, states = simulate_stage(args.out, params=params, frequencies=freqs,
+                                  heights=args.heights, n_segments=args.n_segments,
+                                  grid_points=args.grid_points, extent=args.extent,
+                                  figures=not args.no_figures, tracers=args.tracers,
+                                  rod_heights=args.rod_heights)
+    for f, st in zip(freqs, states):
+        print(f"{f:g} Hz: phase lag {float(st.phase_lag):.4f} rad, "
+              f"step-out estimate {float(st.step_out_estimate):.3g} Hz")
+    print(f"wrote {path}")
+    return 0
+
+
+def _cmd_piv(args):
+    from ._images import read_images
+    from ._piv import piv_stage, write_piv
+
+    if not args.images:
+        raise UserError("no images given (files or a quoted glob pattern, frames a, b, a, b, ...)")
+    _positive(args, "pixel_size", "dt")
+    if args.frame_rate is not None:
+        _positive(args, "frame_rate")
+    if args.pixel_size > 1e-3:
+        raise UserError(f"--pixel-size {args.pixel_size:g} m per px is implausible: the unit is "
+                        "metres (e.g. 0.65e-6)")
+    frames = read_images(args.images if len(args.images) > 1 else args.images[0])
+    times = None if args.frame_rate is None else np.arange(len(frames)) / args.frame_rate
+    settings = PivSettings(window=args.window, step=args.step,
+                           dilation_radius=args.dilation_radius)
+    vectors = None
+    if args.vectors:
+        vectors = _read_vectors(args.vectors, args.vectors_format)
+        if len(vectors) != len(frames):
+            raise UserError(f"--vectors gives {len(vectors)} fields for {len(frames)} double "
+                            "frames; need one per double frame")
+    res = piv_stage(frames, times=times, settings=settings, fields=vectors)
+    res["times"] = times
+    params = {"pixel_size": args.pixel_size, "dt": args.dt, "view": args.view,
+              "frame_rate": args.frame_rate, "frequency": args.frequency,
+              "window": args.window, "step": args.step, "images": list(args.images)}
+    path = write_piv(args.out, res, params)
+    print(f"{len(frames)} double frames, {len(np.unique(np.round(res['angles'])))} distinct "
+          f"angles, centre {res['common_centre'].round(1).tolist()} px -> {path}")
+    return 0
+
+
+def _read_vectors(paths, kind):
+    """PIVlab / OpenPIV exports as a list of fields in pixels (one per double frame), with the
+    origin at the centre of pixel (0, 0)."""
+    import piv
+
+    files = []
+    for p in paths:
+        matches = sorted(glob.glob(p)) if any(ch in p for ch in "*?[") else [p]
+        if not matches:
+            raise UserError(f"no vector files match {p!r}")
+        files += matches
+    fields = []
+    for path in files:
+        got = piv.read_pivlab(path) if kind == "pivlab" else piv.read_openpiv(path)
+        fields += got if isinstance(got, list) else [got]
+    if any(f.unit != "px" for f in fields):
+        raise UserError("--vectors must be in pixels and px/frame (export PIVlab / OpenPIV "
+                        "results uncalibrated); jaxfil converts with --pixel-size and --dt")
+    if kind == "pivlab":
+        # PIVlab counts pixels from 1 (MATLAB); the images' angles and centres count from 0.
+        fields = [f.replace(x=np.asarray(f.x, float) - 1.0, y=np.asarray(f.y, float) - 1.0)
+                  for f in fields]
+    return fields
+
+
+def _cmd_average(args):
+    from ._average import average_stage, write_average
+    from ._piv import read_piv
+
+    if not args.piv_file:
+        raise UserError("no PIV file given (the output of 'jaxfil piv')")
+    _positive(args, "grid", "radius", "length")
+    if args.extent is not None:
+        _positive(args, "extent")
+    fields, geometry, params = read_piv(args.piv_file)
+    for key in ("pixel_size", "dt"):
+        if not isinstance(params.get(key), (int, float)):
+            raise UserError(f"{args.piv_file} has no {key} parameter (not written by 'jaxfil piv')")
+    if args.radii is not None:
+        _positive(args, "radii")
+        if max(args.radii) > 1.0:
+            raise UserError("--radii are in metres (e.g. 40e-6), got values above 1 m")
+    settings = PivSettings(grid=args.grid, radius=args.radius)
+    frequency = params.get("frequency")
+    res = average_stage(fields, geometry["angles"], geometry["centres"],
+                        pixel_size=params["pixel_size"], dt=params["dt"],
+                        view=params.get("view", "below"),
+                        frequency=frequency if isinstance(frequency, (int, float)) else None,
+                        settings=settings, extent=args.extent, radii=args.radii,
+                        length=args.length, footprint=geometry.get("footprint"))
+    out_params = dict(params, grid=args.grid, averaging_radius=args.radius, length=args.length)
+    path = write_average(args.out, res, out_params)
+    print(f"co-rotating average on {res['average'].shape} nodes -> {path}")
+    return 0
+
+
+def _cmd_fit(args):
+    from ._average import read_average
+    from ._fit import estimate, fit_stage, near_cutoff, write_fit
+
+    if not args.averages:
+        raise UserError("no averaged fields given (outputs of 'jaxfil average')")
+    params = _filament_params(args)
+    averages, freqs, distances, cutoffs, file_params = [], [], [], [], []
+    for path in args.averages:
+        avg, info, p = read_average(path)
+        averages.append(avg)
+        file_params.append(p)
+        freqs.append(p.get("frequency"))
+        distances.append(info["distance"])
+        if p.get("window") is not None and isinstance(p.get("pixel_size"), (int, float)):
+            cutoffs.append(near_cutoff(p["window"], p["pixel_size"]))
+    if args.frequencies is not None:
+        if len(args.frequencies) != len(averages):
+            raise UserError(f"--frequencies gives {len(args.frequencies)} values for "
+                            f"{len(averages)} files")
+        freqs = list(args.frequencies)
+    missing = [p for p, f in zip(args.averages, freqs) if not isinstance(f, (int, float))]
+    if missing:
+        raise UserError(f"no field frequency known for {', '.join(missing)}: give --frequencies")
+    free = tuple(args.free)
+    bad = [f for f in free if f not in _FREE]
+    if bad:
+        raise UserError(f"--free: unknown parameter(s) {', '.join(bad)} (choose from "
+                        f"{', '.join(_FREE)})")
+    if args.depth_of_correlation is not None:
+        _positive(args, "depth_of_correlation")
+    cutoff = args.near_filament
+    if cutoff is None and cutoffs and all(d is not None for d in distances):
+        cutoff = max(cutoffs)
+    if cutoff is not None and not cutoff > 0:
+        cutoff = None
+    if cutoff is not None and any(d is None for d in distances):
+        raise UserError("--near-filament needs averages written by 'jaxfil average' from a "
+                        "'jaxfil piv' file (they hold the filament's footprint)")
+    window = {}
+    if args.window_order < 0:
+        raise UserError(f"--window-order must be >= 0, got {args.window_order}")
+    if args.window_order > 0:
+        lacking = [f for f, p in zip(args.averages, file_params)
+                   if p.get("window") is None
+                   or not isinstance(p.get("pixel_size"), (int, float))]
+        if lacking:
+            raise UserError("--window-order needs the PIV window and pixel size in the files "
+                            "(written by 'jaxfil piv' and 'jaxfil average'): "
+                            + ", ".join(lacking))
+        window = dict(
+            window=[float(np.atleast_1d(p["window"])[-1]) * p["pixel_size"] for p in file_params],
+            averaging_radius=[float(p.get("averaging_radius", 0.0)) * p["pixel_size"]
+                              for p in file_params],
+            window_order=args.window_order)
+    res = fit_stage(averages, freqs, params=params, n_segments=args.n_segments, free=free,
+                    joint=not args.height_only, depth_of_correlation=args.depth_of_correlation,
+                    distances=distances, near_cutoff=cutoff, **window)
+    path = write_fit(args.out, res, dict(params, n_segments=args.n_segments,
+                                         files=list(args.averages)))
+    for f, r in zip(freqs, res["height"]):
+        h, se = estimate(r, "height")
+        print(f"{f:g} Hz: height fit h = {h[0]:.4g} ± {se[0]:.2g} m ({r.message})")
+    if res["joint"] is not None:
+        j = res["joint"]
+        a, sa = estimate(j, "bending_modulus")
+        m, sm = estimate(j, "magnetization")
+        h, sh = estimate(j, "height")
+        print("joint fit: h = " + ", ".join(f"{v:.4g} ± {e:.2g}" for v, e in zip(h, sh))
+              + f" m, A = {a[0]:.4g} ± {sa[0]:.2g} J m, M = {m[0]:.4g} ± {sm[0]:.2g} A m "
+              f"({j.message})")
+    print(f"wrote {path}")
+    return 0
+
+
+def _cmd_report(args):
+    from ._report import report_stage
+
+    if not args.folder:
+        raise UserError("no folder given (where average_*.h5, fit.h5 ... are)")
+    path = report_stage(args.folder, args.out)
+    print(f"wrote {path}")
+    return 0
+
+
+_COMMANDS = {"demo": _cmd_demo, "simulate": _cmd_simulate, "piv": _cmd_piv,
+             "average": _cmd_average, "fit": _cmd_fit, "report": _cmd_report}
+
+
+def _user_errors():
+    """Exception types that mean the input was wrong, not the program."""
+    errors = [UserError, ValueError, FileNotFoundError, IsADirectoryError, NotADirectoryError,
+              PermissionError, SchemaError]
+    return tuple(errors) + (jaxfil.SteppedOutError,)
+
+
+def _one_line(err) -> str:
+    text = str(err).strip() or type(err).__name__
+    return " ".join(text.split())
+
+
+def main(argv=None) -> int:
+    """Run the ``jaxfil`` command line; returns the exit status.
+
+    **Arguments:**
+    - `argv`: the arguments (default ``sys.argv[1:]``).
+
+    **Returns:** 0 on success, 2 for a user error (one line on stderr), 3 when a stage needs a
+    library function this installation lacks.
+    """
+    from_console = argv is None
+    argv = sys.argv[1:] if argv is None else list(argv)
+    debug = os.environ.get("JAXFIL_DEBUG", "") not in ("", "0")
+    try:
+        parser, args = _parse(argv)
+    except ValueError as err:  # configuration file problems
+        print(f"jaxfil: error: {_one_line(err)}", file=sys.stderr)
+        return USER_ERROR
+    except SystemExit as done:  # --help (0) or a command-line error (2, message printed)
+        return int(done.code or 0)
+    if args.version:
+        print(f"jaxfil {jaxfil.__version__}")
+        return 0
+    if args.command is None:
+        parser.print_help()
+        return USER_ERROR
+    if from_console and _BLAS_LOADED_UNLIMITED and os.environ.get("JAXFIL_NO_REEXEC") is None:
+        # Too late for this process (see the top of the module): run again with one BLAS thread.
+        os.environ["JAXFIL_NO_REEXEC"] = "1"
+        sys.stdout.flush()
+        os.execv(sys.executable, [sys.executable, "-m", "jaxfil.app.cli", *argv])
+    try:
+        return _COMMANDS[args.command](args)
+    except StageMissing as err:
+        if debug:
+            raise
+        print(f"jaxfil {args.command}: not available: {_one_line(err)}", file=sys.stderr)
+        return MISSING_STAGE
+    except _user_errors() as err:
+        if debug:
+            raise
+        print(f"jaxfil {args.command}: error: {_one_line(err)}", file=sys.stderr)
+        return USER_ERROR
+    except KeyboardInterrupt:
+        print(f"jaxfil {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
