@@ -14,6 +14,7 @@ import jax as _jax  # noqa: E402
 
 _jax.config.update("jax_enable_x64", True)
 
+from ._cache import enable_compilation_cache as enable_compilation_cache  # noqa: E402
 from ._drag import drag_coefficients as drag_coefficients  # noqa: E402
 from ._drag import drag_law_valid as drag_law_valid  # noqa: E402
 from ._dynamics import Solution as Solution  # noqa: E402

@@ -16,6 +16,13 @@ from jaxfil.io import read_hdf5
 L, A_RADIUS = 72.4e-6, 2.13e-6
 
 
+@pytest.fixture(scope="module", autouse=True)
+def _no_compilation_cache():  # main() would turn on the user's cache for the rest of the suite
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("JAXFIL_NO_CACHE", "1")
+        yield
+
+
 def run(capsys, *argv):
     """Run ``jaxfil argv`` in this process; returns (exit status, stdout, stderr)."""
     code = main([str(a) for a in argv])

@@ -19,6 +19,13 @@ from jaxfil.io import read_hdf5
 FREQS = ("1Hz", "3Hz", "5Hz")
 
 
+@pytest.fixture(scope="module", autouse=True)
+def _no_compilation_cache():  # main() would turn on the user's cache for the rest of the suite
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("JAXFIL_NO_CACHE", "1")
+        yield
+
+
 @pytest.fixture(scope="module")
 def demo(tmp_path_factory):
     out = tmp_path_factory.mktemp("demo")

@@ -15,6 +15,7 @@ from collections.abc import Callable
 
 import numpy as np
 
+import jaxfil
 from jaxfil.io import write_hdf5
 
 from ._average import average_stage, write_average
@@ -81,6 +82,7 @@ def run_demo(out_dir="jaxfil-demo", *, quick=False, seed=0, progress=True,
     **Returns:** dict with ``out_dir``, ``summary`` (path), ``timings`` (s per stage) and
     ``missing`` (stages that could not run, with the reason).
     """
+    jaxfil.enable_compilation_cache()  # the demo's programs are compiled once per machine
     os.makedirs(out_dir, exist_ok=True)
     imaging, settings, n_segments, fit_options = demo_settings(quick)
     params = dict(FILAMENT_0)

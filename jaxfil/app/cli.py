@@ -672,6 +672,8 @@ def main(argv=None) -> int:
         os.environ["JAXFIL_NO_REEXEC"] = "1"
         sys.stdout.flush()
         os.execv(sys.executable, [sys.executable, "-m", "jaxfil.app.cli", *argv])
+    # Compile once per machine: later runs load the compiled programs (JAXFIL_NO_CACHE=1: off).
+    jaxfil.enable_compilation_cache()
     try:
         return _COMMANDS[args.command](args)
     except StageMissing as err:
