@@ -1,6 +1,6 @@
 """Make the README's gallery from one demo run, so that its figures and table cannot go stale.
 
-    python docs/make_gallery.py                 # runs `jaxfil demo` (full, seed 0), ~3 min on 2 cores
+    python docs/make_gallery.py              # runs `jaxfil demo` (full, seed 0), ~3 min, 2 cores
     python docs/make_gallery.py --quick         # the quick demo instead
     python docs/make_gallery.py --from DIR      # an existing report folder (of `jaxfil demo`)
 
@@ -27,21 +27,21 @@ START, END = "<!-- gallery:start -->", "<!-- gallery:end -->"
 # are left out.
 FIGURES = [
     ("fields_measured.png", "Co-rotating averaged fields from the synthetic µPIV images "
-     "(streamlines over the speed normalised by the tip speed ωL/2):"),
+     "(streamlines over the speed normalised by the tip speed ωL/2)"),
     ("model_vs_measured_3Hz.png", "Fitted model and measured field at 3 Hz, and their "
-     "difference:"),
-    ("rod_fields.png", "Straight rotating rod at three heights:"),
-    ("height_fit_1Hz.png", "The paper's height fit, v_y along x = ±L/4 at 1 Hz:"),
-    ("height_vs_frequency.png", "Fitted heights against frequency with ±2 SE:"),
+     "difference"),
+    ("rod_fields.png", "Straight rotating rod at three heights"),
+    ("height_fit_1Hz.png", "The paper's height fit, v_y along x = ±L/4 at 1 Hz"),
+    ("height_vs_frequency.png", "Fitted heights against frequency with ±2 SE"),
     ("line_integrals.png", "Circulation and flux on circles around the filament: model lines "
      "(the fitted model's field on the same grid through the same `piv.line_integrals`), "
      "measured crosses. The in-plane flux is negative, an inflow: the flow leaves along the "
-     "rotation axis."),
+     "rotation axis"),
     ("tracer_paths.png", "Tracer trajectories near a straight rod and near the bent filament, "
-     "coloured by time:"),
-    ("shapes.png", "The steady shapes:"),
+     "coloured by time"),
+    ("shapes.png", "The steady shapes"),
 ]
-MAX_WIDTH = 1100  # px of the reduced copies
+MAX_WIDTH = 900  # px of the reduced copies (256 colours)
 
 
 def _section(summary: str, title: str) -> list[str]:
@@ -62,6 +62,7 @@ def _reduce(src: pathlib.Path, dst: pathlib.Path) -> None:
         if image.width > MAX_WIDTH:
             height = round(image.height * MAX_WIDTH / image.width)
             image = image.resize((MAX_WIDTH, height), Image.LANCZOS)
+        image = image.convert("RGB").quantize(256)  # a figure needs few colours: 4x smaller
         fd, tmp = tempfile.mkstemp(suffix=".png", dir=dst.parent)
         os.close(fd)
         image.save(tmp, optimize=True)
@@ -79,10 +80,12 @@ def gallery_markdown(report: pathlib.Path, how: str) -> str:
     out = [START, "", f"{how}: {total / 60:.1f} minutes of stage time; made by "
            "`python docs/make_gallery.py` (the figures in `docs/gallery/` are reduced copies of "
            "the report folder's).", ""]
-    out += [line for line in table if line.strip()] + [""]
+    rows = [line for line in table if line.startswith("|")]
+    out += [table[k] for k in range(len(table)) if table[k] and not table[k].startswith("|")][:1]
+    out += [""] + rows + [""]
     for name, text in FIGURES:
         if (GALLERY / name).exists():
-            out += [f"{text} (`{name}`)", "", f"![{name[:-4]}](docs/gallery/{name})", ""]
+            out += [f"{text} (`{name}`):", "", f"![{name[:-4]}](docs/gallery/{name})", ""]
     out += ["The report folder also holds `flow_<f>Hz.png` (model flow maps at z = h), "
             "`model_vs_measured_<f>Hz.png` and `height_fit_<f>Hz.png` for every frequency, and "
             "`summary.md`.", "", END]
@@ -97,19 +100,19 @@ def main(argv=None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
     if args.source:
-        report = pathlib.Path(args.source)
-        how = f"From the report folder of a `jaxfil demo` run ({report.name})"
+        report, machine = pathlib.Path(args.source), ""
     else:
         sys.path.insert(0, str(ROOT))
         from jaxfil.app import run_demo
 
         report = pathlib.Path(tempfile.mkdtemp(prefix="jaxfil-gallery-"))
         run_demo(str(report), quick=args.quick, seed=args.seed, progress=False)
-        how = (f"A `jaxfil demo{' --quick' if args.quick else ''}` run (seed {args.seed}, "
-               f"{os.cpu_count()} CPU cores)")
-    quick = "(quick mode)" in (report / "summary.md").read_text(encoding="utf-8")
-    if quick and "--quick" not in how:
-        how += ", quick mode"
+        machine = (f" on {os.cpu_count()} CPU cores at load {os.getloadavg()[0]:.1f}")
+    summary = (report / "summary.md").read_text(encoding="utf-8")
+    seed = re.search(r"^- seed (\d+)", summary, flags=re.M)
+    quick = "(quick mode)" in summary
+    how = (f"A `jaxfil demo{' --quick' if quick else ''}` run "
+           f"(seed {seed.group(1) if seed else '?'}){machine}")
     GALLERY.mkdir(parents=True, exist_ok=True)
     for old in GALLERY.glob("*.png"):
         old.unlink()

@@ -1,7 +1,7 @@
 """Execute the notebooks and store them with their outputs in ``docs/notebooks/``.
 
     python docs/render_notebooks.py            # full size (as a reader runs them)
-    python docs/render_notebooks.py --quick    # the test suite's small sizes (JAXFIL_NOTEBOOK_QUICK=1)
+    python docs/render_notebooks.py --quick    # small sizes (JAXFIL_NOTEBOOK_QUICK=1)
 
 ``notebooks/`` keeps them without outputs (the test suite executes them); the copies here carry
 the figures for a reader on the web (GitHub renders ``.ipynb`` files with their outputs).

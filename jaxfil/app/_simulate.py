@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import jaxfil
-from jaxfil.io import write_hdf5
+from jaxfil.io import SchemaError, write_hdf5
 from piv import VectorField
 
 from . import plot
@@ -123,8 +123,6 @@ def read_simulation(path):
         if isinstance(case, dict) and name not in ("rod", "tracers", "attrs", "units"):
             lacking = [k for k in SCHEMA["simulation/<case>"].required if k not in case]
             if lacking:
-                from jaxfil.io import SchemaError
-
                 raise SchemaError(f"{path} lacks " + ", ".join(f"/simulation/{name}/{k}"
                                                                  for k in lacking))
     return sim, params
