@@ -246,7 +246,8 @@ def test_user_errors_one_line_exit_2(tmp_path, capsys, rod_images):
 def test_console_script_user_error_has_no_traceback(tmp_path):
     env = dict(os.environ)
     env.pop("JAXFIL_DEBUG", None)
-    proc = subprocess.run([sys.executable, "-m", "jaxfil.app.cli", "average", str(tmp_path / "no.h5")],
+    proc = subprocess.run([sys.executable, "-m", "jaxfil.app.cli", "average",
+                           str(tmp_path / "no.h5")],
                           capture_output=True, text=True, env=env, timeout=120)
     assert proc.returncode == 2
     assert proc.stderr.strip().splitlines() == [
