@@ -174,30 +174,44 @@ def test_near_far_split_matches_the_closed_form(n_segments, wall):
 
 def test_no_jump_where_the_nearest_segment_changes(bent):
     """The near window follows the nearest segment; its blend keeps the field continuous when the
-    window moves. Without the blend the step is ~1e-12 of the field here (measured 6.6e-13),
-    which would show in finite differences of fits."""
+    window moves. Without the blend (window weights all 1) the field steps by 1.6e-12 to 3.7e-12
+    of its size at this point, which would show in finite differences of fits.
+
+    Round-off-independent: the point lies on the concave side of the bend, where the two
+    candidate segments' distances cross at an angle (on the convex side they tie exactly over a
+    wedge around the node and round-off picks the nearest). The switch is bisected to 1e-15
+    segment lengths, then the field is compared at +-delta and +-3 delta with delta = 1e-6
+    segment lengths: large against the bisection's resolution and the round-off in the
+    distances (which differ by ~1e-7 segment lengths there), small against the field's
+    variation (its cubic term is ~1e-20 of it). For a smooth field the step across +-delta is a
+    third of that across +-3 delta up to round-off (~1e-15); a jump J leaves 2/3 J."""
     from jaxfil._flow import _nearest_on_centre_line
 
+    nearest_index = jax.jit(lambda p: _nearest_on_centre_line(p[None], bent.nodes)[1][0])
+
     def nearest(p):
-        return int(_nearest_on_centre_line(jnp.asarray(p)[None], bent.nodes)[1][0])
+        return int(nearest_index(jnp.asarray(p)))
 
     nodes = np.asarray(bent.nodes)
     k = len(nodes) // 3
     t = (nodes[k + 1] - nodes[k - 1]) / np.linalg.norm(nodes[k + 1] - nodes[k - 1])
-    base = nodes[k] + 3 * A_RAD * np.array([-t[1], t[0], 0.0])
+    concave = nodes[k + 1] - 2 * nodes[k] + nodes[k - 1]  # towards the centre of curvature
+    concave -= np.dot(concave, t) * t
+    assert np.linalg.norm(concave[:2]) > 1e-3 * np.linalg.norm(nodes[k + 1] - nodes[k])
+    base = nodes[k] + 3 * A_RAD * concave / np.linalg.norm(concave)
     ell = L / (len(nodes) - 1)
     lo, hi = base - 0.6 * ell * t, base + 0.6 * ell * t
     k_lo = nearest(lo)
     assert nearest(hi) != k_lo
-    for _ in range(60):  # bisect for the point where the nearest segment changes
+    for _ in range(50):  # bisect for the point where the nearest segment changes
         mid = 0.5 * (lo + hi)
         lo, hi = (mid, hi) if nearest(mid) == k_lo else (lo, mid)
-    x0, step = 0.5 * (lo + hi), 1e-9 * L * t
+    x0, step = 0.5 * (lo + hi), 1e-6 * ell * t
     pts = np.stack([x0 - step, x0 + step, x0 - 3 * step, x0 + 3 * step])
-    assert nearest(pts[0]) != nearest(pts[1])
+    assert nearest(pts[0]) == k_lo != nearest(pts[1])
     u = np.asarray(jaxfil.velocity_field(bent, pts))
-    across, wide = np.abs(u[1] - u[0]).max(), np.abs(u[3] - u[2]).max()
-    assert abs(across - wide / 3) < 1e-14 * np.abs(u).max(), (across, wide)
+    jump = np.abs((u[1] - u[0]) - (u[3] - u[2]) / 3).max() / np.abs(u).max()
+    assert jump < 1e-13, jump
 
 
 def test_skipped_near_tiles_change_nothing(bent):
