@@ -58,8 +58,11 @@ def test_kernels_vanish_on_the_wall():
     d = jaxfil.wall_source_doublet(x, y)
     scale_s = np.abs(jaxfil.wall_stokeslet(x + [0, 0, 0.5], y)).max()
     scale_d = np.abs(jaxfil.wall_source_doublet(x + [0, 0, 0.5], y)).max()
-    assert np.abs(s).max() < 1e-14 * scale_s
-    assert np.abs(d).max() < 1e-13 * scale_d
+    # On the wall the image terms cancel the free ones: what is left is their round-off (a few
+    # 1e-16 of terms as large as the scale, more or less depending on the CPU's arithmetic); a
+    # wrong image system leaves O(1) of the scale.
+    assert np.abs(s).max() < 1e-12 * scale_s
+    assert np.abs(d).max() < 1e-12 * scale_d
 
 
 def test_stokeslet_reciprocity():
@@ -235,8 +238,10 @@ def test_skipped_near_tiles_change_nothing(bent):
     args = (nodes[:-1], nodes[1:], f[:-1], f[1:], 0.5 * A_RAD**2, 1.0, A_RAD)
     skipping = _near_far(pts, k, dist, *args)
     every_tile = _near_far(pts, k, jnp.zeros_like(dist), *args)
+    # Round-off level, not bit-exact (the sums may be ordered differently); a tile skipped while
+    # its weights are not 0 would be off by ~1e-2 of the field.
     np.testing.assert_allclose(skipping, every_tile, rtol=0,
-                               atol=1e-15 * float(jnp.abs(every_tile).max()))
+                               atol=1e-13 * float(jnp.abs(every_tile).max()))
 
     other = jaxfil.steady_state(jaxfil.Filament(L, A_RAD, BEND, MAG, n_segments=40), FIELD, 1.0,
                                 H, ETA)

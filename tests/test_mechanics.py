@@ -275,7 +275,9 @@ def test_warm_start_from_a_neighbouring_state():
     start = jaxfil.steady_state(fil, FIELD, 3.0, HEIGHT, ETA)
     again = jaxfil.steady_state(fil, FIELD, 3.0, HEIGHT, ETA, initial=start)
     assert int(again.n_steps) <= 1  # already the root
-    np.testing.assert_allclose(again.nodes, start.nodes, rtol=1e-12, atol=1e-14 * L)
+    # At the root one Newton step moves by the round-off of the residual times the Jacobian's
+    # condition number (CPU-dependent): compare at the solver's tolerance, not at round-off.
+    np.testing.assert_allclose(again.nodes, start.nodes, rtol=1e-10, atol=1e-10 * L)
     cold = jaxfil.steady_state(fil, FIELD, 3.1, HEIGHT, ETA)
     warm = jaxfil.steady_state(fil, FIELD, 3.1, HEIGHT, ETA, initial=start)
     assert int(warm.n_steps) < int(cold.n_steps)
