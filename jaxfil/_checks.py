@@ -28,3 +28,25 @@ def check(value, bad, message: str, error=ValueError):
             raise error(message)
         return value
     return eqx.error_if(value, bad, message)
+
+
+#: Beyond this the model (micro-filaments in Stokes flow near a wall) is not meant to be used: a
+#: length or height above it is almost always micrometres passed as metres.
+PLAUSIBLE_MAX_LENGTH = 1e-2  # m
+
+
+def check_plausible_length(name: str, value, where: str = "") -> None:
+    """Raise a ``ValueError`` naming the unit when a concrete length (m) exceeds 1 cm.
+
+    Infinite values pass (``height=inf`` is the unbounded fluid); so does everything under
+    ``jit``/``vmap``/``grad``, where only the physics' own checks apply.
+    """
+    if is_traced(value):
+        return
+    v = np.asarray(value, dtype=float)
+    big = np.isfinite(v) & (v > PLAUSIBLE_MAX_LENGTH)
+    if np.any(big):
+        x = float(v[big].flat[0])
+        raise ValueError(
+            f"{where}{name}={x:g} m is implausible for a micro-filament (above "
+            f"{PLAUSIBLE_MAX_LENGTH:g} m): lengths are in metres, e.g. {x:g} µm is {x:g}e-6 m")

@@ -18,7 +18,10 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from ._checks import check, is_traced
+from ._checks import check, check_plausible_length, is_traced
+
+
+_PARAMETERS = ("length", "radius", "bending_modulus", "magnetization")
 
 
 class Filament(eqx.Module):
@@ -39,17 +42,24 @@ class Filament(eqx.Module):
     n_segments: int = eqx.field(static=True, default=80)
 
     def __init__(self, length, radius, bending_modulus, magnetization, n_segments: int = 80):
-        if int(n_segments) != n_segments or n_segments < 2:
-            raise ValueError(f"n_segments must be an integer >= 2, got {n_segments}")
+        if isinstance(n_segments, bool) or int(n_segments) != n_segments or n_segments < 2:
+            raise ValueError(f"n_segments must be an integer >= 2 (segments of the discretised "
+                             f"centre line; 80 is the default), got {n_segments!r}")
         self.n_segments = int(n_segments)
         values = [jnp.asarray(v, dtype=float) for v in (length, radius, bending_modulus,
                                                          magnetization)]
         if not is_traced(values):
-            for name, v in zip(("length", "radius", "bending_modulus", "magnetization"), values):
+            units = ("m", "m", "J m", "A m")
+            for name, v, unit in zip(_PARAMETERS, values, units):
                 if not bool(jnp.all(jnp.isfinite(v))) or bool(jnp.any(v <= 0)):
-                    raise ValueError(f"Filament {name} must be positive and finite, got {v}")
+                    raise ValueError(f"Filament {name} must be positive and finite ({unit}), "
+                                     f"got {v}")
+            check_plausible_length("length", values[0], "Filament: ")
+            check_plausible_length("radius", values[1], "Filament: ")
             if bool(jnp.any(values[1] * 2 >= values[0])):
-                raise ValueError("Filament radius must be much smaller than its length")
+                raise ValueError(f"Filament radius ({values[1]} m) must be much smaller than its "
+                                 f"length ({values[0]} m): radius is the hydrodynamic (bead) "
+                                 "radius a, length the full length L, both in metres")
         self.length, self.radius, self.bending_modulus, self.magnetization = values
 
     def replace(self, **changes) -> Filament:

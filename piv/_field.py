@@ -58,6 +58,19 @@ class VectorField:
         shapes = {np.shape(a) for a in (self.x, self.y, self.u, self.v)}
         if len(shapes) != 1:
             raise ValueError(f"x, y, u, v must share one shape, got {sorted(shapes)}")
+        # Only arrays are checked, and only their sizes: pytree machinery (vmap's in_axes, equinox
+        # filters) rebuilds the field with scalar or placeholder leaves, and a stack of fields
+        # (tree_map of np.stack) has stderr (B, 2, ny, nx); both must pass.
+        shape, size = np.shape(self.u), int(np.prod(np.shape(self.u)))
+        if np.ndim(self.stderr) > 0 and np.size(self.stderr) != 2 * size:
+            hint = (" (one standard error per vector: give it for both components, "
+                    "stderr=np.stack([s, s]))" if np.shape(self.stderr) == shape else "")
+            raise ValueError(f"stderr must have shape (2, *u.shape) = {(2, *shape)}, the standard "
+                             f"errors of u and of v, got {np.shape(self.stderr)}{hint}")
+        for name in ("count", "flags", "snr"):
+            value = getattr(self, name)
+            if np.ndim(value) > 0 and np.size(value) != size:
+                raise ValueError(f"{name} must have the shape of u, {shape}, got {np.shape(value)}")
 
     @property
     def shape(self) -> tuple[int, ...]:
