@@ -211,25 +211,111 @@ def _read_pivlab_txt(path):
 
 
 def _cells(value):
-    arr = np.asarray(value, dtype=object) if isinstance(value, np.ndarray) else value
-    if isinstance(arr, np.ndarray) and arr.dtype == object:
-        return [np.asarray(c, dtype=float) for c in arr.ravel()]
-    return [np.asarray(arr, dtype=float)]
+    """The matrices of a MATLAB cell array (one per frame), or the one matrix of a single-frame
+    export (PIVlab saves plain matrices when one frame is exported)."""
+    if isinstance(value, np.ndarray) and value.dtype == object:
+        return [np.asarray(c, dtype=float) for c in value.ravel()]
+    return [np.asarray(value, dtype=float)]
 
 
-def _read_pivlab_mat(path):
+def _mat73_value(obj, file):
+    """One MATLAB v7.3 variable as scipy.io.loadmat gives it: arrays in MATLAB's shape (HDF5
+    stores them transposed, MATLAB being column-major), cell arrays as object arrays whose
+    elements are read through their object references (into ``#refs#``), char as str."""
+    import h5py
+
+    if isinstance(obj, h5py.Group):  # a struct: PIVlab keeps none of its fields in them
+        return {k: _mat73_value(obj[k], file) for k in obj}
+    cls = obj.attrs.get("MATLAB_class", b"double")
+    cls = cls.decode() if isinstance(cls, bytes) else str(cls)
+    if obj.attrs.get("MATLAB_empty", 0):  # the data are the dimensions, not values
+        return np.empty((0, 0), dtype=object if cls == "cell" else float)
+    data = np.asarray(obj[()]).T
+    if h5py.check_ref_dtype(obj.dtype) is not None:
+        out = np.empty(data.shape, dtype=object)
+        for idx in np.ndindex(data.shape):
+            out[idx] = _mat73_value(file[data[idx]], file)
+        return out
+    if cls == "char":
+        return "".join(chr(int(c)) for c in data.ravel())
+    if cls == "logical":
+        return data.astype(bool)
+    return data.astype(float)
+
+
+def _mat_variables(path) -> dict:
+    """The variables of a MAT file: v4 to v7 through scipy.io.loadmat, v7.3 (an HDF5 file)
+    through h5py in the same form."""
+    import h5py
+
+    if h5py.is_hdf5(path):
+        try:
+            with h5py.File(path, "r") as fh:
+                return {k: _mat73_value(fh[k], fh) for k in fh if not k.startswith("#")}
+        except (OSError, KeyError, ValueError) as err:
+            raise ValueError(f"cannot read MAT file {path} (MATLAB v7.3 / HDF5): {err}") from None
     from scipy.io import loadmat
 
     try:
         mat = loadmat(path)
     except Exception as err:
         raise ValueError(f"cannot read MAT file {path}: {err}") from None
+    return {k: v for k, v in mat.items() if not k.startswith("__")}
+
+
+def _empty(a) -> bool:
+    return a is None or np.size(a) == 0
+
+
+def _pivlab_units(mat, path) -> str:
+    """'px' or 'm' from PIVlab's ``units`` ('[px] respectively [px/frame]', '[m] respectively
+    [m/s]'); PIVlab writes no ``units`` when it did not calibrate."""
+    if "units" not in mat:
+        return "px"
+    text = " ".join(str(s) for s in np.ravel(mat["units"]))
+    if "px" in text:
+        return "px"
+    if "m/frame" in text:
+        raise ValueError(f"{path}: velocities in m/frame (PIVlab was calibrated without a time "
+                         "step); set the time step in PIVlab's calibration, or export in pixels")
+    return "m" if re.search(r"\bm\b", text) else "px"
+
+
+def _pivlab_session(mat, path):
+    """Fields from a PIVlab session's ``resultslist`` (rows: 1 x, 2 y, 3 u, 4 v, 5 type,
+    7 u_filtered, 8 v_filtered, 9 type_filtered; one column per frame), in pixels."""
+    rl = np.asarray(mat["resultslist"], dtype=object)
+    if rl.ndim != 2 or rl.shape[0] < 5:
+        raise ValueError(f"{path}: resultslist should be a cell array with at least 5 rows "
+                         f"(x, y, u, v, typevector), got shape {rl.shape}")
+    filtered = rl.shape[0] >= 9
+    missing = [k + 1 for k in range(rl.shape[1]) if _empty(rl[0, k]) or _empty(rl[2, k])]
+    if missing:
+        raise ValueError(f"{path}: frame(s) {missing} of resultslist have no vectors (not analysed "
+                         "in PIVlab); analyse all frames, or export the analysed ones")
+    out = []
+    for k in range(rl.shape[1]):
+        rows = (6, 7, 8) if filtered and not _empty(rl[6, k]) else (2, 3, 4)
+        u, v = (np.asarray(rl[r, k], dtype=float) for r in rows[:2])
+        t = rl[rows[2], k]
+        flags = None if _empty(t) else _pivlab_flags(t, u)
+        out.append(VectorField(x=np.asarray(rl[0, k], dtype=float),
+                               y=np.asarray(rl[1, k], dtype=float), u=u, v=v, flags=flags,
+                               unit="px"))
+    return out
+
+
+def _read_pivlab_mat(path):
+    mat = _mat_variables(path)
+    if "resultslist" in mat and "x" not in mat:
+        return _pivlab_session(mat, path)
     missing = [k for k in ("x", "y") if k not in mat]
     for comp in ("u", "v"):
         if f"{comp}_filtered" not in mat and f"{comp}_original" not in mat:
             missing.append(f"{comp}_original or {comp}_filtered")
     if missing:
-        raise ValueError(f"{path}: not a PIVlab MAT export, lacks {', '.join(missing)}")
+        raise ValueError(f"{path}: not a PIVlab MAT export (nor a session with resultslist), "
+                         f"lacks {', '.join(missing)}")
 
     def pick(comp):
         for key in (f"{comp}_filtered", f"{comp}_original"):
@@ -244,15 +330,15 @@ def _read_pivlab_mat(path):
     xs, ys = _cells(mat["x"]), _cells(mat["y"])
     tkey = f"typevector_{which}"
     ts = _cells(mat[tkey]) if tkey in mat else [None] * len(us)
-    unit = "px"
-    if "units" in mat:
-        text = " ".join(str(s) for s in np.ravel(mat["units"]))
-        unit = "m" if re.search(r"\bm\b", text) and "px" not in text else "px"
+    unit = _pivlab_units(mat, path)
     n = len(us)
     if len(xs) == 1:
         xs, ys = xs * n, ys * n
     if len(ts) == 1 and n > 1:
         ts = ts * n
+    if not (len(xs) == len(ys) == len(vs) == len(ts) == n):
+        raise ValueError(f"{path}: x, y, u, v and typevector hold different numbers of frames "
+                         f"({len(xs)}, {len(ys)}, {n}, {len(vs)}, {len(ts)})")
     out = []
     for k in range(n):
         flags = None if ts[k] is None or ts[k].size == 0 else _pivlab_flags(ts[k], us[k])
@@ -269,8 +355,15 @@ def read_pivlab(path):
       placed on the (ny, nx) grid (rows = y, columns = x), whatever their order; ``NaN`` tokens are
       read as NaN.
     * MAT (``.mat``, "Export > MAT file"): cell arrays ``x``, ``y``, ``u_original``/``u_filtered``,
-      ``v_*``, ``typevector_*`` with one (ny, nx) matrix per frame; the filtered data are used
-      when present and not empty.
+      ``v_*``, ``typevector_*`` with one (ny, nx) matrix per frame (plain matrices for a single
+      frame); the filtered data are used when present and not empty. ``units`` says whether
+      PIVlab calibrated them ('[m] respectively [m/s]': ``unit="m"``, PIVlab's calibration with
+      ``calxy`` m/px and ``calu``, ``calv`` applied) or not ('[px] respectively [px/frame]').
+      A saved session (``resultslist``: one column per frame, rows x, y, u, v, type, ...,
+      u_filtered, v_filtered, type_filtered) gives the fields in pixels, as PIVlab stores them;
+      calibrate with :func:`piv.to_physical` (``pixel_size`` = the session's ``calxy``).
+      MATLAB v5/v7 files are read with scipy, v7.3 files (HDF5, the default for large variables)
+      with h5py; both give the same result.
 
     PIVlab's vector types map to our flags: 1 valid -> ``FLAG_VALID``, 2 interpolated ->
     ``FLAG_REPLACED``, 0 masked -> ``FLAG_MASKED``, anything else (and a valid type with NaN u) ->

@@ -155,6 +155,146 @@ def test_read_pivlab_mat(tmp_path):
         piv.read_pivlab(tmp_path / "other.mat")
 
 
+# A MATLAB v7.3 writer in the layout MATLAB uses (not a library API: there is no well-kept writer
+# of it in Python), to test the reader against files like a real PIVlab export: an HDF5 file
+# behind a 512-byte text header, one dataset per variable with a MATLAB_class attribute, numeric
+# arrays stored transposed (MATLAB is column-major), char as uint16 codes, cell arrays as arrays
+# of object references to datasets in the group '#refs#', empty arrays as their dimensions with
+# MATLAB_empty = 1.
+def _write_mat73(path, variables):
+    import h5py
+
+    with h5py.File(path, "w", userblock_size=512) as fh:
+        refs = fh.create_group("#refs#")
+        counter = iter(range(10**6))
+
+        def put(group, name, value):
+            if isinstance(value, str):
+                ds = group.create_dataset(name, data=np.array([[ord(c)] for c in value],
+                                                              dtype=np.uint16))
+                ds.attrs["MATLAB_class"] = np.bytes_("char")
+                return ds
+            value = np.asarray(value)
+            if value.dtype == object:
+                ref = np.empty(value.shape[::-1], dtype=h5py.ref_dtype)
+                for idx in np.ndindex(value.shape):
+                    ref[idx[::-1]] = put(refs, f"r{next(counter)}", value[idx]).ref
+                ds = group.create_dataset(name, data=ref)
+                ds.attrs["MATLAB_class"] = np.bytes_("cell")
+                return ds
+            if value.size == 0:
+                ds = group.create_dataset(name, data=np.array(value.shape, dtype=np.uint64))
+                ds.attrs["MATLAB_class"] = np.bytes_("double")
+                ds.attrs["MATLAB_empty"] = np.uint8(1)
+                return ds
+            ds = group.create_dataset(name, data=np.atleast_2d(value.astype(float)).T)
+            ds.attrs["MATLAB_class"] = np.bytes_("double")
+            return ds
+
+        for name, value in variables.items():
+            put(fh, name, value)
+    header = b"MATLAB 7.3 MAT-file, Platform: GLNXA64, Created on: Thu Dec 17 05:00:00 2026 HDF5"
+    with open(path, "r+b") as fh:
+        fh.write(header.ljust(116) + b"\0" * 8 + b"\x00\x02IM")
+
+
+def _cell(arrays, shape=None):
+    """A MATLAB cell array of matrices, (n x 1) unless ``shape`` is given."""
+    out = np.empty((len(arrays), 1) if shape is None else shape, dtype=object)
+    for k, arr in enumerate(arrays):
+        out.flat[k] = arr
+    return out
+
+
+def _pivlab_variables():
+    """A two-frame PIVlab export, calibrated, and a session holding the same frames in px."""
+    f1, f2 = _field(), _field()
+    f2 = f2.replace(u=2 * f2.u)
+    types = np.ones(f1.shape)
+    types[0, 0] = 0
+    types2 = types.copy()
+    types2[1, 1] = 2
+    calxy, calu = 1e-6, 1e-6 / 0.01  # 1 µm per px, 10 ms between frames
+    export = {
+        "x": _cell([f1.x * calxy, f2.x * calxy]), "y": _cell([f1.y * calxy, f2.y * calxy]),
+        "u_original": _cell([f1.u * calu, f2.u * calu]),
+        "v_original": _cell([f1.v * calu, f2.v * calu]),
+        "typevector_original": _cell([types, types]),
+        "u_filtered": _cell([f1.u * calu, f2.u * calu]),
+        "v_filtered": _cell([f1.v * calu, f2.v * calu]),
+        "typevector_filtered": _cell([types, types2]),
+        "u_smoothed": _cell([np.zeros((0, 0))] * 2), "v_smoothed": _cell([np.zeros((0, 0))] * 2),
+        "calxy": calxy, "calu": calu, "calv": calu, "units": "[m] respectively [m/s]",
+    }
+    empty = np.zeros((0, 0))
+    rows = [[f.x, f.y, f.u, f.v, types, empty, f.u, f.v, t, empty, empty]
+            for f, t in ((f1, types), (f2, types2))]
+    session = {"resultslist": _cell([r[i] for i in range(11) for r in rows], shape=(11, 2)),
+               "calxy": calxy, "calu": calu, "calv": calu}
+    return (f1, f2), (types, types2), export, session
+
+
+def _same_fields(a, b):
+    assert len(a) == len(b)
+    for f, g in zip(a, b):
+        assert f.unit == g.unit
+        for name in ("x", "y", "u", "v", "flags"):
+            np.testing.assert_array_equal(getattr(f, name), getattr(g, name))
+
+
+def test_read_pivlab_mat_v73_equals_v5(tmp_path):
+    """MATLAB v7.3 (HDF5) exports and sessions read like the same data saved as v5 by scipy."""
+    from scipy.io import savemat
+
+    (f1, f2), (t1, t2), export, session = _pivlab_variables()
+    for name, variables in (("export", export), ("session", session)):
+        savemat(tmp_path / f"{name}_v5.mat", variables)
+        _write_mat73(tmp_path / f"{name}_v73.mat", variables)
+        v5 = piv.read_pivlab(tmp_path / f"{name}_v5.mat")
+        v73 = piv.read_pivlab(tmp_path / f"{name}_v73.mat")
+        _same_fields(v5, v73)
+    # calibrated export: metres and m/s as PIVlab wrote them; the session in pixels
+    exp = piv.read_pivlab(tmp_path / "export_v73.mat")
+    assert [f.unit for f in exp] == ["m", "m"]
+    np.testing.assert_allclose(exp[1].u, f2.u * 100e-6)
+    np.testing.assert_allclose(exp[0].y, f1.y * 1e-6)
+    assert exp[0].flags[0, 0] == FLAG_MASKED and exp[1].flags[1, 1] == FLAG_REPLACED
+    ses = piv.read_pivlab(tmp_path / "session_v73.mat")
+    assert [f.unit for f in ses] == ["px", "px"]
+    np.testing.assert_allclose(ses[1].u, f2.u)
+    np.testing.assert_allclose(ses[0].x, f1.x)
+    assert ses[1].flags[1, 1] == FLAG_REPLACED and ses[1].flags[2, 2] == FLAG_VALID
+    # a single frame is exported as plain matrices, uncalibrated
+    single = {k: (v[0, 0] if isinstance(v, np.ndarray) and v.dtype == object else v)
+              for k, v in export.items()}
+    single["units"] = "[px] respectively [px/frame]"
+    savemat(tmp_path / "single_v5.mat", single)
+    _write_mat73(tmp_path / "single_v73.mat", single)
+    (one,) = piv.read_pivlab(tmp_path / "single_v73.mat")
+    _same_fields([one], piv.read_pivlab(tmp_path / "single_v5.mat"))
+    assert one.unit == "px" and one.u.shape == f1.shape
+    np.testing.assert_allclose(one.u, f1.u * 100e-6)
+
+
+def test_read_pivlab_mat_errors(tmp_path):
+    (f1, _), _, export, session = _pivlab_variables()
+    displacement = dict(export, units="[m] respectively [m/frame]")
+    _write_mat73(tmp_path / "disp.mat", displacement)
+    with pytest.raises(ValueError, match="time step"):
+        piv.read_pivlab(tmp_path / "disp.mat")
+    rl = session["resultslist"].copy()
+    rl[0, 1] = rl[2, 1] = np.zeros((0, 0))
+    _write_mat73(tmp_path / "partial.mat", dict(session, resultslist=rl))
+    with pytest.raises(ValueError, match=r"frame\(s\) \[2\].*not analysed"):
+        piv.read_pivlab(tmp_path / "partial.mat")
+    _write_mat73(tmp_path / "other.mat", {"a": np.zeros(3)})
+    with pytest.raises(ValueError, match="not a PIVlab MAT export"):
+        piv.read_pivlab(tmp_path / "other.mat")
+    (tmp_path / "broken.mat").write_bytes(b"MATLAB 5.0" + b"\0" * 50)
+    with pytest.raises(ValueError, match="cannot read MAT file"):
+        piv.read_pivlab(tmp_path / "broken.mat")
+
+
 # ------------------------------------------------------------------------------------------
 # OpenPIV
 # ------------------------------------------------------------------------------------------
