@@ -50,3 +50,34 @@ def check_plausible_length(name: str, value, where: str = "") -> None:
         raise ValueError(
             f"{where}{name}={x:g} m is implausible for a micro-filament (above "
             f"{PLAUSIBLE_MAX_LENGTH:g} m): lengths are in metres, e.g. {x:g} µm is {x:g}e-6 m")
+
+
+#: mu0 H of a rotating field from coils: tens of millitesla; above 1 T is a unit mistake.
+PLAUSIBLE_MAX_FIELD = 1.0  # T
+
+
+def check_plausible_field(field, where: str = "") -> None:
+    """Raise a ``ValueError`` naming the unit when a concrete field amplitude exceeds 1 T (mT
+    passed as T); no-op on tracers."""
+    if is_traced(field):
+        return
+    b = np.abs(np.asarray(field, dtype=float))
+    big = np.isfinite(b) & (b > PLAUSIBLE_MAX_FIELD)
+    if np.any(big):
+        x = float(b[big].flat[0])
+        raise ValueError(f"{where}field={x:g} T is implausible for a rotating field (above "
+                         f"{PLAUSIBLE_MAX_FIELD:g} T): mu0 H is in tesla, e.g. {x:g} mT is "
+                         f"{x:g}e-3 T")
+
+
+def check_steady_state_inputs(field, frequency, height, where: str = "steady_state: ") -> None:
+    """Eager checks of a concrete steady-state problem: plausible units, a rotating field."""
+    check_plausible_length("height", height, where)
+    check_plausible_field(field, where)
+    if is_traced(frequency):
+        return
+    f = np.asarray(frequency, dtype=float)
+    if np.any(~np.isfinite(f)) or np.any(f == 0):
+        raise ValueError(f"{where}frequency must be finite and non-zero (Hz), got {frequency}: a "
+                         "steady state co-rotates with the field; for a static field use "
+                         "simulate(..., t1=...)")

@@ -18,6 +18,7 @@ a << h << L gives the classical near-wall values 2 pi eta/ln(2h/a) and 4 pi eta/
 from __future__ import annotations
 
 import jax.numpy as jnp
+import numpy as np
 
 from ._checks import check, is_traced
 
@@ -66,6 +67,25 @@ def drag_law_valid(length, radius, height):
     return drag_log_factors(length, radius, height)[2]
 
 
+def _check_eagerly(length, radius, height, viscosity):
+    """One ValueError naming the argument, its unit and what to do (concrete inputs only)."""
+    for name, value, unit in (("length", length, "m"), ("radius", radius, "m"),
+                              ("viscosity", viscosity, "Pa s, e.g. 1e-3 for water")):
+        v = np.asarray(value, dtype=float)
+        if np.any(~np.isfinite(v)) or np.any(v <= 0):
+            raise ValueError(f"drag_coefficients: {name} must be positive and finite ({unit}), "
+                             f"got {value}")
+    h, a = np.asarray(height, dtype=float), np.asarray(radius, dtype=float)
+    if np.any(np.isnan(h)) or np.any(h <= a):
+        raise ValueError(f"height must exceed the radius (got height={height}, radius={radius});"
+                         " the rod would touch or cross the wall. The height is that of the centre"
+                         " line above the wall, in metres")
+    if not bool(jnp.all(drag_log_factors(length, radius, height)[2])):
+        raise ValueError(f"drag_coefficients: the rod is not slender enough (length={length} m, "
+                         f"radius={radius} m) for the slender-body drag law; it needs "
+                         "length >> radius (ln(L/a) well above 1/2)")
+
+
 def drag_coefficients(length, radius, height, viscosity):
     """Resistive-force coefficients per unit length of a slender rod parallel to a no-slip wall.
 
@@ -87,10 +107,7 @@ def drag_coefficients(length, radius, height, viscosity):
     c_par, c_perp, valid = drag_log_factors(length, radius, height)
     valid = valid & (viscosity > 0)
     if not is_traced(length, radius, height, viscosity):
-        h, a = jnp.asarray(height), jnp.asarray(radius)
-        if bool(jnp.any(h <= a)):
-            raise ValueError(f"height must exceed the radius (got height={height}, radius={radius});"
-                             " the rod would touch or cross the wall")
+        _check_eagerly(length, radius, height, viscosity)
     c_par = check(c_par, ~valid, "drag_coefficients: need height > radius > 0, length > 0 and "
                   "viscosity > 0 with a slender rod (ln(L/a) large enough)")
     zeta_par = 2.0 * jnp.pi * viscosity / c_par

@@ -11,7 +11,7 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from ._checks import check_plausible_length
+from ._checks import check_plausible_field, check_plausible_length
 from ._drag import drag_coefficients
 from ._filament import Filament, check_drag_pair
 
@@ -34,6 +34,7 @@ class ModelScales(eqx.Module):
 def model_scales(fil: Filament, field, height, viscosity, drag=None) -> ModelScales:
     """Scales for filament ``fil`` in a field of amplitude ``field`` = mu0 H (T) at ``height`` (m)."""
     check_plausible_length("height", height)  # eager calls only (simulate); no-op under jit
+    check_plausible_field(field)
     if drag is None:
         zpar, zperp = drag_coefficients(fil.length, fil.radius, height, viscosity)
     else:

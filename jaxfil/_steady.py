@@ -18,7 +18,7 @@ import numpy as np
 import optimistix as optx
 from jaxtyping import Array, Bool, Float
 
-from ._checks import check_plausible_length, is_traced
+from ._checks import check_steady_state_inputs, is_traced
 from ._filament import (
     Filament,
     bending_energy,
@@ -180,7 +180,6 @@ def _solve(fil: Filament, field, frequency, height, viscosity, drag, q0, rtol, a
 def _check_configuration(fil, height, viscosity, drag):
     """Eager ValueErrors for a bad wall distance, viscosity or drag override (inside jit the same
     conditions are caught by ``eqx.error_if`` in :func:`drag_coefficients`)."""
-    check_plausible_length("height", height, "steady_state: ")
     if np.any(np.asarray(height) <= np.asarray(fil.radius)):
         raise ValueError(f"height must exceed the radius (got height={height}, radius="
                          f"{fil.radius}); the filament would touch or cross the wall")
@@ -218,6 +217,7 @@ def steady_state(fil: Filament, field, frequency, height, viscosity, drag=None, 
     if drag is not None:
         drag = tuple(jnp.asarray(d, dtype=float) for d in drag)
     if not is_traced(fil, field, frequency, height, viscosity, drag):
+        check_steady_state_inputs(field, frequency, height)
         _check_configuration(fil, height, viscosity, drag)
     q0 = None if initial is None else _guess_from_state(initial, n)
     state = _solve(fil, field, frequency, height, viscosity, drag, q0, rtol, atol, max_steps)

@@ -49,7 +49,10 @@ _EXCLUSION = 2  # half width of the zone around the first peak excluded from the
 def _as_frame(frame, name: str) -> np.ndarray:
     arr = np.asarray(frame)
     if arr.ndim != 2:
-        raise ValueError(f"{name} must be a 2-D image, got shape {arr.shape}")
+        colour = arr.ndim == 3 and arr.shape[-1] in (3, 4)
+        hint = ("; it looks like a colour image: convert it to grey (piv.read_images does, or "
+                "skimage.color.rgb2gray)" if colour else "")
+        raise ValueError(f"{name} must be a 2-D image, got shape {arr.shape}{hint}")
     if not (np.issubdtype(arr.dtype, np.number) or arr.dtype == bool):
         raise ValueError(f"{name} must be numeric, got dtype {arr.dtype}")
     if np.iscomplexobj(arr):
@@ -98,6 +101,10 @@ def _check_int(value, name: str, minimum: int) -> int:
 def _check_grid(shape, window, step, search=None) -> tuple[int, int, int]:
     window = _check_int(window, "window", 4)
     step = _check_int(step, "step", 1)
+    if step > window:  # windows would leave image strips between them unused: a swap?
+        raise ValueError(f"step ({step} px) must not exceed window ({window} px); window is the "
+                         f"interrogation window's size, step the grid spacing, e.g. window={step}, "
+                         f"step={window}")
     search = window if search is None else _check_int(search, "search", 4)
     if search < window:
         raise ValueError(f"search ({search}) must be >= window ({window})")

@@ -23,11 +23,16 @@ from ._field import VectorField
 __all__ = ["to_physical", "to_pixels"]
 
 _VIEWS = ("below", "above")
+_MAX_PIXEL_SIZE = 1e-3  # m per pixel in the object plane; larger is a unit mistake (µm as m)
 
 
 def _check(pixel_size, dt, view, origin):
     if not (np.isfinite(pixel_size) and pixel_size > 0):
         raise ValueError(f"pixel_size must be a positive number (metres per pixel), got {pixel_size!r}")
+    if pixel_size > _MAX_PIXEL_SIZE:
+        raise ValueError(f"pixel_size={pixel_size:g} m per pixel is implausible for micro-PIV "
+                         f"(above {_MAX_PIXEL_SIZE:g} m): the unit is metres, e.g. "
+                         f"{pixel_size:g} µm is {pixel_size:g}e-6")
     if not (np.isfinite(dt) and dt > 0):
         raise ValueError(f"dt must be a positive number (seconds between frames), got {dt!r}")
     if view not in _VIEWS:
