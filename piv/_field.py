@@ -62,6 +62,8 @@ class VectorField:
         # filters) rebuilds the field with scalar or placeholder leaves, and a stack of fields
         # (tree_map of np.stack) has stderr (B, 2, ny, nx); both must pass.
         shape, size = np.shape(self.u), int(np.prod(np.shape(self.u)))
+        if not shape:  # a placeholder (e.g. eqx.partition), or a single point: nothing to compare
+            return
         if np.ndim(self.stderr) > 0 and np.size(self.stderr) != 2 * size:
             hint = (" (one standard error per vector: give it for both components, "
                     "stderr=np.stack([s, s]))" if np.shape(self.stderr) == shape else "")
