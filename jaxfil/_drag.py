@@ -67,8 +67,9 @@ def drag_law_valid(length, radius, height):
     return drag_log_factors(length, radius, height)[2]
 
 
-def _check_eagerly(length, radius, height, viscosity):
-    """One ValueError naming the argument, its unit and what to do (concrete inputs only)."""
+def _check_eagerly(length, radius, height, viscosity, valid):
+    """One ValueError naming the argument, its unit and what to do (concrete inputs only;
+    ``valid`` as computed by :func:`drag_coefficients`)."""
     for name, value, unit in (("length", length, "m"), ("radius", radius, "m"),
                               ("viscosity", viscosity, "Pa s, e.g. 1e-3 for water")):
         v = np.asarray(value, dtype=float)
@@ -80,7 +81,7 @@ def _check_eagerly(length, radius, height, viscosity):
         raise ValueError(f"height must exceed the radius (got height={height}, radius={radius});"
                          " the rod would touch or cross the wall. The height is that of the centre"
                          " line above the wall, in metres")
-    if not bool(jnp.all(drag_log_factors(length, radius, height)[2])):
+    if not bool(jnp.all(valid)):  # what is left: no positive drag from the slender-body law
         raise ValueError(f"drag_coefficients: the rod is not slender enough (length={length} m, "
                          f"radius={radius} m) for the slender-body drag law; it needs "
                          "length >> radius (ln(L/a) well above 1/2)")
@@ -107,7 +108,7 @@ def drag_coefficients(length, radius, height, viscosity):
     c_par, c_perp, valid = drag_log_factors(length, radius, height)
     valid = valid & (viscosity > 0)
     if not is_traced(length, radius, height, viscosity):
-        _check_eagerly(length, radius, height, viscosity)
+        _check_eagerly(length, radius, height, viscosity, valid)
     c_par = check(c_par, ~valid, "drag_coefficients: need height > radius > 0, length > 0 and "
                   "viscosity > 0 with a slender rod (ln(L/a) large enough)")
     zeta_par = 2.0 * jnp.pi * viscosity / c_par
