@@ -20,7 +20,6 @@ from jaxtyping import Array, Float
 
 from ._checks import check, check_plausible_length, is_traced
 
-
 _PARAMETERS = ("length", "radius", "bending_modulus", "magnetization")
 
 
