@@ -85,13 +85,15 @@ def test_a_rod_that_is_not_slender():
 # --- fields and fits ---------------------------------------------------------------------------
 
 
-def test_one_standard_error_per_vector():
+def test_one_standard_error_per_vector(fil):
     """One SE per vector (the shape of u) is rejected when the field is built, naming the
     expected shape, before fit_height or fit could fail on a reshape."""
     se = np.full((9, 9), 1e-7)
     match = r"stderr must have shape \(2, \*u.shape\) = \(2, 9, 9\).*np.stack\(\[s, s\]\)"
     with pytest.raises(ValueError, match=match):
         inverse.fit_height(_grid_field(stderr=se), length=L, radius=A_RAD, omega=18.8)
+    with pytest.raises(ValueError, match=match):
+        inverse.fit([_grid_field(stderr=se)], fil, frequencies=[3.0])
     with pytest.raises(ValueError, match=match):
         _grid_field().replace(stderr=se)
     with pytest.raises(ValueError, match=r"count must have the shape of u, \(9, 9\)"):
