@@ -18,7 +18,7 @@ import numpy as np
 import optimistix as optx
 from jaxtyping import Array, Bool, Float
 
-from ._checks import is_traced
+from ._checks import check_steady_state_inputs, is_traced
 from ._filament import (
     Filament,
     bending_energy,
@@ -217,6 +217,7 @@ def steady_state(fil: Filament, field, frequency, height, viscosity, drag=None, 
     if drag is not None:
         drag = tuple(jnp.asarray(d, dtype=float) for d in drag)
     if not is_traced(fil, field, frequency, height, viscosity, drag):
+        check_steady_state_inputs(field, frequency, height)
         _check_configuration(fil, height, viscosity, drag)
     q0 = None if initial is None else _guess_from_state(initial, n)
     state = _solve(fil, field, frequency, height, viscosity, drag, q0, rtol, atol, max_steps)
