@@ -5,25 +5,26 @@ rigidly, v_i = omega e_z x x_i. Parametrising the planar centre line by its segm
 first node, q = (theta_0..theta_{N-1}, x_0), keeps every segment at length ds exactly, and the
 steady state is the root of the generalised-force balance ``J(q)^T (F(x) - D v_rigid) = 0``
 (J = dx/dq): the constraint forces do no work on inextensible motions, so they drop out. The tension
-follows afterwards from the tridiagonal projection. ``optimistix.root_find`` with its implicit
-adjoint makes the state differentiable in every parameter at the cost of one linear solve.
+follows afterwards from the tridiagonal projection. Newton's method runs in one compiled loop with
+a structured Jacobian (:func:`_jacobian`) from the small-deflection shape; a custom JVP (implicit
+function theorem) makes the state differentiable in every parameter at the cost of one linear
+solve, forward and reverse.
 """
 
 from __future__ import annotations
+
+import functools
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optimistix as optx
 from jaxtyping import Array, Bool, Float
 
 from ._checks import is_traced
 from ._filament import (
     Filament,
-    bending_energy,
     inextensible_projection,
-    magnetic_energy,
     nodal_forces,
     node_tangents,
     node_weights,
@@ -83,21 +84,135 @@ def _positions(q, n, ds):
     return jnp.concatenate([x0[None], x0[None] + jnp.cumsum(steps, axis=0)], axis=0)
 
 
-def _residual(q, args):
-    """Generalised-force balance in the field-fixed rotating frame (field along +x)."""
-    cm, omega, ratio, n = args[0], args[1], args[2], q.shape[0] - 2
+def _position_jacobian(theta, n, ds):
+    """J[i, a, k] = d x_i^a / d q_k: node i moves with theta_k (k < i) along ds (-sin, cos) and
+    rigidly with x_0."""
+    normal = ds * jnp.stack([-jnp.sin(theta), jnp.cos(theta)], axis=-1)
+    after = np.arange(n + 1)[:, None] > np.arange(n)[None, :]
+    j_theta = jnp.where(after[:, None, :], normal.T[None], 0.0)
+    j_x0 = jnp.broadcast_to(jnp.eye(2), (n + 1, 2, 2))
+    return jnp.concatenate([j_theta, j_x0], axis=-1)
+
+
+def _nodal_load(x, args):
+    """Force of each node on the fluid-filament balance, G = -(elastic + magnetic) + drag of the
+    rigid rotation (model units); G_i depends on nodes i-2..i+2 only."""
+    cm, omega, ratio = args
+    n = x.shape[0] - 1
     ds = 1.0 / n
     w = node_weights(n, ds)[:, None]
-    field_dir = jnp.array([1.0, 0.0])
-
-    def energy(qq):
-        x = _positions(qq, n, ds)
-        return bending_energy(x, ds) + magnetic_energy(x, cm, field_dir)
-
-    x, pull_back = jax.vjp(lambda qq: _positions(qq, n, ds), q)
     v_rigid = omega * jnp.stack([-x[:, 1], x[:, 0]], axis=-1)
     drag = w * resistance(node_tangents(x), v_rigid, ratio)
-    return -jax.grad(energy)(q) - pull_back(drag)[0]
+    return drag - nodal_forces(x, ds, cm, jnp.array([1.0, 0.0]))
+
+
+def _residual(q, args):
+    """Generalised-force balance -J^T G in the field-fixed rotating frame (field along +x)."""
+    n = q.shape[0] - 2
+    ds = 1.0 / n
+    x = _positions(q, n, ds)
+    return -jnp.einsum("iak,ia->k", _position_jacobian(q[:n], n, ds), _nodal_load(x, args))
+
+
+# G_i depends on nodes i-2..i+2: columns (nodes) five apart never meet in one row of dG/dx.
+_COLOURS = 5
+
+
+def _jacobian(q, args):
+    """d residual / dq, structured: -J^T (dG/dx) J - sum_i G_i . d^2 x_i / dq^2.
+
+    dG/dx is banded (five node blocks wide), so 2 x 5 coloured JVPs of G give it; the second
+    derivatives of the positions are diagonal in theta (d^2 x_i / d theta_k^2 = -ds t_k, k < i).
+    About 6x cheaper than forward-mode autodiff through the position cumsum (82 JVPs at N = 80).
+    """
+    n = q.shape[0] - 2
+    ds = 1.0 / n
+    theta = q[:n]
+    x = _positions(q, n, ds)
+    load, load_jvp = jax.linearize(lambda y: _nodal_load(y, args), x)
+    nodes = np.arange(n + 1)
+    seeds = np.zeros((_COLOURS, 2, n + 1, 2))
+    for c in range(_COLOURS):
+        for d in range(2):
+            seeds[c, d, nodes % _COLOURS == c, d] = 1.0
+    compressed = jax.vmap(load_jvp)(jnp.asarray(seeds.reshape(-1, n + 1, 2)))
+    compressed = compressed.reshape(_COLOURS, 2, n + 1, 2)  # colour, d, row i, a
+    offsets = np.arange(-2, 3)
+    cols = nodes[:, None] + offsets[None, :]
+    inside = (cols >= 0) & (cols <= n)
+    # band[i, o, d, a] = dG_i^a / dx_{i+o}^d
+    band = compressed[np.where(inside, cols, 0) % _COLOURS, :, nodes[:, None], :]
+    band = jnp.where(inside[:, :, None, None], band, 0.0)
+    jac = _position_jacobian(theta, n, ds)
+    padded = jnp.concatenate([jnp.zeros((2, 2, n + 2)), jac, jnp.zeros((2, 2, n + 2))])
+    load_jac = jnp.einsum("ioda,iodk->iak", band, padded[cols + 2])  # dG/dq
+    tangent = jnp.stack([jnp.cos(theta), jnp.sin(theta)], axis=-1)
+    load_beyond = jnp.flip(jnp.cumsum(jnp.flip(load, 0), 0), 0)[1:]  # sum_{i > k} G_i
+    curvature = ds * jnp.sum(tangent * load_beyond, axis=-1)
+    out = -jnp.einsum("iak,ial->kl", jac, load_jac)
+    return out.at[np.arange(n), np.arange(n)].add(curvature)
+
+
+def _newton(q0, args, rtol, atol, max_steps):
+    """Newton's method in one ``lax.while_loop``, stopped when the estimated remaining error
+    ``eta |dq|`` (eta = c / (1 - c), c the observed contraction of the steps; Hairer & Wanner's
+    test) or the step itself is below ``atol + rtol |q|``: with quadratic convergence this saves
+    the last, confirming step. Returns (q, steps taken, whether the step test was met)."""
+
+    def scaled(d, q):
+        return jnp.max(jnp.abs(d) / (atol + rtol * jnp.abs(q)))
+
+    def step(carry):
+        q, k, _, previous, _ = carry
+        d = jnp.linalg.solve(_jacobian(q, args), _residual(q, args))
+        q_new = q - d
+        size = scaled(d, q_new)
+        contraction = size / previous
+        eta = contraction / jnp.maximum(1.0 - contraction, 1e-12)
+        estimate_met = jnp.isfinite(previous) & (contraction < 1.0) & (eta * size <= 1.0)
+        done = (size <= 1.0) | estimate_met
+        return q_new, k + 1, done, size, jnp.all(jnp.isfinite(q_new))
+
+    def going(carry):
+        _, k, done, _, finite = carry
+        return (k < max_steps) & ~done & finite
+
+    init = (q0, jnp.asarray(0), jnp.asarray(False), jnp.asarray(jnp.inf), jnp.asarray(True))
+    q, k, done, _, _ = jax.lax.while_loop(going, step, init)
+    return q, k, done
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(2, 3, 4))
+def _root(q0, args, rtol, atol, max_steps):
+    """The root of :func:`_residual` from ``q0``, differentiable in ``args`` by the implicit
+    function theorem (one linear solve with the structured Jacobian; ``q0`` gets no tangent)."""
+    q, k, done = _newton(q0, args, rtol, atol, max_steps)
+    return q, k.astype(float), done.astype(float)
+
+
+@_root.defjvp
+def _root_jvp(rtol, atol, max_steps, primals, tangents):
+    q0, args = primals
+    _, d_args = tangents
+    q, k, done = _root(q0, args, rtol, atol, max_steps)
+    d_residual = jax.jvp(lambda a: _residual(q, a), (args,), (d_args,))[1]
+    dq = -jnp.linalg.solve(_jacobian(q, args), d_residual)
+    return (q, k, done), (dq, jnp.zeros_like(k), jnp.zeros_like(done))
+
+
+def _small_deflection_guess(n, cm, omega):
+    """Tangent angles of the linearised steady shape (see tests/test_mechanics.py::linear_theory),
+    theta(s) = alpha s^2 + beta - (alpha / k) cosh(k s) / sinh(k / 2), k^2 = cm, model units,
+    with the mid-point at the origin; the cosh ratio in exponentials so that stiff filaments
+    (k ~ 1e4) do not overflow. None of it is valid far from the linear regime: see the caller."""
+    k = jnp.sqrt(cm)
+    s = -0.5 + (jnp.arange(n) + 0.5) / n
+    alpha = omega / (2.0 * cm)
+    beta = (omega / cm - omega / 8.0) / cm
+    ratio = (jnp.exp(k * (s - 0.5)) + jnp.exp(-k * (s + 0.5))) / (1.0 - jnp.exp(-k))
+    theta = alpha * s**2 + beta - alpha / k * ratio
+    steps = jnp.stack([jnp.cos(theta), jnp.sin(theta)], axis=-1) / n
+    return jnp.concatenate([theta, -0.5 * jnp.sum(steps, axis=0)])
 
 
 def _straight_guess(n, angle):
@@ -124,23 +239,47 @@ def _guess_from_state(state: SteadyState, n):
     return jnp.concatenate([theta, x[0]])
 
 
+def _groups_of_state(state: SteadyState, fil: Filament):
+    """(cm, omega tau) a previous state was solved at, with ``fil``'s bending modulus and
+    magnetisation (the state does not record them)."""
+    cm = fil.magnetization * state.field * state.length**2 / fil.bending_modulus
+    return cm, state.omega * state.zeta_perp * state.length**4 / fil.bending_modulus
+
+
+def _usable_linear_guess(n, cm, omega):
+    """The small-deflection guess and whether it is finite with angles below 1.4 rad."""
+    linear = _small_deflection_guess(n, cm, omega)
+    return linear, jnp.all(jnp.isfinite(linear)) & (jnp.max(jnp.abs(linear[:n])) < 1.4)
+
+
 @eqx.filter_jit
-def _solve(fil: Filament, field, frequency, height, viscosity, drag, q0, rtol, atol, max_steps):
+def _solve(fil: Filament, field, frequency, height, viscosity, drag, q0, rtol, atol, max_steps,
+           q0_groups=None):
+    """The steady state from ``q0`` (default: the small-deflection shape). With ``q0_groups`` =
+    (cm, omega tau) that ``q0`` was solved at, the change of the small-deflection shape between
+    those and the new groups is added to it (continuation; ~1 Newton step fewer)."""
     n = fil.n_segments
     sc = model_scales(fil, field, height, viscosity, drag)
     omega = 2.0 * jnp.pi * jnp.asarray(frequency, dtype=float)
     omega_nd = omega * sc.time
     f_c = rigid_step_out_frequency(fil, field, sc.zeta_perp)
-    if q0 is None:
-        # Straight rod at the rigid-rod phase lag sin(phi) = f / f_c, capped below step-out.
-        sin_phi = jnp.clip(jnp.asarray(frequency, dtype=float) / f_c, -0.9, 0.9)
-        q0 = _straight_guess(n, -jnp.arcsin(sin_phi))
     args = (sc.cm, omega_nd, sc.ratio)
+    if q0 is None:
+        # The small-deflection shape (4 Newton steps instead of 5-6 for the paper's filament at
+        # 3-5 Hz); where linear theory is far off (large angles, cm <= 0) a straight rod at the
+        # rigid-rod phase lag sin(phi) = f / f_c, capped below step-out.
+        sin_phi = jnp.clip(jnp.asarray(frequency, dtype=float) / f_c, -0.9, 0.9)
+        straight = _straight_guess(n, -jnp.arcsin(sin_phi))
+        linear, usable = _usable_linear_guess(n, sc.cm, omega_nd)
+        q0 = jnp.where(usable, linear, straight)
+    elif q0_groups is not None:
+        linear, usable = _usable_linear_guess(n, sc.cm, omega_nd)
+        linear_before, usable_before = _usable_linear_guess(n, *q0_groups)
+        q0 = jnp.where(usable & usable_before, q0 + linear - linear_before, q0)
+    q0 = jax.lax.stop_gradient(q0)
     # Round-off in the Newton update grows like N^2 (the bending stiffness in angle coordinates);
     # keep the step tolerance above it. Convergence is still judged by the residual below.
-    solver = optx.Newton(rtol=rtol, atol=atol * max(1.0, (n / 80) ** 2))
-    sol = optx.root_find(_residual, solver, q0, args, max_steps=max_steps, throw=False)
-    q = sol.value
+    q, n_steps, step_met = _root(q0, args, rtol, atol * max(1.0, (n / 80) ** 2), max_steps)
     ds = 1.0 / n
     res = _residual(q, args)
     scale = 1.0 + jnp.abs(sc.cm) + jnp.abs(omega_nd)
@@ -150,7 +289,7 @@ def _solve(fil: Filament, field, frequency, height, viscosity, drag, q0, rtol, a
     theta = q[:n]
     theta_mid = theta[n // 2] if n % 2 else 0.5 * (theta[n // 2 - 1] + theta[n // 2])
     phase_lag = -theta_mid
-    converged = (sol.result == optx.RESULTS.successful) & (residual < 1e-8) & jnp.all(
+    converged = (step_met > 0) & (residual < 1e-8) & jnp.all(
         jnp.isfinite(q)) & (jnp.abs(phase_lag) < 0.5 * jnp.pi)
     x = _rotate2(x, phase_lag)
     # SI quantities in the co-rotating frame.
@@ -174,7 +313,7 @@ def _solve(fil: Filament, field, frequency, height, viscosity, drag, q0, rtol, a
         tension=tension, phase_lag=phase_lag, omega=omega, converged=converged, height=h,
         radius=fil.radius, length=fil.length, viscosity=jnp.asarray(viscosity, dtype=float),
         field=jnp.asarray(field, dtype=float), zeta_par=sc.zeta_par, zeta_perp=sc.zeta_perp,
-        step_out_estimate=f_c, n_steps=sol.stats["num_steps"], residual=residual)
+        step_out_estimate=f_c, n_steps=n_steps.astype(int), residual=residual)
 
 
 def _check_configuration(fil, height, viscosity, drag):
@@ -218,8 +357,11 @@ def steady_state(fil: Filament, field, frequency, height, viscosity, drag=None, 
         drag = tuple(jnp.asarray(d, dtype=float) for d in drag)
     if not is_traced(fil, field, frequency, height, viscosity, drag):
         _check_configuration(fil, height, viscosity, drag)
-    q0 = None if initial is None else _guess_from_state(initial, n)
-    state = _solve(fil, field, frequency, height, viscosity, drag, q0, rtol, atol, max_steps)
+    q0 = groups = None
+    if initial is not None:
+        q0, groups = _guess_from_state(initial, n), _groups_of_state(initial, fil)
+    state = _solve(fil, field, frequency, height, viscosity, drag, q0, rtol, atol, max_steps,
+                   groups)
     if throw:
         if is_traced(state):
             message = ("steady_state found no rigidly co-rotating state: the frequency is probably "
