@@ -4,10 +4,15 @@
 
 Single pass: ``piv.correlate(a, b, window=48, step=16)`` vs
 ``openpiv.pyprocess.extended_search_area_piv`` (window 48, overlap 32, search 48, normalised
-correlation, peak2peak, Gaussian sub-pixel), both the default (per-window loop) and the
-``use_vectorized=True`` variant. Multi-pass: ``window=(96, 48, 48), step=(32, 16, 16)`` vs
+correlation, peak2peak, Gaussian sub-pixel): the default per-window loop and the
+``use_vectorized=True`` variant with ``backend="scipy"``, and the vectorised one with
+``backend="rust"`` (the ``openpiv-rust`` package, multithreaded real FFTs; rows skipped when it
+is not installed). Multi-pass: ``window=(96, 48, 48), step=(32, 16, 16)`` vs
 ``openpiv.windef.simple_multipass`` with the same passes (symmetric deformation of both frames,
-validation and replacement after every pass, its default cubic interpolation of the images).
+validation and replacement after every pass, its default cubic interpolation of the images), with
+either backend. The distance to the limit: the real-to-complex FFT correlation alone (forward
+transforms of both windows, product, inverse) of the same windows, precut and on the device, in
+one jitted call per pass.
 Ours runs with its default quintic image interpolation (more work than the peer's cubic, and the
 one that meets the accuracy target) and, for equal settings, with ``deformation_order=3``.
 
@@ -113,13 +118,38 @@ def main(argv=None):
     def ours_multi(order=5):
         return piv.correlate(a, b, window=windows, step=steps, deformation_order=order)
 
-    def openpiv_single(vectorized):
+    try:
+        import openpiv_rust  # noqa: F401
+        backends = ("scipy", "rust")
+    except ImportError:
+        backends = ("scipy",)
+        print("openpiv-rust is not installed (pip install openpiv-rust): no Rust-backend rows")
+
+    def openpiv_single(vectorized, backend="scipy"):
         with contextlib.redirect_stdout(io.StringIO()):  # "Found 0 bad peak(s)"
             return pyprocess.extended_search_area_piv(
                 a, b, window_size=48, overlap=32, search_area_size=48,
                 correlation_method="circular", subpixel_method="gaussian",
                 sig2noise_method="peak2peak", normalized_correlation=True,
-                use_vectorized=vectorized)
+                use_vectorized=vectorized, backend=backend)
+
+    # The FFT work of the same windows: every window of both frames cut beforehand and put on
+    # the device, then rfft2 of both, the conjugate product and irfft2, per pass.
+    import jax
+    import jax.numpy as jnp
+
+    @jax.jit
+    def fft_correlation(wa, wb):
+        return jnp.fft.irfft2(jnp.conj(jnp.fft.rfft2(wa)) * jnp.fft.rfft2(wb), s=wa.shape[-2:])
+
+    def cut(size, step):
+        return [jax.device_put(_correlate._windows(img, size, step)) for img in (a, b)]
+
+    single_windows = [cut(48, 16)]
+    multi_windows = [cut(w, s) for w, s in zip(windows, steps)]
+
+    def fft_only(cut_windows):
+        return [fft_correlation(wa, wb) for wa, wb in cut_windows][-1].block_until_ready()
 
     settings = windef.PIVSettings()
     settings.windowsizes = windows
@@ -134,7 +164,8 @@ def main(argv=None):
     settings.use_vectorized = True
     settings.show_all_plots = False
 
-    def openpiv_multi():
+    def openpiv_multi(backend="scipy"):
+        settings.backend = backend
         with contextlib.redirect_stdout(io.StringIO()):  # windef prints per pass
             return windef.simple_multipass(a, b, settings)
 
@@ -148,14 +179,20 @@ def main(argv=None):
     kernels = (_correlate._displacements_from_images, _deform.resample)
     cached = [k._cache_size() for k in kernels]
 
+    fft_only(single_windows), fft_only(multi_windows)  # compile
     methods = {
         "ours_single": ours_single,
+        "fft_single": lambda: fft_only(single_windows),
         "openpiv_single_loop": lambda: openpiv_single(False),
         "openpiv_single_vec": lambda: openpiv_single(True),
         "ours_multi": ours_multi,
         "ours_multi3": lambda: ours_multi(3),
+        "fft_multi": lambda: fft_only(multi_windows),
         "openpiv_multi": openpiv_multi,
     }
+    if "rust" in backends:
+        methods["openpiv_single_rust"] = lambda: openpiv_single(True, "rust")
+        methods["openpiv_multi_rust"] = lambda: openpiv_multi("rust")
     best, out = interleaved(methods, args.repeat)
     recompiled = [k._cache_size() for k in kernels] != cached
     after = load()
@@ -165,24 +202,33 @@ def main(argv=None):
     err = {"ours_single": rms(f.x, f.y, f.u, f.v, size),
            "ours_multi": rms(m.x, m.y, m.u, m.v, size),
            "ours_multi3": rms(m3.x, m3.y, m3.u, m3.v, size)}
-    for name in ("openpiv_single_loop", "openpiv_single_vec"):
-        u, v, _ = out[name]
-        err[name] = rms(xo - 0.5, yo - 0.5, u, v, size)
-    _, _, u2, v2, _ = out["openpiv_multi"]
+    for name in ("openpiv_single_loop", "openpiv_single_vec", "openpiv_single_rust"):
+        if name in out:
+            u, v, _ = out[name]
+            err[name] = rms(xo - 0.5, yo - 0.5, u, v, size)
     # simple_multipass returns transform_coordinates output: y reversed, v negated (y up)
     xg, yg = pyprocess.get_coordinates(a.shape, windows[-1], settings.overlap[-1],
                                        center_on_field=False)
-    err["openpiv_multi"] = rms(xg - 0.5, yg - 0.5, u2, -v2, size)
+    for name in ("openpiv_multi", "openpiv_multi_rust"):
+        if name in out:
+            _, _, u2, v2, _ = out[name]
+            err[name] = rms(xg - 0.5, yg - 0.5, u2, -v2, size)
+    err["fft_single"] = err["fft_multi"] = float("nan")
 
     # ---- report ---------------------------------------------------------------------------
     labels = {
         "ours_single": "piv.correlate single pass 48/16",
         "openpiv_single_loop": "openpiv extended_search_area_piv 48/32 (vectorized=False)",
-        "openpiv_single_vec": "openpiv extended_search_area_piv 48/32 (vectorized=True)",
+        "openpiv_single_vec": "openpiv extended_search_area_piv 48/32 (vectorized, scipy)",
+        "openpiv_single_rust": "openpiv extended_search_area_piv 48/32 (vectorized, rust)",
+        "fft_single": "FFT correlation only, same 48/16 windows (the limit)",
         "ours_multi": "piv.correlate (96,48,48)/(32,16,16), quintic (default)",
         "ours_multi3": "piv.correlate (96,48,48)/(32,16,16), deformation_order=3",
-        "openpiv_multi": "openpiv windef.simple_multipass, same passes, cubic",
+        "openpiv_multi": "openpiv windef.simple_multipass, same passes, cubic, scipy",
+        "openpiv_multi_rust": "openpiv windef.simple_multipass, same passes, cubic, rust",
+        "fft_multi": "FFT correlation only, same windows of the 3 passes (the limit)",
     }
+    labels = {name: label for name, label in labels.items() if name in methods}
     first = {"ours_single": compile_time["single"], "ours_multi": compile_time["multi"],
              "ours_multi3": compile_time["multi3"]}
     print(f"\n{'method':58s} {'best [s]':>9s} {'1st call [s]':>12s} {'RMS [px]':>9s}")
@@ -199,6 +245,18 @@ def main(argv=None):
           f"{best['openpiv_multi'] / best['ours_multi']:.2f}x")
     print(f"  multi-pass vs windef (both cubic, equal settings):         "
           f"{best['openpiv_multi'] / best['ours_multi3']:.2f}x")
+    if "rust" in backends:
+        print(f"  single pass vs extended_search_area_piv, rust backend:     "
+              f"{best['openpiv_single_rust'] / best['ours_single']:.2f}x  (target >= 3)")
+        print(f"  multi-pass vs windef, rust backend (ours quintic):         "
+              f"{best['openpiv_multi_rust'] / best['ours_multi']:.2f}x  (target >= 4)")
+        print(f"  multi-pass vs windef, rust backend (both cubic):           "
+              f"{best['openpiv_multi_rust'] / best['ours_multi3']:.2f}x")
+    print("\ndistance to the limit (ours / FFT correlation of the same windows alone):")
+    print(f"  single pass: {best['ours_single'] / best['fft_single']:.2f}x; multi-pass (quintic): "
+          f"{best['ours_multi'] / best['fft_multi']:.2f}x; (cubic): "
+          f"{best['ours_multi3'] / best['fft_multi']:.2f}x")
+    print(f"JAX backend: {jax.default_backend()} ({jax.devices()[0].device_kind})")
     print(f"\nbefore: see above; after: {after}")
 
 

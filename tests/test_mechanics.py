@@ -309,3 +309,41 @@ def test_steady_state_rejects_bad_drag_and_height():
         jaxfil.steady_state(fil, FIELD, 3.0, 0.5 * A_RAD, ETA)
     with pytest.raises(ValueError, match="drag"):
         jaxfil.steady_state(fil, FIELD, 3.0, HEIGHT, ETA, drag=(-1e-3, 1e-3))
+
+
+# ------------------------------------------------------------------- the fast Newton solver
+def test_structured_jacobian_matches_forward_mode_autodiff():
+    """The coloured-JVP Jacobian of the steady-state residual against jax.jacfwd at a bent,
+    off-centre configuration (not a root, so the curvature term matters) and a strongly
+    driven one (cm = 220, omega tau = 1000)."""
+    from jaxfil._steady import _jacobian, _residual
+
+    n = 20
+    rng = np.random.default_rng(3)
+    q = jnp.concatenate([-0.4 + 0.3 * np.sin(np.linspace(0, 3, n)) + 0.01 * rng.normal(size=n),
+                         jnp.array([-0.45, 0.1])])
+    for args in [(220.0, 1000.0, 0.55), (3.0, -2.0, 0.9)]:
+        reference = jax.jacfwd(_residual)(q, args)
+        np.testing.assert_allclose(_jacobian(q, args), reference, rtol=0,
+                                   atol=1e-11 * np.abs(reference).max())
+
+
+def test_steady_state_matches_an_independent_newton_solver():
+    """The root found by the compiled Newton loop (small-deflection start, structured Jacobian)
+    against optimistix's Newton with an autodiff Jacobian from a straight rod."""
+    import optimistix as optx
+
+    from jaxfil._model import model_scales
+    from jaxfil._steady import _residual, _straight_guess
+
+    n = 20
+    fil = filament(n)
+    st = jaxfil.steady_state(fil, FIELD, 3.0, HEIGHT, ETA)
+    sc = model_scales(fil, FIELD, HEIGHT, ETA)
+    args = (sc.cm, 2 * np.pi * 3.0 * sc.time, sc.ratio)
+    sol = optx.root_find(_residual, optx.Newton(rtol=1e-12, atol=1e-12),
+                         _straight_guess(n, -0.5), args, max_steps=64)
+    theta = np.asarray(sol.value[:n])
+    d = np.diff(np.asarray(st.nodes[:, :2]), axis=0)
+    np.testing.assert_allclose(np.arctan2(d[:, 1], d[:, 0]) - float(st.phase_lag), theta,
+                               rtol=0, atol=1e-10)
