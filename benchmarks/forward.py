@@ -5,7 +5,9 @@
 The paper's filament 0 (L = 72.4 um, a = 2.13 um, A = 2.7e-21 J m, M = 3.3e-8 A m,
 mu0 H = 3.44 mT, eta = 1e-3 Pa s, h = 11.6 um) at f = 3 Hz:
 
-- ``steady_state`` (Newton in the co-rotating frame): compile time, warm time;
+- ``steady_state`` (Newton in the co-rotating frame): compile time, warm time, interleaved with
+  the previous solver (optimistix Newton, forward-mode autodiff Jacobian, straight-rod start;
+  the same residual) and their difference;
 - ``simulate`` over 10 field periods from straight, default tolerances (lab frame, Kvaerno5, PID,
   the inextensible projection): compile time, warm time, steps; and the ratio of the two;
 - the lead's first ``simulate`` configuration (one Jacobian per step by forward-mode autodiff,
@@ -66,6 +68,27 @@ def interleaved(calls, repeat):
     return [(float(np.median(t)), float(np.min(t))) for t in times]
 
 
+def optimistix_steady(fil):
+    """The previous ``steady_state`` core: optimistix's Newton on the same residual, Jacobian by
+    forward-mode autodiff (82 JVPs at N = 80), from a straight rod at the rigid-rod phase lag."""
+    from jaxfil._model import rigid_step_out_frequency
+    from jaxfil._steady import _residual, _straight_guess
+
+    n = fil.n_segments
+
+    @jax.jit
+    def solve(fil, frequency):
+        sc = model_scales(fil, FIELD, HEIGHT, VISCOSITY)
+        f_c = rigid_step_out_frequency(fil, FIELD, sc.zeta_perp)
+        q0 = _straight_guess(n, -jnp.arcsin(jnp.clip(frequency / f_c, -0.9, 0.9)))
+        args = (sc.cm, 2 * jnp.pi * frequency * sc.time, sc.ratio)
+        sol = optx.root_find(_residual, optx.Newton(rtol=1e-11, atol=1e-11), q0, args,
+                             max_steps=64, throw=False)
+        return sol.value, sol.stats["num_steps"]
+
+    return solve
+
+
 def original_simulate(fil, t1, max_steps):
     """The first version of ``simulate`` (before this benchmark): per-step Jacobian by autodiff,
     optimistix Newton with the controller's position tolerances, no drift correction."""
@@ -117,9 +140,22 @@ def main():
         return jaxfil.steady_state(fil, FIELD, FREQUENCY, HEIGHT, VISCOSITY)
 
     t_first, st = timed(steady)
-    t_steady = warm_time(steady, repeat=args.repeat)
+    previous = optimistix_steady(fil)
+    frequency = jnp.asarray(FREQUENCY)
+    t_first_previous, (q_previous, steps_previous) = timed(previous, fil, frequency)
+    (t_steady, min_steady), (t_previous, min_previous) = interleaved(
+        [(steady, ()), (previous, (fil, frequency))], repeat=args.repeat)
     row("steady_state: first call (compile + run)", t_first, "s")
-    row("steady_state: warm", t_steady * 1e3, "ms", f"({int(st.n_steps)} Newton steps)")
+    row("steady_state: warm", t_steady * 1e3, "ms",
+        f"({int(st.n_steps)} Newton steps; minimum {min_steady * 1e3:.2f}; target <= 2)")
+    d = np.diff(np.asarray(st.nodes[:, :2]), axis=0)
+    theta = np.arctan2(d[:, 1], d[:, 0]) - float(st.phase_lag)
+    row("previous solver (optimistix, autodiff Jacobian): warm", t_previous * 1e3, "ms",
+        f"({int(steps_previous)} Newton steps; minimum {min_previous * 1e3:.2f}; first call "
+        f"{t_first_previous:.1f} s)")
+    row("ratio previous / steady_state", t_previous / t_steady, "x",
+        f"(ratio of the minima {min_previous / min_steady:.2f}; max angle difference "
+        f"{np.abs(theta - np.asarray(q_previous[:n])).max():.1e} rad)")
 
     t1 = 10 / FREQUENCY
     def simulate(t1=t1):
@@ -183,7 +219,7 @@ def main():
         repeat=5 * args.repeat)
     row("velocity_field 37x37: first call", t_first_field, "s")
     row("velocity_field 37x37: warm", t_field * 1e3, "ms",
-        f"(target < 5; minimum {min_field * 1e3:.2f})")
+        f"(target <= 1.5; minimum {min_field * 1e3:.2f})")
     row("velocity_field 37x37, every segment closed form: warm", t_exact * 1e3, "ms",
         f"(first call {t_first_exact:.1f} s; minimum {min_exact * 1e3:.2f})")
     row("ratio closed form / near-far", t_exact / t_field, "x",
@@ -215,7 +251,8 @@ def main():
     row("field loss: warm", t_loss * 1e3, "ms")
     row("field loss gradient (h, A, M): warm", t_grad * 1e3, "ms")
     row("ratio gradient / loss", t_grad / t_loss, "x",
-        f"(target <= 3; ratio of the minima {min_grad / min_loss:.2f})")
+        f"(target <= 2.5; ratio of the minima {min_grad / min_loss:.2f})")
+    print(f"JAX backend: {jax.default_backend()} ({jax.devices()[0].device_kind})")
 
 
 if __name__ == "__main__":

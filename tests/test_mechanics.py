@@ -322,9 +322,10 @@ def test_structured_jacobian_matches_forward_mode_autodiff():
     rng = np.random.default_rng(3)
     q = jnp.concatenate([-0.4 + 0.3 * np.sin(np.linspace(0, 3, n)) + 0.01 * rng.normal(size=n),
                          jnp.array([-0.45, 0.1])])
+    structured, autodiff = jax.jit(_jacobian), jax.jit(jax.jacfwd(_residual))
     for args in [(220.0, 1000.0, 0.55), (3.0, -2.0, 0.9)]:
-        reference = jax.jacfwd(_residual)(q, args)
-        np.testing.assert_allclose(_jacobian(q, args), reference, rtol=0,
+        reference = autodiff(q, args)
+        np.testing.assert_allclose(structured(q, args), reference, rtol=0,
                                    atol=1e-11 * np.abs(reference).max())
 
 
