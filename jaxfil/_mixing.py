@@ -1,0 +1,237 @@
+"""Pumping and mixing measures of a steadily rotating filament: fluxes, line integrals, power.
+
+A bent filament rotating above the wall draws fluid in along its plane and ejects it along the
+rotation axis; a straight rod only stirs in circles. The measures here quantify that from the
+3-D flow of :func:`velocity_field`:
+
+- :func:`axial_flux`: the volume flux through a horizontal disk centred on the axis. The flow of a
+  steadily rotating state is the state's field turned by omega t, and the disk is invariant under
+  that turn, so the instantaneous flux is constant in time and equals the flux of the
+  time-averaged (axisymmetric) flow. For a straight rod the time-averaged forcing is a purely
+  azimuthal ring, whose Stokes flow (free or above Blake's wall) is purely azimuthal: its axial
+  flux vanishes.
+- :func:`circle_integrals`: circulation and outward flux on circles in a horizontal plane (the
+  paper's line integrals), the filament's own velocity where the circle crosses it.
+- :func:`dissipated_power`: the power the filament delivers to the fluid, int f . v dl = torque
+  times omega (W).
+
+Quadrature of the disk: Gauss-Legendre in r (the integrand u_z r is smooth in r) times the
+trapezoid rule in the angle, which converges geometrically for a periodic integrand. Both rules'
+errors are set by the disk's distance d to the filament's centre line: the flow varies on the
+scale d there. The defaults (32 x 256 nodes) were chosen by a convergence study on the paper's
+filament 0 (README, section Mixing): relative error below 1e-6 for d >= L / 16.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from ._checks import check
+from ._filament import node_weights
+from ._flow import velocity_field
+from ._quadrature import _unit_rule
+from ._steady import SteadyState
+from ._tracers import TracerPaths, tracer_paths
+
+N_RADIAL, N_ANGULAR = 32, 256
+
+
+def _disk_rule(height, radius, n_radial, n_angular):
+    """Nodes (n_r * n_phi, 3) and area weights (n_r * n_phi,) (m^2) of a horizontal disk centred on
+    the z axis: Gauss-Legendre in r, the trapezoid rule in the angle."""
+    t, w = _unit_rule(n_radial)
+    phi = 2.0 * np.pi * np.arange(n_angular) / n_angular
+    r = radius * jnp.asarray(t)
+    x = (r[:, None] * np.cos(phi)[None]).ravel()
+    y = (r[:, None] * np.sin(phi)[None]).ravel()
+    z = jnp.broadcast_to(height, x.shape)
+    weights = (radius * jnp.asarray(w) * r)[:, None] * jnp.full(n_angular, 2.0 * np.pi / n_angular)
+    return jnp.stack([x, y, z], axis=-1), weights.ravel()
+
+
+def _check_orders(**orders):
+    for name, value in orders.items():
+        if int(value) != value or value < 2:
+            raise ValueError(f"{name} must be an integer >= 2, got {value}")
+
+
+def _check_disk(state, height, radius):
+    """Clear errors for a disk below the wall, through the filament or of non-positive radius."""
+    height = jnp.asarray(height, dtype=float)
+    radius = jnp.asarray(radius, dtype=float)
+    wall = jnp.isfinite(state.height)
+    plane = jnp.where(wall, state.height, 0.0)
+    radius = check(radius, ~(radius > 0), f"radius must be positive, got {radius}")
+    height = check(height, ~jnp.isfinite(height) | (wall & (height < 0)),
+                   f"height must be finite and at or above the wall (z >= 0), got {height}")
+    # The mid-part of every steady state passes through the axis, so any axis-centred disk within
+    # a radius of the filament's plane cuts through the filament.
+    height = check(height, jnp.abs(height - plane) <= state.radius,
+                   f"the disk at height {height} cuts through the filament (its plane is at "
+                   f"{plane}, radius {state.radius}); put the disk more than a radius above or "
+                   "below the filament's plane")
+    return height, radius
+
+
+def axial_flux(state: SteadyState, height, radius, *, n_radial: int = N_RADIAL,
+               n_angular: int = N_ANGULAR) -> Float[Array, ""]:
+    """Volume flux through a horizontal disk centred on the rotation axis, upward positive.
+
+    **Arguments:**
+    - `state`: a :class:`SteadyState`.
+    - `height`: the disk's height above the wall (m), >= 0 and more than the filament's radius
+      above or below the filament's plane.
+    - `radius`: the disk's radius (m), > 0.
+    - `n_radial`, `n_angular`: Gauss-Legendre nodes in r and trapezoid nodes in the angle.
+      The defaults give a relative error below 1e-6 when the disk is at least L/16 from the
+      filament's plane (README, Mixing); closer disks need more nodes.
+
+    **Returns:** the flux (m^3/s). Constant in time for a steady state (rotation invariance), so it
+    is also the time-averaged flux. Differentiable in the state, the height and the radius.
+    """
+    _check_orders(n_radial=n_radial, n_angular=n_angular)
+    height, radius = _check_disk(state, height, radius)
+    points, weights = _disk_rule(height, radius, int(n_radial), int(n_angular))
+    u = velocity_field(state, points)
+    return jnp.sum(weights * u[:, 2])
+
+
+def cylinder_outflow(state: SteadyState, top, radius, *, n_radial: int = N_RADIAL,
+                     n_angular: int = N_ANGULAR, n_vertical: int = 48) -> Float[Array, ""]:
+    """Net volume flux out of the closed cylinder r <= radius, 0 <= z <= top standing on the wall.
+
+    The flow is incompressible and vanishes on the wall, so this is zero up to quadrature error:
+    a check of the flow and of :func:`axial_flux` (top disk) together with the side wall
+    (Gauss-Legendre in z, trapezoid in the angle).
+
+    **Arguments:** `top` (m) above the filament's plane by more than its radius; `radius` (m),
+    beyond the filament's tips; the node counts of each rule.
+
+    **Returns:** the net outflow (m^3/s).
+    """
+    _check_orders(n_vertical=n_vertical, n_angular=n_angular)
+    q_top = axial_flux(state, top, radius, n_radial=n_radial, n_angular=n_angular)
+    radius = jnp.asarray(radius, dtype=float)
+    t, w = _unit_rule(int(n_vertical))
+    phi = 2.0 * np.pi * np.arange(int(n_angular)) / int(n_angular)
+    z = jnp.asarray(top, dtype=float) * jnp.asarray(t)
+    c, s = np.cos(phi), np.sin(phi)
+    points = jnp.stack([jnp.broadcast_to(radius * c, (z.size, c.size)),
+                        jnp.broadcast_to(radius * s, (z.size, c.size)),
+                        jnp.broadcast_to(z[:, None], (z.size, c.size))], axis=-1).reshape(-1, 3)
+    u = velocity_field(state, points).reshape(z.size, c.size, 3)
+    u_r = u[..., 0] * c + u[..., 1] * s
+    side = jnp.sum((top * jnp.asarray(w))[:, None] * u_r) * radius * 2.0 * np.pi / phi.size
+    return q_top + side
+
+
+def circle_integrals(state: SteadyState, radii: Float[Array, " R"], height=None, *,
+                     n_points: int = 720) -> tuple[Float[Array, " R"], Float[Array, " R"]]:
+    """Circulation and outward flux of the horizontal flow on circles about the rotation axis.
+
+    The paper's line integrals of the flow in the filament's plane: on the circle of radius r at
+    the given height, ``circulation = int u . t ds`` (t counter-clockwise seen from +z, the sense
+    of positive frequency) and ``flux = int u . n ds`` (n outward; the radial inflow is -flux).
+    Where a circle crosses the filament, the filament's own velocity is used (as the paper does and
+    as :func:`velocity_field` gives), so both are continuous in r through the filament; the
+    trapezoid rule's error there is of order (step along the circle) x (velocity jump at the
+    filament's surface), hence the fine default.
+
+    **Arguments:**
+    - `state`: a :class:`SteadyState`.
+    - `radii`: (R,) circle radii (m), >= 0 (0 gives zeros).
+    - `height`: the plane's height (m); default the filament's plane.
+    - `n_points`: trapezoid nodes per circle.
+
+    **Returns:** ``(circulation, flux)``, each (R,) in m^2/s (a 2-D flux: per unit depth), the
+    conventions of ``piv.line_integrals`` for a field in metres.
+    """
+    _check_orders(n_points=n_points)
+    radii = jnp.atleast_1d(jnp.asarray(radii, dtype=float))
+    if radii.ndim != 1:
+        raise ValueError(f"radii must be a 1-D array, got shape {radii.shape}")
+    radii = check(radii, ~jnp.all(jnp.isfinite(radii) & (radii >= 0)),
+                  "radii must be finite and >= 0")
+    if height is None:
+        height = jnp.where(jnp.isfinite(state.height), state.height, 0.0)
+    height = jnp.asarray(height, dtype=float)
+    phi = 2.0 * np.pi * np.arange(int(n_points)) / int(n_points)
+    c, s = np.cos(phi), np.sin(phi)
+    points = jnp.stack([radii[:, None] * c, radii[:, None] * s,
+                        jnp.broadcast_to(height, (radii.size, phi.size))], axis=-1)
+    u = velocity_field(state, points.reshape(-1, 3)).reshape(radii.size, phi.size, 3)
+    ds = 2.0 * np.pi * radii / phi.size
+    circulation = jnp.sum(-u[..., 0] * s + u[..., 1] * c, axis=1) * ds
+    flux = jnp.sum(u[..., 0] * c + u[..., 1] * s, axis=1) * ds
+    return circulation, flux
+
+
+def dissipated_power(state: SteadyState) -> Float[Array, ""]:
+    """Power the filament delivers to the fluid, int f . v dl = the drag torque times omega (W).
+
+    In Stokes flow it is all dissipated; it is what the field has to supply. Trapezoid rule over
+    the nodes (the force density and velocity are linear between them)."""
+    n = state.nodes.shape[0] - 1
+    w = node_weights(n, state.length / n)
+    return jnp.sum(w * jnp.sum(state.force_density * state.velocity, axis=-1))
+
+
+class TracerMixing(eqx.Module):
+    """Lagrangian mixing measures of a tracer cloud (see :func:`tracer_mixing`).
+
+    **Fields:**
+    - `lifted_fraction`: fraction of the tracers above `above` after the run.
+    - `rise`: (P,) height gained by each tracer, z(T) - z(0) (m).
+    - `stretching_rate`: (P,) finite-time stretching rate ln(sigma_max) / T of each tracer's
+      deformation gradient dX(T)/dX(0) (1/s), sigma_max its largest singular value.
+    - `paths`: the :class:`TracerPaths` of the cloud itself.
+    """
+
+    lifted_fraction: Float[Array, ""]
+    rise: Float[Array, " P"]
+    stretching_rate: Float[Array, " P"]
+    paths: TracerPaths
+
+
+def tracer_mixing(state: SteadyState, starts: Float[Array, "P 3"], above, n_rotations: float = 30,
+                  *, separation=None, n_save: int | None = None, rtol: float = 1e-7,
+                  throw: bool = True) -> TracerMixing:
+    """How a tracer cloud is lifted and stretched by the steadily rotating filament.
+
+    Each tracer is integrated with :func:`tracer_paths` together with three companions displaced by
+    `separation` along x, y and z; their separations after the run give the deformation gradient
+    (a forward difference), whose largest singular value sets the stretching rate. Frame
+    independent: the lab and co-rotating maps differ by a rotation. Batch over states or
+    parameters with ``jax.vmap`` (``throw=False`` there).
+
+    **Arguments:**
+    - `state`: a :class:`SteadyState`.
+    - `starts`: (P, 3) initial positions (m), e.g. in the filament's plane around it.
+    - `above`: the height (m) a tracer must exceed at the end to count as lifted.
+    - `n_rotations`: duration in field periods.
+    - `separation`: companion offset (m); default 1e-5 L.
+    - `n_save`, `rtol`, `throw`: passed to :func:`tracer_paths`.
+
+    **Returns:** a :class:`TracerMixing`.
+    """
+    starts = jnp.asarray(starts, dtype=float)
+    if starts.ndim != 2 or starts.shape[1] != 3:
+        raise ValueError(f"starts must have shape (P, 3), got {starts.shape}")
+    delta = 1e-5 * state.length if separation is None else jnp.asarray(separation, dtype=float)
+    delta = check(delta, ~(delta > 0), "separation must be positive")
+    n = starts.shape[0]
+    cloud = jnp.concatenate([starts] + [starts + delta * np.eye(3)[k] for k in range(3)])
+    paths = tracer_paths(state, cloud, n_rotations, n_save, rtol=rtol, throw=throw)
+    end = paths.lab[:, -1]
+    base = end[:n]
+    gradient = jnp.stack([(end[(k + 1) * n:(k + 2) * n] - base) / delta for k in range(3)], -1)
+    sigma = jnp.linalg.svd(gradient, compute_uv=False)[:, 0]
+    duration = paths.ts[-1]
+    rise = base[:, 2] - starts[:, 2]
+    main = TracerPaths(ts=paths.ts, lab=paths.lab[:n], corotating=paths.corotating[:n],
+                       result=paths.result)
+    return TracerMixing(lifted_fraction=jnp.mean(base[:, 2] > above), rise=rise,
+                        stretching_rate=jnp.log(sigma) / duration, paths=main)
