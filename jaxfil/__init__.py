@@ -31,5 +31,15 @@ from ._steady import SteppedOutError as SteppedOutError  # noqa: E402
 from ._steady import steady_state as steady_state  # noqa: E402
 from ._sweep import Sweep as Sweep  # noqa: E402
 from ._sweep import frequency_sweep as frequency_sweep  # noqa: E402
+from ._mixer_design import MixerDesign as MixerDesign  # noqa: E402
+from ._mixer_design import axial_flux_of_parameters as axial_flux_of_parameters  # noqa: E402
+from ._mixer_design import mixing_measure as mixing_measure  # noqa: E402
+from ._mixer_design import optimize_mixer as optimize_mixer  # noqa: E402
+from ._mixing import TracerMixing as TracerMixing  # noqa: E402
+from ._mixing import axial_flux as axial_flux  # noqa: E402
+from ._mixing import circle_integrals as circle_integrals  # noqa: E402
+from ._mixing import cylinder_outflow as cylinder_outflow  # noqa: E402
+from ._mixing import dissipated_power as dissipated_power  # noqa: E402
+from ._mixing import tracer_mixing as tracer_mixing  # noqa: E402
 
 __version__ = "0.1.0"

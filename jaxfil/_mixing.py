@@ -94,7 +94,12 @@ def axial_flux(state: SteadyState, height, radius, *, n_radial: int = N_RADIAL,
     """
     _check_orders(n_radial=n_radial, n_angular=n_angular)
     height, radius = _check_disk(state, height, radius)
-    points, weights = _disk_rule(height, radius, int(n_radial), int(n_angular))
+    return _disk_flux(state, height, radius, int(n_radial), int(n_angular))
+
+
+@eqx.filter_jit
+def _disk_flux(state, height, radius, n_radial, n_angular):
+    points, weights = _disk_rule(height, radius, n_radial, n_angular)
     u = velocity_field(state, points)
     return jnp.sum(weights * u[:, 2])
 
