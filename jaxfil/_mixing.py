@@ -141,9 +141,11 @@ def circle_integrals(state: SteadyState, radii: Float[Array, " R"], height=None,
     the given height, ``circulation = int u . t ds`` (t counter-clockwise seen from +z, the sense
     of positive frequency) and ``flux = int u . n ds`` (n outward; the radial inflow is -flux).
     Where a circle crosses the filament, the filament's own velocity is used (as the paper does and
-    as :func:`velocity_field` gives), so both are continuous in r through the filament; the
-    trapezoid rule's error there is of order (step along the circle) x (velocity jump at the
-    filament's surface), hence the fine default.
+    as :func:`velocity_field` gives), so both are continuous in r through the filament. The
+    integrand jumps at the filament's surface (next to a tip the slender-body flow is ~3x slower
+    than the tip itself), so the trapezoid sum steps by (node spacing) x (jump) whenever a node
+    enters or leaves the filament: about 1-2 % of the maximum at the default 720 nodes, and not
+    much less at 2880 (where a circle grazes a tip the integral has a square-root onset).
 
     **Arguments:**
     - `state`: a :class:`SteadyState`.

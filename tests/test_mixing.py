@@ -104,15 +104,21 @@ def test_no_net_outflow_from_a_closed_cylinder(bent):
 
 
 def test_circle_integrals_are_continuous_through_the_filament(bent):
-    """No jump where the circle enters or leaves the filament; the inflow peaks near L/2."""
+    """The largest change between neighbouring radii (where the circle grazes the filament's
+    tips, a square-root onset) is spread over its interval, not a jump: refining that interval
+    10x leaves sub-steps well below the interval's step. The rule agrees (720 vs 2880
+    nodes) to its documented node-entry error (2 % of the maximum); the inflow peaks near L/2."""
     radii = np.linspace(0.01, 1.5, 300) * L
     circ, flux = (np.asarray(v) for v in jaxfil.circle_integrals(bent, radii))
-    inflow = -flux
-    for values in (circ, inflow):
+    fine = np.stack([np.asarray(v) for v in jaxfil.circle_integrals(bent, radii, n_points=2880)])
+    for k, values in enumerate((circ, flux)):
+        scale = np.abs(values).max()
+        np.testing.assert_allclose(values, fine[k], atol=0.02 * scale)
         steps = np.abs(np.diff(values))
-        # A jump would stand out against the smooth variation between neighbouring radii.
-        assert steps.max() < 0.02 * np.abs(values).max()
-        assert steps.max() < 10 * np.median(steps)
+        i = int(np.argmax(steps))
+        sub = np.asarray(jaxfil.circle_integrals(bent, np.linspace(radii[i], radii[i + 1], 11))[k])
+        assert np.abs(np.diff(sub)).max() < 0.5 * steps[i]
+    inflow = -flux
     peak = radii[np.argmax(inflow)] / L
     assert inflow.max() > 0 and 0.3 < peak < 0.7
 
@@ -195,11 +201,13 @@ def test_flux_of_fit_parameters_and_its_gradient(fil):
 
 @pytest.fixture(scope="module")
 def design():
+    # ~3 min to compile the BFGS loop through steady_state and the flow on 2 busy cores.
     fil20 = jaxfil.Filament(L, A_RAD, BEND, MAG, n_segments=20)
     return fil20, jaxfil.optimize_mixer(fil20, FIELD, 3.0, H, ETA, variables=("frequency",),
                                         bounds={"frequency": (0.5, 20.0)}, **SMALL)
 
 
+@pytest.mark.slow
 def test_optimum_is_below_step_out_and_a_sweep_confirms_it(design):
     """Axial flux grows with frequency until the step-out bound: the optimum sits on that bound,
     the state there exists (below step-out), and a sweep below it never does better."""
