@@ -30,7 +30,6 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from ._checks import check
-from ._filament import node_weights
 from ._flow import velocity_field
 from ._quadrature import _unit_rule
 from ._steady import SteadyState
@@ -179,11 +178,14 @@ def circle_integrals(state: SteadyState, radii: Float[Array, " R"], height=None,
 def dissipated_power(state: SteadyState) -> Float[Array, ""]:
     """Power the filament delivers to the fluid, int f . v dl = the drag torque times omega (W).
 
-    In Stokes flow it is all dissipated; it is what the field has to supply. Trapezoid rule over
-    the nodes (the force density and velocity are linear between them)."""
-    n = state.nodes.shape[0] - 1
-    w = node_weights(n, state.length / n)
-    return jnp.sum(w * jnp.sum(state.force_density * state.velocity, axis=-1))
+    In Stokes flow it is all dissipated; it is what the field has to supply. Exact for the force
+    density and velocity linear between the nodes (each segment's product is a quadratic)."""
+    f, v = state.force_density, state.velocity
+    ds = state.length / (f.shape[0] - 1)
+    dot = lambda a, b: jnp.sum(a * b, axis=-1)  # noqa: E731
+    per_segment = (2 * dot(f[:-1], v[:-1]) + dot(f[:-1], v[1:]) + dot(f[1:], v[:-1])
+                   + 2 * dot(f[1:], v[1:]))
+    return jnp.sum(per_segment) * ds / 6.0
 
 
 class TracerMixing(eqx.Module):

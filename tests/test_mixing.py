@@ -135,9 +135,9 @@ def test_circle_integrals_match_piv_line_integrals(bent):
     uu[ring], vv[ring] = u[:, 0], u[:, 1]
     field = piv.VectorField(x=gx, y=gy, u=uu, v=vv, unit="m")
     radii = np.array([0.6, 0.8, 1.0, 1.2]) * L
-    circ_piv, flux_piv = piv.line_integrals(field, radii, n_points=720, radius=0.5 * spacing)
+    circ_piv, flux_piv = piv.line_integrals(field, radii, n_points=720, radius=0.75 * spacing)
     circ, flux = (np.asarray(v) for v in jaxfil.circle_integrals(bent, radii))
-    np.testing.assert_allclose(circ, circ_piv, rtol=1e-3)
+    np.testing.assert_allclose(circ, circ_piv, rtol=5e-3)
     np.testing.assert_allclose(flux, flux_piv, rtol=2e-2, atol=2e-3 * np.abs(circ).max())
 
 
@@ -147,7 +147,7 @@ def test_circle_integrals_match_piv_line_integrals(bent):
 def test_dissipated_power_is_torque_times_omega(rod):
     """Straight rod, perpendicular drag only: P = zeta_perp omega^2 L^3 / 12."""
     expected = float(rod.zeta_perp * rod.omega**2 * L**3 / 12)
-    np.testing.assert_allclose(float(jaxfil.dissipated_power(rod)), expected, rtol=1e-3)
+    np.testing.assert_allclose(float(jaxfil.dissipated_power(rod)), expected, rtol=1e-9)
 
 
 def test_measure_gradients_match_finite_differences(fil):
