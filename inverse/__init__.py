@@ -11,6 +11,7 @@ _jax.config.update("jax_enable_x64", True)
 
 from ._batch import BatchFit as BatchFit  # noqa: E402
 from ._batch import fit_batch as fit_batch  # noqa: E402
+from ._fit import COVARIANCE_METHODS as COVARIANCE_METHODS  # noqa: E402
 from ._fit import DEFAULT_FREE as DEFAULT_FREE  # noqa: E402
 from ._fit import PARAMETERS as PARAMETERS  # noqa: E402
 from ._fit import JointModel as JointModel  # noqa: E402
@@ -21,7 +22,9 @@ from ._fit import fit as fit  # noqa: E402
 from ._fit import fit_core as fit_core  # noqa: E402
 from ._fit import prepare as prepare  # noqa: E402
 from ._fit import profile_likelihood as profile_likelihood  # noqa: E402
+from ._fit import weak_components as weak_components  # noqa: E402
 from ._height import fit_height as fit_height  # noqa: E402
+from ._propagate import propagate as propagate  # noqa: E402
 from ._result import FitResult as FitResult  # noqa: E402
 from ._result import ParameterTable as ParameterTable  # noqa: E402
 from ._result import ProfileLikelihood as ProfileLikelihood  # noqa: E402

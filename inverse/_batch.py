@@ -128,7 +128,7 @@ def _per_item(value, n, name, item_ndim=None):
 
 
 def fit_batch(experiments, fil, field=3.44e-3, frequencies=(1.0,), viscosity=1e-3, *,
-              free=DEFAULT_FREE, initial=None, bounds=None, components=(0, 1),
+              free=DEFAULT_FREE, initial=None, bounds=None, priors=None, components=(0, 1),
               focal_plane=None, depth_of_correlation=None, depth_order: int = 5, window=None,
               averaging_radius=None, window_order: int = 3, method: str = "lm",
               loss: str = "linear", f_scale: float = 1.0,
@@ -150,8 +150,8 @@ def fit_batch(experiments, fil, field=3.44e-3, frequencies=(1.0,), viscosity=1e-
     - `field` (T), `viscosity` (Pa s): one value, or a list of N.
     - `frequencies`: (K,) Hz shared by all experiments, or a list of N such sequences.
     - `initial`, `bounds`: as in :func:`inverse.fit`; one dict, or a list of N dicts.
-    - `free`, `components`, `focal_plane`, `depth_of_correlation`, `depth_order`, `window`,
-      `averaging_radius`, `window_order`, `method`, `loss`, `f_scale`, `max_steps`,
+    - `free`, `priors`, `components`, `focal_plane`, `depth_of_correlation`, `depth_order`,
+      `window`, `averaging_radius`, `window_order`, `method`, `loss`, `f_scale`, `max_steps`,
       `absolute_sigma`, `confidence`, `height_lines`, `identifiability_threshold`: as in
       :func:`inverse.fit`, the same for all experiments.
     - `devices`: devices to shard over; default all (``jax.devices()``).
@@ -173,7 +173,7 @@ def fit_batch(experiments, fil, field=3.44e-3, frequencies=(1.0,), viscosity=1e-
     freq_lists = _per_item(frequencies, n, "frequencies", 1)
     initials = _per_item(initial, n, "initial")
     bounds_ = _per_item(bounds, n, "bounds")
-    options = dict(free=free, components=components, focal_plane=focal_plane,
+    options = dict(free=free, priors=priors, components=components, focal_plane=focal_plane,
                    depth_of_correlation=depth_of_correlation, depth_order=depth_order,
                    window=window, averaging_radius=averaging_radius, window_order=window_order,
                    method=method, loss=loss, f_scale=f_scale, max_steps=max_steps,
@@ -213,8 +213,8 @@ def fit_batch(experiments, fil, field=3.44e-3, frequencies=(1.0,), viscosity=1e-
         problem_i = jax.tree_util.tree_map(lambda x, i=i: jnp.asarray(x[i]), stacked)
         results.append(_assemble(out_i, problem_i, model, options, item.spec, item.datas,
                                  item.fields, np.asarray(item.frequencies), absolute_sigma,
-                                 confidence,
-                                 identifiability_threshold, item.notes))
+                                 confidence, identifiability_threshold, item.notes,
+                                 priors=item.priors))
     return BatchFit(results=results,
                     converged=np.array([r.converged for r in results]),
                     code=np.asarray(out.code[:n]).astype(int),

@@ -30,6 +30,13 @@ import jaxfil
 import piv
 
 from . import _lsq
+from ._covariance import (
+    check_frames,
+    correlation_profile,
+    correlation_range,
+    frame_deviations,
+    frame_meat,
+)
 from ._data import check_field, field_data, stack_padded
 from ._params import (
     KIND_BOTH,
@@ -50,6 +57,7 @@ PARAMETERS = ("height", "bending_modulus", "magnetization", "field", "viscosity"
 UNITS = {"height": "m", "bending_modulus": "J m", "magnetization": "A m", "field": "T",
          "viscosity": "Pa s", "angle_offset": "rad", "centre_offset": "m"}
 DEFAULT_FREE = ("height", "bending_modulus", "magnetization", "angle_offset", "centre_offset")
+COVARIANCE_METHODS = ("independent", "frames")
 
 
 class JointModel(eqx.Module):
@@ -99,6 +107,10 @@ class JointProblem(eqx.Module):
       :func:`inverse._window.effective_window`); used when ``JointModel.window_order > 0``.
     - `theta_fixed`: full coordinate vector; free components are overwritten by the optimiser.
     - `transform`: the coordinate map of the full vector.
+    - `prior_mean`, `prior_weight`: (n,) Gaussian priors on the log of the values: a residual
+      ``prior_weight (ln p - prior_mean)`` per component, 0 where ``prior_weight`` is 0.
+    - `hold`: (n,) free components held at ``theta_fixed`` (undetermined directions, profile
+      likelihoods) without a new compiled program; their Jacobian columns are zero.
     """
 
     points: jax.Array
@@ -113,6 +125,9 @@ class JointProblem(eqx.Module):
     theta_fixed: jax.Array
     transform: Transform
     window: jax.Array
+    prior_mean: jax.Array
+    prior_weight: jax.Array
+    hold: jax.Array
 
 
 def _layout(k: int):
@@ -208,17 +223,27 @@ def model_fields(values, problem: JointProblem, model: JointModel):
 
 
 def full_theta(theta_free, problem: JointProblem, model: JointModel):
-    return embed(theta_free, problem.theta_fixed, jnp.asarray(model.free_index, dtype=int))
+    full = embed(theta_free, problem.theta_fixed, jnp.asarray(model.free_index, dtype=int))
+    return jnp.where(problem.hold, problem.theta_fixed, full)
+
+
+def prior_residuals(values, problem: JointProblem):
+    """(n,) residuals of the Gaussian priors on ln(value); 0 where there is none."""
+    w = problem.prior_weight
+    log_value = jnp.log(jnp.where(w > 0, values, 1.0))
+    return jnp.where(w > 0, w * (log_value - problem.prior_mean), 0.0)
 
 
 def joint_residuals(theta_free, args):
-    """Normalised residuals (model - data) / sigma, flattened (K P 2,), and
+    """Normalised residuals (model - data) / sigma, flattened (K P 2,), followed by the (n,)
+    prior residuals (:func:`prior_residuals`), and
     ``{"ok": (K,) success per field, "model": (K, P, 2) model velocities}``."""
     problem, model = args
     values = problem.transform.to_value(full_theta(theta_free, problem, model))
     u, ok = model_fields(values, problem, model)
     r = jnp.where(problem.mask, (u - problem.values) / problem.sigma, 0.0)
-    return r.reshape(-1), {"ok": ok, "model": u}
+    return jnp.concatenate([r.reshape(-1), prior_residuals(values, problem)]), \
+        {"ok": ok, "model": u}
 
 
 def joint_loss(theta_free, problem: JointProblem, model: JointModel, loss="linear", f_scale=1.0):
@@ -329,10 +354,53 @@ class Prepared:
     fields: tuple
     frequencies: tuple
     notes: tuple
+    priors: dict = dataclasses.field(default_factory=dict)
+
+
+_POSITIVE = ("height", "bending_modulus", "magnetization", "field", "viscosity")
+
+
+def _prior_arrays(priors, spec: ParameterSpec):
+    """Validated priors ``{name: (value, relative_sd)}`` as full-vector arrays (ln mean, 1/sd)."""
+    mean, weight, used = np.zeros(spec.size), np.zeros(spec.size), {}
+    for name, prior in (priors or {}).items():
+        if name not in PARAMETERS:
+            raise ValueError(f"priors: unknown parameter {name!r}; choose from {PARAMETERS}")
+        if name not in spec.free:
+            raise ValueError(f"priors: {name!r} is not free (it is held at its initial value); "
+                             f"add it to free or drop its prior")
+        if name not in _POSITIVE:
+            raise ValueError(f"priors: {name!r} is not a positive parameter; priors are "
+                             f"Gaussian on the log of one of {_POSITIVE}")
+        try:
+            value, rel_sd = prior
+        except (TypeError, ValueError):
+            raise ValueError(f"priors[{name!r}] must be a pair (value, relative_sd), "
+                             f"got {prior!r}") from None
+        shape = spec.shapes[spec.names.index(name)]
+        value = np.asarray(value, dtype=float)
+        rel_sd = np.asarray(rel_sd, dtype=float)
+        try:
+            value = np.broadcast_to(value, shape).copy()
+            rel_sd = np.broadcast_to(rel_sd, shape).copy()
+        except ValueError:
+            raise ValueError(f"priors[{name!r}]: value and relative_sd must be scalars or have "
+                             f"shape {shape}") from None
+        if not np.all(np.isfinite(value) & (value > 0)):
+            raise ValueError(f"priors[{name!r}]: the value must be positive and finite (SI), "
+                             f"got {value}")
+        if not np.all(np.isfinite(rel_sd) & (rel_sd > 0)):
+            raise ValueError(f"priors[{name!r}]: relative_sd must be positive and finite (e.g. "
+                             f"0.1 for 10 %), got {rel_sd}")
+        sl = spec.slice(name)
+        mean[sl], weight[sl] = np.log(value).ravel(), 1.0 / rel_sd.ravel()
+        used[name] = (value if value.ndim else float(value), rel_sd if rel_sd.ndim
+                      else float(rel_sd))
+    return mean, weight, used
 
 
 def prepare(avgs, fil, field=3.44e-3, frequencies=(1.0,), viscosity=1e-3, *, free=DEFAULT_FREE,
-            initial=None, bounds=None, focal_plane=None, depth_of_correlation=None,
+            initial=None, bounds=None, priors=None, focal_plane=None, depth_of_correlation=None,
             depth_order: int = 5, window=None, averaging_radius=None, window_order: int = 3,
             components=(0, 1), method: str = "lm", loss: str = "linear",
             f_scale: float = 1.0, max_steps: int | None = None, vectorize: bool = True,
@@ -423,24 +491,29 @@ def prepare(avgs, fil, field=3.44e-3, frequencies=(1.0,), viscosity=1e-3, *, fre
     spec = ParameterSpec(names, shapes, tuple(UNITS[n] for n in names), free)
     transform = _transform(spec, init, bnds, length)
     free_index = tuple(int(i) for i in spec.free_index)
+    prior_mean, prior_weight, used_priors = _prior_arrays(priors, spec)
     model = JointModel(fil.n_segments, free_index, k, order, bool(vectorize), w_order)
     problem = JointProblem(
         jnp.asarray(points), jnp.asarray(values), jnp.asarray(sigma), jnp.asarray(mask),
         jnp.asarray(freqs), jnp.asarray(focal), jnp.asarray(depth), jnp.asarray(length),
-        jnp.asarray(radius), jnp.zeros(spec.size), transform, jnp.asarray(side))
+        jnp.asarray(radius), jnp.zeros(spec.size), transform, jnp.asarray(side),
+        jnp.asarray(prior_mean), jnp.asarray(prior_weight), jnp.zeros(spec.size, dtype=bool))
     options = SolveOptions(method, loss, float(f_scale), max_steps)
     theta0 = jnp.zeros(len(free_index))
     return Prepared(theta0, problem, model, options, spec, tuple(datas), tuple(fields),
-                    tuple(float(f) for f in freqs), tuple(notes))
+                    tuple(float(f) for f in freqs), tuple(notes), used_priors)
 
 
 def fit(avgs, fil, field=3.44e-3, frequencies=(1.0,), viscosity=1e-3, *, free=DEFAULT_FREE,
-        initial=None, bounds=None, focal_plane=None, depth_of_correlation=None,
+        initial=None, bounds=None, priors=None, frames=None, covariance=None,
+        focal_plane=None, depth_of_correlation=None,
         depth_order: int = 5, window=None, averaging_radius=None, window_order: int = 3,
         components=(0, 1), method: str = "lm", loss: str = "linear",
         f_scale: float = 1.0, max_steps: int | None = None, absolute_sigma: bool = False,
         confidence: float = 0.95, profile=None, vectorize: bool = True,
-        height_lines=(-0.25, 0.25), identifiability_threshold: float = 1.0) -> FitResult:
+        height_lines=(-0.25, 0.25), identifiability_threshold: float = 1.0,
+        undetermined: str = "hold", profile_span: float = 6.0,
+        profile_points: int = 9) -> FitResult:
     """Fit per-frequency heights and shared bending modulus and magnetisation to averaged fields.
 
     **Arguments:**
@@ -457,6 +530,18 @@ def fit(avgs, fil, field=3.44e-3, frequencies=(1.0,), viscosity=1e-3, *, free=DE
     - `initial`: ``{name: value}`` overriding initial values; heights default to
       :func:`inverse.fit_height` of each field, offsets to 0.
     - `bounds`: ``{name: (lower, upper)}`` within the physical ones (height > radius, moduli > 0).
+    - `priors`: ``{name: (value, relative_sd)}``: a Gaussian prior on ``ln(name)`` with mean
+      ``ln(value)`` and standard deviation `relative_sd` (0.1 for a 10 % prior) for a free
+      positive parameter (height, bending_modulus, magnetization, field, viscosity; value and sd
+      scalars or one per field). The estimate is then the MAP one and the covariance includes
+      the prior; ``result.priors`` lists them.
+    - `frames`: the per-frame stacks of the averaged fields, one per field, from
+      ``piv.corotating_average(..., per_frame=True)`` converted like the averages: the standard
+      errors are then correlation-aware (``covariance="frames"``, :mod:`inverse._covariance`).
+    - `covariance`: ``"independent"`` (every averaged vector an independent measurement with
+      its ``stderr``, scaled by the residual variance unless `absolute_sigma`; the default
+      without `frames`) or ``"frames"`` (the sandwich covariance with the score covariance
+      measured from the frames; the default with them). ``result.covariance_method`` says which.
     - `focal_plane`: height(s) of the measurement plane (m); default the filament's plane z = h.
     - `depth_of_correlation`: standard deviation (m) of a Gaussian weight in z around the focal
       plane over which the model velocity is averaged (µPIV does not measure a single plane);
@@ -490,6 +575,12 @@ def fit(avgs, fil, field=3.44e-3, frequencies=(1.0,), viscosity=1e-3, *, free=DE
     - `height_lines`: lines x / L used by the initial height fits.
     - `identifiability_threshold`: sd along a Fisher eigen-direction above which it is reported
       as not determined (in the dimensionless fit coordinates).
+    - `undetermined`: ``"hold"``: a component that dominates a direction without information
+      (``result.determined[name]`` False) is held while the others are re-fitted, at the point
+      of its profile likelihood (`profile_points` values over +-`profile_span` in its fit
+      coordinate, e.g. ln A, around the initial value) with the smallest chi-square; its
+      standard error is then inf and ``result.profile_ci`` gives its (possibly one-sided)
+      profile-likelihood interval. ``"report"``: only say so (the earlier behaviour).
 
     **Returns:** a :class:`FitResult`. A failed inner solve never aborts the fit: the trial step
     is rejected; if the model cannot be evaluated at the initial values the result says so
@@ -497,21 +588,142 @@ def fit(avgs, fil, field=3.44e-3, frequencies=(1.0,), viscosity=1e-3, *, free=DE
     """
     if not 0 < confidence < 1:
         raise ValueError(f"confidence must be in (0, 1), got {confidence}")
+    if undetermined not in ("hold", "report"):
+        raise ValueError(f"undetermined must be 'hold' or 'report', got {undetermined!r}")
     prep = prepare(avgs, fil, field, frequencies, viscosity, free=free, initial=initial,
-                   bounds=bounds, focal_plane=focal_plane,
+                   bounds=bounds, priors=priors, focal_plane=focal_plane,
                    depth_of_correlation=depth_of_correlation, depth_order=depth_order,
                    window=window, averaging_radius=averaging_radius, window_order=window_order,
                    components=components, method=method, loss=loss, f_scale=f_scale,
                    max_steps=max_steps, vectorize=vectorize, height_lines=height_lines)
+    frames = _check_covariance(covariance, frames, prep, loss)
+    common = dict(frames=frames, priors=prep.priors)
+    args = (prep.model, prep.options, prep.spec, list(prep.datas), list(prep.fields),
+            np.asarray(prep.frequencies), absolute_sigma, confidence, identifiability_threshold,
+            list(prep.notes))
     out = fit_core(prep.theta0, prep.problem, prep.model, prep.options)
-    result = _assemble(out, prep.problem, prep.model, prep.options, prep.spec, list(prep.datas),
-                       list(prep.fields), np.asarray(prep.frequencies), absolute_sigma,
-                       confidence, identifiability_threshold, list(prep.notes))
+    result = _assemble(out, prep.problem, *args, **common)
+    weak = weak_components(result.identifiability) if int(out.code) != 3 else []
+    if undetermined == "hold" and weak:
+        problem, out, profile_ci = _hold_weak(out, prep, weak, float(profile_span),
+                                              int(profile_points), confidence, absolute_sigma)
+        result = _assemble(out, problem, *args, identifiability=result.identifiability,
+                           held=weak, profile_ci=profile_ci, **common)
     if profile is not None:
         kwargs = {"name": profile} if isinstance(profile, str) else dict(profile)
         pr = profile_likelihood(result, **kwargs)
         result = _replace(result, profile=pr)
     return result
+
+
+def _check_covariance(covariance, frames, prep: Prepared, loss: str):
+    """The validated per-frame stacks (one per field) for ``covariance="frames"``, else None."""
+    if covariance is None:
+        covariance = "independent" if frames is None else "frames"
+    if covariance not in COVARIANCE_METHODS:
+        raise ValueError(f"covariance must be one of {COVARIANCE_METHODS}, got {covariance!r}")
+    if covariance == "independent":
+        return None
+    if frames is None:
+        raise ValueError("covariance='frames' needs frames: the per-frame stacks of the averages "
+                         "from piv.corotating_average(..., per_frame=True)")
+    if loss != "linear":
+        raise ValueError("covariance='frames' needs loss='linear' (the sandwich is that of "
+                         "least squares)")
+    frames = [frames] if isinstance(frames, piv.VectorField) else list(frames)
+    if len(frames) != len(prep.fields):
+        raise ValueError(f"frames must have one stack per averaged field ({len(prep.fields)}), "
+                         f"got {len(frames)}")
+    for i, (fr, avg) in enumerate(zip(frames, prep.fields)):
+        check_frames(fr, avg, f"frames[{i}]")
+    return frames
+
+
+def weak_components(ident) -> list[int]:
+    """Free components (positions in ``result.names``) that dominate an undetermined direction:
+    the largest weight of each Fisher eigen-direction whose sd exceeds the threshold."""
+    out = []
+    for k in range(len(ident.sd)):
+        if not ident.sd[k] <= ident.threshold:
+            j = int(np.argmax(np.abs(ident.eigenvectors[:, k])))
+            if j not in out:
+                out.append(j)
+    return sorted(out)
+
+
+def _objective(residuals, options) -> float:
+    """The minimised sum of rho(r^2) over data and prior rows."""
+    r = np.asarray(residuals)
+    return float(np.sum(np.asarray(_lsq.rho(r**2, options.loss, options.f_scale))))
+
+
+def _scan(problem, model, options, theta_start, full_j, thetas, centre):
+    """Fits with component ``full_j`` held at each of ``thetas`` (fit coordinates), walking
+    outward from ``centre`` on each side, each warm-started from the previous converged one.
+
+    **Returns:** ``(outs, objective (n,), converged (n,))``."""
+    thetas = np.asarray(thetas, dtype=float)
+    outs = [None] * len(thetas)
+    chi2 = np.full(len(thetas), np.nan)
+    conv = np.zeros(len(thetas), dtype=bool)
+    hold = jnp.asarray(problem.hold).at[full_j].set(True)
+    for side in (thetas >= centre, thetas < centre):
+        start = np.asarray(theta_start)
+        for idx in np.flatnonzero(side)[np.argsort(np.abs(thetas[side] - centre))]:
+            fixed = jnp.asarray(problem.theta_fixed).at[full_j].set(thetas[idx])
+            prob = eqx.tree_at(lambda p: (p.theta_fixed, p.hold), problem, (fixed, hold))
+            out = fit_core(jnp.asarray(start), prob, model, options)
+            outs[idx] = (out, prob)
+            chi2[idx] = _objective(out.residuals, options)
+            conv[idx] = bool(out.success)
+            if conv[idx]:
+                start = np.asarray(out.theta)
+    return outs, chi2, conv
+
+
+def _hold_weak(out, prep: Prepared, weak, span, n_points, confidence, absolute_sigma):
+    """Hold the undetermined components, each at the best point of its profile likelihood.
+
+    **Returns:** ``(problem, outcome, profile_ci)``: the problem with them held, the fit of the
+    others there, and per held component ``(lower, upper)`` (SI, None on an open side).
+    """
+    problem, model, options = prep.problem, prep.model, prep.options
+    free_index = np.asarray(model.free_index, dtype=int)
+    names = prep.spec.component_names(free_only=True)
+    tr = problem.transform
+    n_data = int(np.asarray(problem.mask).sum())
+    q = float(sps.chi2.ppf(confidence, 1))
+    theta = np.asarray(out.theta).copy()
+    theta[weak] = 0.0
+    hold = jnp.asarray(problem.hold).at[free_index[weak]].set(True)
+    problem = eqx.tree_at(lambda p: p.hold, problem, hold)
+    grid = np.linspace(-span, span, max(int(n_points), 3))
+    grid = np.unique(np.concatenate([grid, [0.0]]))
+    best, profile_ci = None, {}
+    for j in weak:
+        full_j = int(free_index[j])
+        centre = float(np.asarray(problem.theta_fixed)[full_j])
+        outs, chi2, conv = _scan(problem, model, options, theta, full_j, centre + grid, centre)
+        ok = conv & np.isfinite(chi2)
+        if not ok.any():
+            ok = np.isfinite(chi2)
+        k_best = int(np.flatnonzero(ok)[np.argmin(chi2[ok])]) if ok.any() else 0
+        best, problem = outs[k_best]
+        theta = np.asarray(best.theta)
+        r_all = np.asarray(best.residuals)
+        z = r_all[:len(r_all) - prep.spec.size] ** 2
+        dof = max(n_data - (len(free_index) - len(weak)), 1)
+        s2 = 1.0 if absolute_sigma else max(
+            float(np.sum(np.asarray(_lsq.rho_prime(z, options.loss, options.f_scale)) * z)) / dof,
+            1e-300)
+        delta = np.where(ok, (chi2 - np.nanmin(chi2[ok])) / s2, np.nan)
+        ends = crossings(centre + grid, delta, q, centre + grid[k_best])
+        ends = [float(tr.to_value(jnp.asarray(problem.theta_fixed).at[full_j].set(t))[full_j])
+                if np.isfinite(t) else None for t in ends]
+        if tr.kind[full_j] == KIND_UPPER:  # a decreasing map: the ends swap
+            ends = ends[::-1]
+        profile_ci[names[j]] = tuple(ends)
+    return problem, best, profile_ci
 
 
 def _replace(result, **changes):
@@ -535,9 +747,40 @@ def _step_out_hint(problem, model, values, ok_fields, freqs):
             " -- the frequency is probably above step-out")
 
 
+def _frames_meat(jac, n_fields, datas, frames):
+    """Score covariance measured from the frames (:mod:`inverse._covariance`) and a record of the
+    measured correlation (lags in grid spacings, pooled correlation, band)."""
+    p = jac.shape[1]
+    n_rows = n_fields * 2 * max(len(d.points) for d in datas)
+    blocks = np.asarray(jac)[:n_rows].reshape(n_fields, -1, 2, p)
+    devs = [frame_deviations(fr, d) for fr, d in zip(frames, datas)]
+    profiles = [correlation_profile(dv) for dv in devs]
+    band = correlation_range(profiles)
+    meat = frame_meat(list(blocks), devs, band)
+    record = {"band": band, "lags": [pr[0] for pr in profiles], "rho": [pr[1] for pr in profiles],
+              "spacing": [pr[2] for pr in profiles], "n_frames": [dv.n_frames for dv in devs]}
+    return meat, record
+
+
+def _determined(spec, weak):
+    """``{name: bool}`` (an array of bools for per-field parameters) over the free parameters."""
+    flags = np.ones(len(spec.free_index), dtype=bool)
+    flags[list(weak)] = False
+    full = np.ones(spec.size, dtype=bool)
+    full[spec.free_index] = flags
+    out = {}
+    for name in spec.free:
+        v = full[spec.slice(name)].reshape(spec.shapes[spec.names.index(name)])
+        out[name] = bool(v) if v.ndim == 0 else v
+    return out
+
+
 def _assemble(out, problem, model, options, spec, datas, fields, freqs, absolute_sigma,
-              confidence, threshold, notes):
+              confidence, threshold, notes, *, frames=None, priors=None, identifiability=None,
+              held=(), profile_ci=None):
     r, jac = out.residuals, out.jacobian
+    meat, frame_record = (None, None) if frames is None else _frames_meat(
+        jac, model.n_fields, datas, frames)
     ok_fields = np.asarray(out.aux["ok"])
     free_index = np.asarray(model.free_index, dtype=int)
     theta_full = np.asarray(full_theta(out.theta, problem, model))
@@ -559,12 +802,19 @@ def _assemble(out, problem, model, options, spec, datas, fields, freqs, absolute
     st = statistics(np.asarray(jac), np.asarray(r), np.asarray(out.theta), transform_of,
                     comp_names, labels, (lower, upper), loss=options.loss,
                     f_scale=options.f_scale, n_data=n_data, absolute_sigma=absolute_sigma,
-                    confidence=confidence, threshold=threshold)
+                    confidence=confidence, threshold=threshold, n_prior=spec.size, meat=meat)
+    ident = st.identifiability if identifiability is None else identifiability
+    profile_ci = dict(profile_ci or {})
+    ci_lower, ci_upper = np.array(st.ci_lower), np.array(st.ci_upper)
+    for j in held:  # a held component: its interval is that of its profile likelihood
+        lo_j, hi_j = profile_ci.get(comp_names[j], (None, None))
+        ci_lower[j] = lower[j] if lo_j is None else lo_j
+        ci_upper[j] = upper[j] if hi_j is None else hi_j
     params = spec.unflatten(values)
     se_full = np.zeros(spec.size)
     lo_full, hi_full = values.copy(), values.copy()
     se_full[free_index] = st.stderr
-    lo_full[free_index], hi_full[free_index] = st.ci_lower, st.ci_upper
+    lo_full[free_index], hi_full[free_index] = ci_lower, ci_upper
     stderr = spec.unflatten(se_full)
     lo_d, hi_d = spec.unflatten(lo_full), spec.unflatten(hi_full)
 
@@ -576,7 +826,7 @@ def _assemble(out, problem, model, options, spec, datas, fields, freqs, absolute
     ci = {n: (lo_d[n], hi_d[n]) for n in spec.names}
     units = [UNITS[o] for o in owner]
     table = ParameterTable(tuple(comp_names), st.estimate, st.stderr, st.t_value, st.p_value,
-                           st.ci_lower, st.ci_upper, tuple(units), st.dof, confidence)
+                           ci_lower, ci_upper, tuple(units), st.dof, confidence)
     # Residual maps and model fields on each input grid.
     u_model = np.asarray(out.aux["model"])
     residual_maps, model_maps = [], []
@@ -606,22 +856,35 @@ def _assemble(out, problem, model, options, spec, datas, fields, freqs, absolute
         msg += _step_out_hint(problem, model, values, ok_fields, freqs)
     if converged:
         msg = f"converged in {int(out.n_steps)} steps"
-    undetermined = st.identifiability.undetermined if code != 3 else []
+    undetermined = ident.undetermined if code != 3 else []
+    weak = sorted(set(weak_components(ident) if code != 3 else []) | set(held))
     if undetermined:
         msg += "; not determined by the data: " + "; ".join(undetermined)
+    if held:
+        bounds_txt = []
+        for j in held:
+            lo_j, hi_j = profile_ci.get(comp_names[j], (None, None))
+            bounds_txt.append(f"{comp_names[j]} in [{'-' if lo_j is None else f'{lo_j:.3g}'}, "
+                              f"{'-' if hi_j is None else f'{hi_j:.3g}'}] {units[j]}")
+        msg += (f"; held at its profile-likelihood optimum, {100 * confidence:g}% profile "
+                "interval: " + "; ".join(bounds_txt))
     if notes:
         msg += "; initial heights: " + "; ".join(notes)
     context = dict(problem=problem, model=model, options=options, spec=spec,
                    theta=np.asarray(out.theta), theta_full=theta_full,
-                   absolute_sigma=absolute_sigma, covariance_theta=st.covariance_theta)
+                   absolute_sigma=absolute_sigma, covariance_theta=st.covariance_theta,
+                   objective=_objective(r, options), held=tuple(held))
     return FitResult(
         kind="joint", params=params, stderr=stderr, ci=ci, table=table, names=tuple(comp_names),
         covariance=st.covariance, correlation=st.correlation, residuals=residual_maps,
         model=model_maps, converged=converged, message=msg, chi2=st.chi2, dof=st.dof,
         residual_variance=st.residual_variance, n_data=st.n_data,
-        dropped=[d.dropped for d in datas], identifiability=st.identifiability,
+        dropped=[d.dropped for d in datas], identifiability=ident,
         units=dict(UNITS), free=spec.free, frequencies=freqs, method=options.method,
-        loss=options.loss, n_steps=int(out.n_steps), confidence=confidence, context=context)
+        loss=options.loss, n_steps=int(out.n_steps), confidence=confidence,
+        covariance_method="independent" if frames is None else "frames",
+        determined=_determined(spec, weak), profile_ci=profile_ci, priors=dict(priors or {}),
+        frame_correlation=frame_record, context=context)
 
 
 def profile_likelihood(result: FitResult, name: str, values=None, *, n_points: int = 9,
@@ -654,11 +917,10 @@ def profile_likelihood(result: FitResult, name: str, values=None, *, n_points: i
     free_index = list(model.free_index)
     j = result.names.index(name)
     full_j = free_index[j]
-    rest = tuple(i for i in free_index if i != full_j)
+    held = np.asarray(problem.hold)
+    rest = tuple(i for i in free_index if i != full_j and not held[i])
     if not rest:
         raise ValueError("profile_likelihood needs at least one other free parameter")
-    sub = JointModel(model.n_segments, rest, model.n_fields, model.depth_order, model.vectorize,
-                     model.window_order)
     tr = problem.transform
     theta_hat = np.asarray(ctx["theta_full"])
     centre = theta_hat[full_j]
@@ -674,23 +936,11 @@ def profile_likelihood(result: FitResult, name: str, values=None, *, n_points: i
         one = lambda v: jnp.asarray(theta_hat).at[full_j].set(v)  # noqa: E731
         thetas = np.asarray([float(tr.to_theta(one(v))[full_j]) for v in vals])
     lm = SolveOptions("lm", options.loss, options.f_scale, options.max_steps)
-    rest_idx = np.asarray(rest)
-    chi2 = np.full(len(thetas), np.nan)
-    conv = np.zeros(len(thetas), dtype=bool)
-    # Walk outward from the optimum on each side, each fit warm-started from the previous one.
-    for side in (thetas >= centre, thetas < centre):
-        start = theta_hat[rest_idx]
-        for idx in np.flatnonzero(side)[np.argsort(np.abs(thetas[side] - centre))]:
-            fixed = jnp.asarray(theta_hat).at[full_j].set(thetas[idx])
-            prob = eqx.tree_at(lambda p: p.theta_fixed, problem, fixed)
-            out = fit_core(jnp.asarray(start), prob, sub, lm)
-            rr = np.asarray(out.residuals)
-            chi2[idx] = float(np.sum(np.asarray(_lsq.rho(rr**2, options.loss, options.f_scale))))
-            conv[idx] = bool(out.success)
-            if conv[idx]:
-                start = np.asarray(out.theta)
+    # The component is held through problem.hold: the fit's own compiled program serves.
+    base = eqx.tree_at(lambda p: p.theta_fixed, problem, jnp.asarray(theta_hat))
+    _, chi2, conv = _scan(base, model, lm, ctx["theta"], full_j, thetas, centre)
     s2 = 1.0 if ctx["absolute_sigma"] else result.residual_variance
-    chi2_min = min(result.chi2, float(np.nanmin(chi2)))
+    chi2_min = min(ctx["objective"], float(np.nanmin(chi2)))
     delta = (chi2 - chi2_min) / s2
     q = float(sps.chi2.ppf(confidence, 1))
     grid = np.asarray([float(tr.to_value(jnp.asarray(theta_hat).at[full_j].set(t))[full_j])

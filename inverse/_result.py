@@ -10,6 +10,25 @@ import numpy as np
 from ._stats import Identifiability
 
 
+def _short(v) -> str:
+    v = np.asarray(v, dtype=float)
+    if v.ndim == 0:
+        return f"{float(v):.3g}"
+    return "[" + ", ".join(f"{x:.3g}" for x in v.ravel()) + "]"
+
+
+def _bound_text(lower, upper, confidence) -> str:
+    """A profile-likelihood interval in words, e.g. ``< 3e-21 at 95 %``."""
+    pct = f"{100 * confidence:g} %"
+    if lower is None and upper is None:
+        return f"not bounded by the data at {pct} (profile likelihood)"
+    if lower is None:
+        return f"< {upper:.3g} at {pct} (profile likelihood)"
+    if upper is None:
+        return f"> {lower:.3g} at {pct} (profile likelihood)"
+    return f"in [{lower:.3g}, {upper:.3g}] at {pct} (profile likelihood)"
+
+
 @dataclasses.dataclass(frozen=True)
 class ParameterTable:
     """A ``NonlinearModelFit``-style parameter table (one row per free parameter component).
@@ -100,6 +119,19 @@ class FitResult:
     - `profile`: a :class:`ProfileLikelihood` when requested.
     - `unbounded`: (height fit) the data are indistinguishable from an unbounded fluid.
     - `lower_bound`: (height fit, when unbounded) the smallest height the data allow (m).
+    - `covariance_method`: where the standard errors come from: ``"independent"`` (every
+      averaged vector independent, its ``stderr`` scaled by the residual variance unless
+      ``absolute_sigma``) or ``"frames"`` (correlation-aware, measured from the per-frame
+      deviations: :mod:`inverse._covariance`).
+    - `determined`: ``{name: bool}`` per free parameter (an array of bools, one per component,
+      for per-field ones): False where the component dominates a Fisher direction without
+      information; it is then held (stderr inf) and bounded by `profile_ci`.
+    - `profile_ci`: ``{component: (lower, upper)}`` profile-likelihood intervals at
+      `confidence` (SI; None on an open side: ``(None, 3e-21)`` reads "below 3e-21").
+    - `priors`: ``{name: (value, relative_sd)}`` of the parameters constrained by priors.
+    - `frame_correlation`: with ``covariance_method="frames"``, the measured pooled correlation
+      of the per-frame deviations per field (``lags`` in grid spacings, ``rho``, ``spacing`` m,
+      ``n_frames``) and the ``band`` (grid spacings) of the covariance estimate.
     - `units`, `free`, `frequencies`, `method`, `loss`, `n_steps`, `confidence`, `kind`.
     """
 
@@ -131,15 +163,50 @@ class FitResult:
     profile: ProfileLikelihood | None = None
     unbounded: bool = False
     lower_bound: float | None = None
+    covariance_method: str = "independent"
+    determined: dict = dataclasses.field(default_factory=dict)
+    profile_ci: dict = dataclasses.field(default_factory=dict)
+    priors: dict = dataclasses.field(default_factory=dict)
+    frame_correlation: dict | None = None
     context: Any = dataclasses.field(default=None, repr=False, compare=False)
 
     def __str__(self) -> str:
         head = f"{self.kind} fit: {self.message}"
         tail = [f"chi2 = {self.chi2:.4g} on {self.dof} dof (residual variance "
-                f"{self.residual_variance:.3g}), {self.n_data} data"]
+                f"{self.residual_variance:.3g}), {self.n_data} data",
+                f"standard errors: {self.covariance_method} covariance"
+                + (f" (correlation band {self.frame_correlation['band']:g} grid spacings)"
+                   if self.frame_correlation else "")]
+        if self.priors:
+            tail.append("constrained by priors: " + ", ".join(
+                f"{n} ({_short(v)} +- {_short(100 * np.asarray(sd))} %)"
+                for n, (v, sd) in self.priors.items()))
+        for name, (lo, hi) in self.profile_ci.items():
+            tail.append(f"{name}: {_bound_text(lo, hi, self.confidence)}")
+        not_determined = [n for n, d in self.determined.items() if not np.all(d)]
+        if not_determined:
+            tail.append("not determined by the data (held): " + ", ".join(not_determined))
         if self.kind == "joint":
             tail.append(str(self.identifiability))
         return "\n".join([head, str(self.table)] + tail)
+
+    def summary_rows(self) -> list[dict]:
+        """One row per free component for summaries: ``name``, ``estimate``, ``stderr``,
+        ``determined``, ``profile_ci`` (or None), ``prior`` (bool), ``unit``,
+        ``covariance_method``."""
+        rows = []
+        for k, name in enumerate(self.table.names):
+            base = name.split("[")[0]
+            det = self.determined.get(base, True)
+            if np.ndim(det):
+                idx = tuple(int(i) for i in name[name.index("[") + 1:-1].split(","))
+                det = bool(np.asarray(det)[idx])
+            rows.append(dict(name=name, estimate=float(self.table.estimate[k]),
+                             stderr=float(self.table.stderr[k]), determined=bool(det),
+                             profile_ci=self.profile_ci.get(name), prior=base in self.priors,
+                             unit=self.table.units[k],
+                             covariance_method=self.covariance_method))
+        return rows
 
     def to_groups(self) -> dict:
         """The result as ``{"fit": {...}}`` for :func:`jaxfil.io.write_hdf5`.
@@ -177,8 +244,17 @@ class FitResult:
                 "names": list(self.names), "dropped": self.dropped,
                 "unbounded": bool(self.unbounded),
                 "lower_bound": np.nan if self.lower_bound is None else float(self.lower_bound),
+                "covariance_method": self.covariance_method,
+                "not_determined": [r["name"] for r in self.summary_rows()
+                                   if not r["determined"]],
+                "priors": [f"{n}: {_short(v)} +- {_short(100 * np.asarray(sd))} %"
+                           for n, (v, sd) in self.priors.items()],
             },
         }
+        if self.profile_ci:
+            fit["profile_ci"] = {"attrs": {
+                n: [np.nan if lo is None else float(lo), np.nan if hi is None else float(hi)]
+                for n, (lo, hi) in self.profile_ci.items()}}
         table = self.table
         fit["table"] = {"estimate": table.estimate, "stderr": table.stderr,
                         "t_value": table.t_value, "p_value": table.p_value,

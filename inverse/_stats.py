@@ -101,7 +101,7 @@ def coordinate_labels(names, kinds, scale_labels) -> tuple[str, ...]:
 
 def statistics(jacobian, residuals, theta, transform_of, names, labels, bounds, *,
                loss="linear", f_scale=1.0, n_data=None, absolute_sigma=False, confidence=0.95,
-               threshold=1.0) -> Statistics:
+               threshold=1.0, n_prior=0, meat=None) -> Statistics:
     """Covariance, standard errors, t and p values and confidence intervals.
 
     **Arguments:**
@@ -116,6 +116,11 @@ def statistics(jacobian, residuals, theta, transform_of, names, labels, bounds, 
     - `absolute_sigma`: if False scale the covariance by the residual variance.
     - `confidence`: level of the intervals.
     - `threshold`: sd along a Fisher eigen-direction above which it counts as undetermined.
+    - `n_prior`: the last `n_prior` rows are Gaussian prior terms ``(ln p - ln p0) / sd``: their
+      information ``J_p^T J_p`` is added unscaled, and they are not data (chi2, s^2, dof).
+    - `meat`: (p, p) covariance of the data score ``J^T r`` measured otherwise (e.g. from the
+      frames, :func:`inverse._covariance.frame_meat`): the covariance is then the sandwich
+      ``H^-1 (meat + J_p^T J_p) H^-1`` with ``H = J^T J + J_p^T J_p``, not scaled by s^2.
 
     **Returns:** :class:`Statistics`. Intervals are taken in the fit coordinates and mapped back
     (so they respect bounds and are asymmetric for log-parameters); the standard errors are the
@@ -125,6 +130,10 @@ def statistics(jacobian, residuals, theta, transform_of, names, labels, bounds, 
 
     jac = np.asarray(jacobian, dtype=float)
     r = np.asarray(residuals, dtype=float)
+    n_rows = jac.shape[0] - int(n_prior)
+    jac_p = jac[n_rows:]
+    jac, r = jac[:n_rows], r[:n_rows]
+    prior_info = jac_p.T @ jac_p
     theta = np.asarray(theta, dtype=float)
     p = jac.shape[1]
     n = int(np.count_nonzero(np.any(jac != 0, axis=1) | (r != 0))) if n_data is None else n_data
@@ -135,17 +144,18 @@ def statistics(jacobian, residuals, theta, transform_of, names, labels, bounds, 
     s2 = float(np.sum(w * z) / dof) if dof > 0 else np.nan
     jw = jac * np.sqrt(w)[:, None]
     info = jw.T @ jw
-    scale = 1.0 if absolute_sigma else s2
+    scale = 1.0 if (absolute_sigma or meat is not None) else s2
     # Eigen-decomposition gives both the (pseudo-)inverse and the identifiability analysis; a
     # direction with no information gets infinite variance instead of a silent pseudo-inverse.
-    evals, evecs = np.linalg.eigh(info)
+    evals, evecs = np.linalg.eigh(info / scale + prior_info)
     tiny = max(evals.max(initial=0.0), 0.0) * 1e-14 * max(p, 1)
     with np.errstate(divide="ignore"):
         inv = np.where(evals > tiny, 1.0 / np.where(evals > tiny, evals, 1.0), np.inf)
-    if np.all(np.isfinite(inv)):
-        cov_theta = (evecs * inv) @ evecs.T * scale
-    else:
-        cov_theta = (evecs * np.where(np.isfinite(inv), inv, 0.0)) @ evecs.T * scale
+    h_inv = (evecs * np.where(np.isfinite(inv), inv, 0.0)) @ evecs.T
+    if meat is not None:
+        h_inv = h_inv @ (np.asarray(meat, dtype=float) + prior_info) @ h_inv
+    cov_theta = h_inv
+    if not np.all(np.isfinite(inv)):
         undetermined = (evecs[:, ~np.isfinite(inv)] ** 2).sum(axis=1) > 1e-12
         cov_theta[undetermined, :] = np.nan
         cov_theta[:, undetermined] = np.nan
@@ -172,7 +182,7 @@ def statistics(jacobian, residuals, theta, transform_of, names, labels, bounds, 
     lower, upper = (np.asarray(x, dtype=float) for x in bounds)
     lo = np.where(finite, np.minimum(a, b), lower)
     hi = np.where(finite, np.maximum(a, b), upper)
-    fisher = info / (1.0 if absolute_sigma else s2)
+    fisher = info / (1.0 if absolute_sigma else s2) + prior_info
     f_evals, f_evecs = np.linalg.eigh(fisher)
     f_tiny = max(f_evals.max(initial=0.0), 0.0) * 1e-14 * max(p, 1)
     with np.errstate(divide="ignore", invalid="ignore"):

@@ -92,7 +92,24 @@ def _grid_nodes(points, grid, extent):
     return np.meshgrid(xs, ys, indexing="xy")
 
 
-def _average_points(p, vec, grid, radius, extent):
+def _frame_means(p, vec, frame, n_frames, nodes, radius):
+    """Per-frame mean (F, M, 2) and count (F, M) of the vectors within ``radius`` of each node."""
+    m = len(nodes)
+    sums = np.zeros((n_frames * m, 2))
+    count = np.zeros(n_frames * m, dtype=int)
+    if len(p):
+        pairs = cKDTree(nodes).sparse_distance_matrix(cKDTree(p), radius, output_type="ndarray")
+        i, j = pairs["i"].astype(np.intp), pairs["j"].astype(np.intp)
+        key = frame[j] * m + i
+        count = np.bincount(key, minlength=n_frames * m)
+        for c in range(2):
+            sums[:, c] = np.bincount(key, weights=vec[j, c], minlength=n_frames * m)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean = np.where(count[:, None] > 0, sums / np.maximum(count, 1)[:, None], np.nan)
+    return mean.reshape(n_frames, m, 2), count.reshape(n_frames, m)
+
+
+def _average_points(p, vec, grid, radius, extent, frame=None, n_frames=0):
     if not (np.isfinite(radius) and radius > 0):
         raise ValueError(f"radius must be positive, got {radius!r}")
     gx, gy = _grid_nodes(p, grid, extent)
@@ -102,11 +119,20 @@ def _average_points(p, vec, grid, radius, extent):
     with np.errstate(invalid="ignore"):
         se = std / np.sqrt(count)[:, None]
     flags = np.where(count > 0, FLAG_VALID, FLAG_MASKED).reshape(shape)
-    return VectorField(
+    avg = VectorField(
         x=gx, y=gy, u=mean[:, 0].reshape(shape), v=mean[:, 1].reshape(shape),
         stderr=np.stack([se[:, 0].reshape(shape), se[:, 1].reshape(shape)]),
         count=count.reshape(shape), flags=flags, unit="px",
     )
+    if frame is None:
+        return avg
+    fm, fc = _frame_means(p, vec, frame, n_frames, nodes, radius)
+    stack = (n_frames,) + shape
+    frames = VectorField(
+        x=np.broadcast_to(gx, stack).copy(), y=np.broadcast_to(gy, stack).copy(),
+        u=fm[..., 0].reshape(stack), v=fm[..., 1].reshape(stack), count=fc.reshape(stack),
+        flags=np.where(fc > 0, FLAG_VALID, FLAG_MASKED).reshape(stack), unit="px")
+    return avg, frames
 
 
 def _convert(avg, out_unit, pixel_size, dt, view):
@@ -122,7 +148,7 @@ def _convert(avg, out_unit, pixel_size, dt, view):
 
 
 def corotating_average(fields, angles, centres, grid=16, radius=9, *, extent=None, out_unit=None,
-                       pixel_size=None, dt=None, view="below") -> VectorField:
+                       pixel_size=None, dt=None, view="below", per_frame=False):
     """Average µPIV fields in the frame co-rotating with the filament.
 
     Each frame's vectors are moved so that the frame's centre of rotation is the origin, and their
@@ -132,7 +158,9 @@ def corotating_average(fields, angles, centres, grid=16, radius=9, *, extent=Non
     vectors within ``radius`` px (a :class:`scipy.spatial.cKDTree` neighbourhood, no loop over
     points), their count and the standard error ``std / sqrt(count)`` (NaN where count < 2).
     Neighbouring PIV vectors of one frame are correlated (overlapping windows), so this standard
-    error is a lower bound when ``radius`` exceeds the PIV step.
+    error treats neighbouring nodes as independent although they share frames; ``per_frame=True``
+    also returns each frame's contribution to each node, from which :func:`inverse.fit`
+    (``frames=``) measures that correlation.
 
     Parameters
     ----------
@@ -155,12 +183,19 @@ def corotating_average(fields, angles, centres, grid=16, radius=9, *, extent=Non
         converted with :func:`piv.to_physical` (needs ``pixel_size``, ``dt``, ``view``).
     pixel_size, dt, view
         Passed to :func:`piv.to_physical` when ``out_unit="m"``.
+    per_frame : bool
+        Also return the per-frame node values (see Returns).
 
     Returns
     -------
     VectorField
         On the co-rotating grid, with ``stderr`` (2, ny, nx), ``count`` and ``flags``
         (``FLAG_MASKED`` where no vector fell within ``radius``).
+    frames : VectorField, only with ``per_frame=True``
+        A stack of n fields on the same grid, arrays (n, ny, nx): ``u``, ``v`` the mean of frame
+        k's vectors within ``radius`` of each node (NaN where it has none), ``count`` their
+        number. The average is ``sum_k count_k u_k / sum_k count_k``. Convert it with
+        :func:`piv.to_physical` exactly as the average.
 
     Examples
     --------
@@ -172,17 +207,23 @@ def corotating_average(fields, angles, centres, grid=16, radius=9, *, extent=Non
     (0.0, -1.0)
     """
     fields, a, c = _check_sequence(fields, angles, centres)
-    p_all, v_all = [], []
-    for f, ang, cen in zip(fields, a, c):
+    p_all, v_all, frame_all = [], [], []
+    for k, (f, ang, cen) in enumerate(zip(fields, a, c)):
         x, y, u, v = _valid_points(f)
         rot = _rotation(ang)  # row vectors @ rot == R(-angle) applied
         p_all.append(np.column_stack([x - cen[0], y - cen[1]]) @ rot)
         v_all.append(np.column_stack([u, v]) @ rot)
+        frame_all.append(np.full(len(x), k, dtype=np.intp))
     p, vec = np.concatenate(p_all), np.concatenate(v_all)
     if len(p) == 0:
         raise ValueError("no valid vectors in any field: nothing to average")
-    avg = _average_points(p, vec, grid, radius, extent)
-    return _convert(avg, out_unit, pixel_size, dt, view)
+    if not per_frame:
+        return _convert(_average_points(p, vec, grid, radius, extent), out_unit, pixel_size, dt,
+                        view)
+    avg, frames = _average_points(p, vec, grid, radius, extent, np.concatenate(frame_all),
+                                  len(fields))
+    return (_convert(avg, out_unit, pixel_size, dt, view),
+            _convert(frames, out_unit, pixel_size, dt, view))
 
 
 def ensemble_average(frame_pairs, angles, centres, window=32, step=16, *, angle_tol=1.0,
