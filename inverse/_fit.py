@@ -604,11 +604,14 @@ def fit(avgs, fil, field=3.44e-3, frequencies=(1.0,), viscosity=1e-3, *, free=DE
     out = fit_core(prep.theta0, prep.problem, prep.model, prep.options)
     result = _assemble(out, prep.problem, *args, **common)
     weak = weak_components(result.identifiability) if int(out.code) != 3 else []
+    scale = _profile_scale(result, weak)
     if undetermined == "hold" and weak:
         problem, out, profile_ci = _hold_weak(out, prep, weak, float(profile_span),
-                                              int(profile_points), confidence, absolute_sigma)
+                                              int(profile_points), confidence, absolute_sigma,
+                                              scale)
         result = _assemble(out, problem, *args, identifiability=result.identifiability,
                            held=weak, profile_ci=profile_ci, **common)
+    result.context["profile_scale"] = scale
     if profile is not None:
         kwargs = {"name": profile} if isinstance(profile, str) else dict(profile)
         pr = profile_likelihood(result, **kwargs)
@@ -681,7 +684,22 @@ def _scan(problem, model, options, theta_start, full_j, thetas, centre):
     return outs, chi2, conv
 
 
-def _hold_weak(out, prep: Prepared, weak, span, n_points, confidence, absolute_sigma):
+def _profile_scale(result, weak) -> float:
+    """Factor on chi-square differences that makes a profile likelihood agree with the
+    correlation-aware covariance: the median over the determined components of
+    ``var_independent / var_frames`` (1 for the independent covariance). Correlated errors carry
+    less information than the chi-square of independent ones says (cf. Chandler & Bate 2007)."""
+    if result.frame_correlation is None:
+        return 1.0
+    se_ind = np.asarray(result.frame_correlation["stderr_independent"], dtype=float)
+    se = np.asarray(result.table.stderr, dtype=float)
+    keep = np.ones(len(se), dtype=bool)
+    keep[list(weak)] = False
+    keep &= np.isfinite(se) & np.isfinite(se_ind) & (se > 0)
+    return float(np.median((se_ind[keep] / se[keep]) ** 2)) if keep.any() else 1.0
+
+
+def _hold_weak(out, prep: Prepared, weak, span, n_points, confidence, absolute_sigma, scale):
     """Hold the undetermined components, each at the best point of its profile likelihood.
 
     **Returns:** ``(problem, outcome, profile_ci)``: the problem with them held, the fit of the
@@ -716,7 +734,7 @@ def _hold_weak(out, prep: Prepared, weak, span, n_points, confidence, absolute_s
         s2 = 1.0 if absolute_sigma else max(
             float(np.sum(np.asarray(_lsq.rho_prime(z, options.loss, options.f_scale)) * z)) / dof,
             1e-300)
-        delta = np.where(ok, (chi2 - np.nanmin(chi2[ok])) / s2, np.nan)
+        delta = np.where(ok, scale * (chi2 - np.nanmin(chi2[ok])) / s2, np.nan)
         ends = crossings(centre + grid, delta, q, centre + grid[k_best])
         ends = [float(tr.to_value(jnp.asarray(problem.theta_fixed).at[full_j].set(t))[full_j])
                 if np.isfinite(t) else None for t in ends]
@@ -803,6 +821,12 @@ def _assemble(out, problem, model, options, spec, datas, fields, freqs, absolute
                     comp_names, labels, (lower, upper), loss=options.loss,
                     f_scale=options.f_scale, n_data=n_data, absolute_sigma=absolute_sigma,
                     confidence=confidence, threshold=threshold, n_prior=spec.size, meat=meat)
+    if frame_record is not None:  # the cheap covariance too, to show what the correlation adds
+        st_ind = statistics(np.asarray(jac), np.asarray(r), np.asarray(out.theta), transform_of,
+                            comp_names, labels, (lower, upper), n_data=n_data,
+                            absolute_sigma=absolute_sigma, confidence=confidence,
+                            threshold=threshold, n_prior=spec.size)
+        frame_record["stderr_independent"] = st_ind.stderr
     ident = st.identifiability if identifiability is None else identifiability
     profile_ci = dict(profile_ci or {})
     ci_lower, ci_upper = np.array(st.ci_lower), np.array(st.ci_upper)
@@ -941,7 +965,7 @@ def profile_likelihood(result: FitResult, name: str, values=None, *, n_points: i
     _, chi2, conv = _scan(base, model, lm, ctx["theta"], full_j, thetas, centre)
     s2 = 1.0 if ctx["absolute_sigma"] else result.residual_variance
     chi2_min = min(ctx["objective"], float(np.nanmin(chi2)))
-    delta = (chi2 - chi2_min) / s2
+    delta = ctx.get("profile_scale", 1.0) * (chi2 - chi2_min) / s2
     q = float(sps.chi2.ppf(confidence, 1))
     grid = np.asarray([float(tr.to_value(jnp.asarray(theta_hat).at[full_j].set(t))[full_j])
                        for t in thetas])

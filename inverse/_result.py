@@ -131,7 +131,9 @@ class FitResult:
     - `priors`: ``{name: (value, relative_sd)}`` of the parameters constrained by priors.
     - `frame_correlation`: with ``covariance_method="frames"``, the measured pooled correlation
       of the per-frame deviations per field (``lags`` in grid spacings, ``rho``, ``spacing`` m,
-      ``n_frames``) and the ``band`` (grid spacings) of the covariance estimate.
+      ``n_frames``), the ``band`` (grid spacings) of the covariance estimate and
+      ``stderr_independent`` (per component of `names`, the independent-vector standard errors
+      for comparison).
     - `units`, `free`, `frequencies`, `method`, `loss`, `n_steps`, `confidence`, `kind`.
     """
 

@@ -183,6 +183,13 @@ def statistics(jacobian, residuals, theta, transform_of, names, labels, bounds, 
     lo = np.where(finite, np.minimum(a, b), lower)
     hi = np.where(finite, np.maximum(a, b), upper)
     fisher = info / (1.0 if absolute_sigma else s2) + prior_info
+    if meat is not None:
+        # The information the sandwich covariance implies (its inverse on the directions the
+        # data inform), so that "undetermined" agrees with the standard errors.
+        finite = np.where(np.isfinite(cov_theta), cov_theta, 0.0)
+        c_evals, c_evecs = np.linalg.eigh(0.5 * (finite + finite.T))
+        keep = c_evals > max(c_evals.max(initial=0.0), 0.0) * 1e-14
+        fisher = (c_evecs[:, keep] / c_evals[keep]) @ c_evecs[:, keep].T
     f_evals, f_evecs = np.linalg.eigh(fisher)
     f_tiny = max(f_evals.max(initial=0.0), 0.0) * 1e-14 * max(p, 1)
     with np.errstate(divide="ignore", invalid="ignore"):

@@ -66,6 +66,37 @@ def test_counts_and_stderr():
     assert five.stderr[1, 2, 2] == 0.0
 
 
+def test_per_frame_stack_reproduces_the_average():
+    # three frames at different angles, one with a NaN vector: each frame's node means and
+    # counts add up to the pooled average, in px and after conversion to metres
+    x, y = _lab_grid(step=4.0, n=17)
+    rng = np.random.default_rng(1)
+    fields = []
+    for k in range(3):
+        u, v = rng.normal(0.5, 0.2, x.shape), rng.normal(-0.1, 0.2, x.shape)
+        if k == 1:
+            u[3, 3] = np.nan
+        fields.append(piv.VectorField(x=x, y=y, u=u, v=v, unit="px"))
+    angles, centres = [0.0, 50.0, 130.0], [(32.0, 32.0), (31.0, 33.0), (32.5, 32.0)]
+    plain = piv.corotating_average(fields, angles, centres, grid=6, radius=5, extent=24)
+    avg, frames = piv.corotating_average(fields, angles, centres, grid=6, radius=5, extent=24,
+                                         per_frame=True)
+    np.testing.assert_array_equal(avg.u, plain.u)
+    assert frames.u.shape == (3,) + avg.shape and frames.unit == "px"
+    np.testing.assert_array_equal(frames.count.sum(axis=0), avg.count)
+    c = frames.count
+    pooled = np.nansum(c * np.nan_to_num(frames.u), axis=0) / avg.count
+    np.testing.assert_allclose(pooled, avg.u, rtol=1e-12)
+    assert np.all(np.isnan(frames.u[c == 0])) and np.all(frames.flags[c == 0] == piv.FLAG_MASKED)
+    avg_m, frames_m = piv.corotating_average(fields, angles, centres, grid=6, radius=5,
+                                             extent=24, per_frame=True, out_unit="m",
+                                             pixel_size=1e-6, dt=0.01)
+    assert frames_m.unit == "m"
+    pooled_v = np.nansum(c * np.nan_to_num(frames_m.v), axis=0) / avg.count
+    np.testing.assert_allclose(pooled_v, avg_m.v, rtol=1e-12)
+    np.testing.assert_allclose(frames_m.y[0], avg_m.y)
+
+
 def test_masked_and_nan_vectors_are_ignored():
     x, y = _lab_grid(step=4.0, n=9)
     u = np.ones_like(x)

@@ -1,0 +1,214 @@
+"""Honest uncertainties of inverse.fit: correlation-aware standard errors calibrated against known
+spatially correlated noise, undetermined parameters held and bounded by their profile, priors,
+propagated errors, bad input.
+
+Every fit here has one field on one 11 x 11 grid, n_segments = 16 and free (h, A, M), so the whole
+module runs one compiled fit program (holding and profiling reuse it through ``problem.hold``).
+Noise: each of F frames is the model field plus white noise smoothed by a 3 x 3 box over the grid
+nodes (neighbour correlation 2/3 per axis, as PIV windows of side 3 steps); the average is the
+frame mean with stderr = std / sqrt(F), as ``piv.corotating_average`` gives.
+"""
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy import ndimage
+
+import inverse
+import jaxfil
+import piv
+
+L, RADIUS = 72.4e-6, 2.13e-6
+A_TRUE, M_TRUE, FIELD, ETA = 2.7e-21, 3.3e-8, 3.44e-3, 1e-3
+HEIGHTS = {1.0: 2.95e-6, 3.0: 11.6e-6}
+N_SEG = 16
+XS = np.linspace(-0.75 * L, 0.75 * L, 11)
+GX, GY = np.meshgrid(XS, XS)
+FREE = ("height", "bending_modulus", "magnetization")
+N_FRAMES = 16
+START = jaxfil.Filament(L, RADIUS, 2.4e-21, 3.5e-8, n_segments=N_SEG)
+
+_CLEAN = {}
+
+
+def _clean(frequency):
+    if frequency not in _CLEAN:
+        fil = jaxfil.Filament(L, RADIUS, A_TRUE, M_TRUE, n_segments=N_SEG)
+        h = HEIGHTS[frequency]
+        state = jaxfil.steady_state(fil, FIELD, frequency, h, ETA)
+        pts = np.stack([GX.ravel(), GY.ravel(), np.full(GX.size, h)], -1)
+        u = np.asarray(jaxfil.velocity_field(state, jnp.asarray(pts), ETA))[:, :2]
+        _CLEAN[frequency] = u.reshape(GX.shape + (2,))
+    return _CLEAN[frequency]
+
+
+def _frames(frequency, seed, noise):
+    """(average, per-frame stack): F frames of model + box-smoothed noise (sd ``noise`` of the
+    largest velocity per frame and node)."""
+    clean = _clean(frequency)
+    sd = noise * np.abs(clean).max()
+    rng = np.random.default_rng(seed)
+    white = rng.normal(size=(N_FRAMES, 2) + GX.shape)
+    smooth = ndimage.uniform_filter(white, size=(1, 1, 3, 3), mode="wrap") * 3.0  # unit sd
+    u = clean[..., 0][None] + sd * smooth[:, 0]
+    v = clean[..., 1][None] + sd * smooth[:, 1]
+    stack = (N_FRAMES,) + GX.shape
+    frames = piv.VectorField(x=np.broadcast_to(GX, stack), y=np.broadcast_to(GY, stack), u=u, v=v,
+                             count=np.ones(stack, dtype=int), unit="m")
+    se = np.stack([u.std(0, ddof=1), v.std(0, ddof=1)]) / np.sqrt(N_FRAMES)
+    avg = piv.VectorField(x=GX, y=GY, u=u.mean(0), v=v.mean(0), stderr=se,
+                          count=np.full(GX.shape, N_FRAMES), unit="m")
+    return avg, frames
+
+
+def _fit(avg, frequency, **kw):
+    return inverse.fit([avg], START, FIELD, [frequency], ETA, free=FREE,
+                       initial={"height": [HEIGHTS[frequency] * 1.1]}, **kw)
+
+
+TRUTH = {"height": HEIGHTS[3.0], "bending_modulus": A_TRUE, "magnetization": M_TRUE}
+
+
+def _calibration(n_seeds, noise=0.02):
+    """z = (estimate - truth) / SE per seed and parameter, frames and independent SEs, and the
+    fits."""
+    z_frames, z_indep, fits = [], [], []
+    for seed in range(n_seeds):
+        avg, frames = _frames(3.0, 100 + seed, noise)
+        res = _fit(avg, 3.0, frames=[frames])
+        assert res.converged, res.message
+        assert res.covariance_method == "frames"
+        se_ind = res.frame_correlation["stderr_independent"]
+        for k, (name, truth) in enumerate(TRUTH.items()):
+            est = float(np.ravel(res.params[name])[0])
+            z_frames.append((est - truth) / float(np.ravel(res.stderr[name])[0]))
+            z_indep.append((est - truth) / float(se_ind[res.names.index(res.table.names[k])]))
+        fits.append(res)
+    return np.asarray(z_frames), np.asarray(z_indep), fits
+
+
+@pytest.fixture(scope="module")
+def calibration():
+    return _calibration(24)
+
+
+def test_frames_covariance_is_calibrated_and_independent_is_not(calibration):
+    z_frames, z_indep, fits = calibration
+    cover_f, cover_i = np.mean(np.abs(z_frames) <= 2), np.mean(np.abs(z_indep) <= 2)
+    rms_f, rms_i = np.sqrt(np.mean(z_frames**2)), np.sqrt(np.mean(z_indep**2))
+    print(f"\nframes: 2-SE coverage {cover_f:.2f}, z rms {rms_f:.2f}; independent: "
+          f"{cover_i:.2f}, {rms_i:.2f} over {len(z_frames)} estimates; band "
+          f"{fits[0].frame_correlation['band']:g}, rho(1) {fits[0].frame_correlation['rho'][0][1]:.2f}")
+    # 72 estimates (24 seeds x 3): the sd of a calibrated coverage is 0.026, of the rms ~0.09;
+    # the bands are about 4 sd wide, and the independent SEs are ~3x too small (sum of the
+    # box-filter correlations 9), far outside them.
+    assert cover_f >= 0.85 and 0.7 <= rms_f <= 1.35
+    assert cover_i <= 0.75 and rms_i >= 1.8
+    # the measured neighbour correlation is that of the 3 x 3 box (2/3 along an axis, 4/9 on
+    # the diagonal, pooled at lag 1) and the band covers the box's reach
+    rho1 = fits[0].frame_correlation["rho"][0][1]
+    assert 0.45 < rho1 < 0.7
+    assert fits[0].frame_correlation["band"] >= 3
+
+
+def test_propagate_matches_finite_differences_and_the_spread(calibration):
+    _, _, fits = calibration
+
+    def step_out(p):  # rigid-rod step-out frequency 12 M B / (2 pi zeta_perp L^2), Hz
+        _, zperp = jaxfil.drag_coefficients(L, RADIUS, p["height"][0], p["viscosity"])
+        return 12 * p["magnetization"] * p["field"] / (2 * jnp.pi * zperp * L**2)
+
+    res = fits[0]
+    value, se = inverse.propagate(res, step_out)
+    # finite differences of fn in the free components, with the fit's covariance
+    names = res.names
+    x0 = np.array([np.ravel(res.params[n.split("[")[0]])[0] for n in names])
+
+    def f_of(x):
+        p = dict(res.params)
+        p["height"] = np.array([x[0]])
+        p["bending_modulus"], p["magnetization"] = x[1], x[2]
+        return float(step_out({k: jnp.asarray(v) for k, v in p.items()}))
+
+    grad = np.zeros(3)
+    for k in range(3):
+        dx = np.zeros(3)
+        dx[k] = 1e-5 * x0[k]
+        grad[k] = (f_of(x0 + dx) - f_of(x0 - dx)) / (2 * dx[k])
+    se_fd = np.sqrt(grad @ res.covariance @ grad)
+    assert float(value) == pytest.approx(f_of(x0), rel=1e-12)
+    assert float(se) == pytest.approx(se_fd, rel=1e-5)
+    # and against the spread of fn over the seeds (24 seeds: the sd's own sd is ~15 %)
+    values = np.array([float(inverse.propagate(r, step_out)[0]) for r in fits])
+    ses = np.array([float(inverse.propagate(r, step_out)[1]) for r in fits])
+    ratio = np.std(values, ddof=1) / np.mean(ses)
+    print(f"\nstep-out frequency: spread over seeds / propagated SE = {ratio:.2f}")
+    assert 0.6 < ratio < 1.5
+    with pytest.raises(ValueError, match="held"):
+        inverse.propagate(res, step_out, held="ignore")
+    with pytest.raises(ValueError, match="fn"):
+        inverse.propagate(res, 3.0)
+
+
+def _noisy_one_hz(seed):
+    # an average with ~10 % noise per node (30x what determines A to 20 % in
+    # test_inverse_fit): A is no longer determined at 1 Hz
+    return _frames(1.0, 500 + seed, 0.4)
+
+
+def test_undetermined_bending_modulus_is_held_and_bounded():
+    n_seeds, inside = 2, []
+    for seed in range(n_seeds):
+        avg, frames = _noisy_one_hz(seed)
+        res = _fit(avg, 1.0, frames=[frames])
+        assert res.determined["bending_modulus"] is False
+        assert bool(res.determined["height"][0]) and res.determined["magnetization"]
+        assert res.converged, res.message
+        assert "not determined" in res.message
+        assert np.isinf(res.stderr["bending_modulus"])
+        for name in ("height", "magnetization"):
+            truth = HEIGHTS[1.0] if name == "height" else M_TRUE
+            est, se = np.ravel(res.params[name])[0], np.ravel(res.stderr[name])[0]
+            assert abs(est - truth) <= 2 * se, (name, est, truth, se)
+        lo, hi = res.profile_ci["bending_modulus"]
+        assert lo is None or hi is None  # one-sided: the data bound A on one side only
+        inside.append((lo is None or lo <= A_TRUE) and (hi is None or A_TRUE <= hi))
+        assert "profile likelihood" in str(res)
+    assert all(inside)
+
+
+def test_prior_on_the_bending_modulus():
+    avg, _ = _noisy_one_hz(0)
+    prior_value = A_TRUE * np.exp(0.1 * np.random.default_rng(3).normal())
+    res = _fit(avg, 1.0, priors={"bending_modulus": (prior_value, 0.1)})
+    assert res.converged, res.message
+    assert res.determined["bending_modulus"] is True
+    assert res.priors == {"bending_modulus": (prior_value, 0.1)}
+    est, se = res.params["bending_modulus"], res.stderr["bending_modulus"]
+    assert abs(est - A_TRUE) <= 2 * se
+    assert se <= 0.1 * est * 1.02  # no worse than the prior (delta-method SE of a log-normal)
+    assert "constrained by priors" in str(res)
+
+
+def test_bad_input_names_the_argument():
+    avg, frames = _frames(3.0, 0, 0.02)
+    with pytest.raises(ValueError, match="priors: unknown parameter 'stiffness'"):
+        _fit(avg, 3.0, priors={"stiffness": (1.0, 0.1)})
+    with pytest.raises(ValueError, match="priors: 'viscosity' is not free"):
+        _fit(avg, 3.0, priors={"viscosity": (1e-3, 0.1)})
+    with pytest.raises(ValueError, match="relative_sd must be positive"):
+        _fit(avg, 3.0, priors={"bending_modulus": (A_TRUE, 0.0)})
+    with pytest.raises(ValueError, match="value must be positive"):
+        _fit(avg, 3.0, priors={"magnetization": (-1.0, 0.1)})
+    with pytest.raises(ValueError, match="covariance='frames' needs frames"):
+        _fit(avg, 3.0, covariance="frames")
+    with pytest.raises(ValueError, match="covariance must be one of"):
+        _fit(avg, 3.0, covariance="bootstrap")
+    with pytest.raises(ValueError, match=r"frames\[0\] has no per-frame counts"):
+        _fit(avg, 3.0, frames=[frames.replace(count=None)])
+    with pytest.raises(ValueError, match=r"frames\[0\] must have shape"):
+        _fit(avg, 3.0, frames=[frames.replace(u=frames.u[:, :5], v=frames.v[:, :5],
+                                              x=frames.x[:, :5], y=frames.y[:, :5],
+                                              count=frames.count[:, :5])])
+    with pytest.raises(ValueError, match="undetermined must be"):
+        _fit(avg, 3.0, undetermined="drop")
