@@ -212,3 +212,96 @@ def test_bad_input_names_the_argument():
                                               count=frames.count[:, :5])])
     with pytest.raises(ValueError, match="undetermined must be"):
         _fit(avg, 3.0, undetermined="drop")
+
+
+def _image_level_case(seed, frequency=3.0):
+    """The quick demo's pipeline for one frequency and seed (synthetic images -> PIV ->
+    co-rotating average with its per-frame stack), as jaxfil._demo runs it."""
+    from jaxfil import _demo as demo
+
+    imaging, settings, n_seg, _ = demo.demo_settings(True)
+    params = dict(demo.FILAMENT_0)
+    height = dict(zip(demo.DEMO_FREQUENCIES, demo.DEMO_HEIGHTS))[frequency]
+    fil = jaxfil.Filament(params["length"], params["radius"], params["bending_modulus"],
+                          params["magnetization"], n_segments=n_seg)
+    state = jaxfil.steady_state(fil, params["field"], frequency, height, params["viscosity"])
+    seq = demo.synthesize(state, frequency, imaging, seed, params["length"])
+    res = demo.piv_stage(seq.frames, times=seq.times, settings=settings, progress=False)
+    window = np.atleast_1d(settings.window)[-1]
+    extent = settings.grid * np.floor((min(imaging.shape) / 2 - window / 2) / settings.grid)
+    # the mid-exposure angle, as demo.average_stage corrects it (view from below)
+    angles = np.asarray(res["angles"]) + 0.5 * 360.0 * frequency * seq.dt
+    avg, frames = piv.corotating_average(res["fields"], angles, res["centres"],
+                                         grid=settings.grid, radius=settings.radius,
+                                         extent=extent, per_frame=True, out_unit="m",
+                                         pixel_size=imaging.pixel_size, dt=seq.dt,
+                                         view=imaging.view)
+    # nodes next to the filament are left out, as the demo's fit stage does
+    staged = demo.average_stage(res["fields"], res["angles"], res["centres"],
+                                pixel_size=imaging.pixel_size, dt=seq.dt, view=imaging.view,
+                                frequency=frequency, settings=settings, extent=extent,
+                                footprint=res["footprint"])
+    avg, _ = demo.exclude_near_filament(avg, staged["distance"],
+                                        demo.near_cutoff(settings.window, imaging.pixel_size))
+    return avg, frames, dict(params=params, height=height, n_segments=n_seg,
+                             window=window * imaging.pixel_size,
+                             averaging_radius=settings.radius * imaging.pixel_size)
+
+
+@pytest.mark.slow
+def test_image_level_calibration_over_seeds():
+    """>= 40 seeds of the quick demo's 3 Hz case: 2-SE coverage and z rms of (h, A, M) with
+    the frames covariance (120 estimates: the sd of a calibrated coverage is 0.02, of the rms
+    0.065; the bands are 2 sd)."""
+    z = {name: [] for name in ("height", "bending_modulus", "magnetization")}
+    for seed in range(40):
+        avg, frames, case = _image_level_case(seed)
+        p = case["params"]
+        fil = jaxfil.Filament(p["length"], p["radius"], 2 * p["bending_modulus"],
+                              0.6 * p["magnetization"], n_segments=case["n_segments"])
+        res = inverse.fit([avg], fil, p["field"], [3.0], p["viscosity"],
+                          free=tuple(z), frames=[frames], window=case["window"],
+                          averaging_radius=case["averaging_radius"], window_order=2)
+        truth = {"height": case["height"], "bending_modulus": p["bending_modulus"],
+                 "magnetization": p["magnetization"]}
+        for name in z:
+            if np.all(res.determined[name]):
+                est, se = np.ravel(res.params[name])[0], np.ravel(res.stderr[name])[0]
+                z[name].append((est - truth[name]) / se)
+    for name, values in z.items():
+        v = np.asarray(values)
+        print(f"\n{name}: {len(v)} determined, coverage {np.mean(np.abs(v) <= 2):.3f}, "
+              f"z mean {v.mean():+.2f} rms {np.sqrt(np.mean(v**2)):.2f}")
+    pooled = np.concatenate([np.asarray(v) for v in z.values()])
+    assert len(pooled) >= 100
+    assert abs(np.mean(np.abs(pooled) <= 2) - 0.95) <= 0.04
+    assert abs(np.sqrt(np.mean(pooled**2)) - 1.0) <= 0.15
+
+
+@pytest.mark.slow
+def test_point_level_calibration_many_seeds():
+    """The default suite's point-level check with 100 seeds (300 estimates: bands of 2 sd)."""
+    z_frames, z_indep, _ = _calibration(100)
+    cover = np.mean(np.abs(z_frames) <= 2)
+    rms = np.sqrt(np.mean(z_frames**2))
+    print(f"\nframes: coverage {cover:.3f}, z rms {rms:.2f}; independent: coverage "
+          f"{np.mean(np.abs(z_indep) <= 2):.3f}, rms {np.sqrt(np.mean(z_indep**2)):.2f}")
+    assert abs(cover - 0.95) <= 0.03 and abs(rms - 1.0) <= 0.1
+
+
+@pytest.mark.slow
+def test_undetermined_profile_interval_over_seeds():
+    """The true A lies in the profile interval in >= 90 % of 20 seeds."""
+    inside = []
+    for seed in range(20):
+        avg, frames = _noisy_one_hz(100 + seed)
+        res = _fit(avg, 1.0, frames=[frames])
+        assert res.converged, res.message
+        if res.determined["bending_modulus"]:
+            est, se = res.params["bending_modulus"], res.stderr["bending_modulus"]
+            inside.append(abs(est - A_TRUE) <= 2 * se)
+            continue
+        lo, hi = res.profile_ci["bending_modulus"]
+        inside.append((lo is None or lo <= A_TRUE) and (hi is None or A_TRUE <= hi))
+    print(f"\ntrue A inside the interval in {np.mean(inside):.2f} of {len(inside)} seeds")
+    assert np.mean(inside) >= 0.9
