@@ -606,11 +606,12 @@ def fit(avgs, fil, field=3.44e-3, frequencies=(1.0,), viscosity=1e-3, *, free=DE
     weak = weak_components(result.identifiability) if int(out.code) != 3 else []
     scale = _profile_scale(result, weak)
     if undetermined == "hold" and weak:
-        problem, out, profile_ci = _hold_weak(out, prep, weak, float(profile_span),
-                                              int(profile_points), confidence, absolute_sigma,
-                                              scale)
+        problem, out, profile_ci, profiles = _hold_weak(
+            out, prep, weak, float(profile_span), int(profile_points), confidence,
+            absolute_sigma, scale)
         result = _assemble(out, problem, *args, identifiability=result.identifiability,
                            held=weak, profile_ci=profile_ci, **common)
+        result = _replace(result, profiles=profiles)
     result.context["profile_scale"] = scale
     if profile is not None:
         kwargs = {"name": profile} if isinstance(profile, str) else dict(profile)
@@ -702,8 +703,9 @@ def _profile_scale(result, weak) -> float:
 def _hold_weak(out, prep: Prepared, weak, span, n_points, confidence, absolute_sigma, scale):
     """Hold the undetermined components, each at the best point of its profile likelihood.
 
-    **Returns:** ``(problem, outcome, profile_ci)``: the problem with them held, the fit of the
-    others there, and per held component ``(lower, upper)`` (SI, None on an open side).
+    **Returns:** ``(problem, outcome, profile_ci, profiles)``: the problem with them held, the
+    fit of the others there, per held component ``(lower, upper)`` (SI, None on an open side)
+    and its :class:`ProfileLikelihood`.
     """
     problem, model, options = prep.problem, prep.model, prep.options
     free_index = np.asarray(model.free_index, dtype=int)
@@ -717,7 +719,7 @@ def _hold_weak(out, prep: Prepared, weak, span, n_points, confidence, absolute_s
     problem = eqx.tree_at(lambda p: p.hold, problem, hold)
     grid = np.linspace(-span, span, max(int(n_points), 3))
     grid = np.unique(np.concatenate([grid, [0.0]]))
-    best, profile_ci = None, {}
+    best, profile_ci, profiles = None, {}, {}
     for j in weak:
         full_j = int(free_index[j])
         centre = float(np.asarray(problem.theta_fixed)[full_j])
@@ -741,7 +743,13 @@ def _hold_weak(out, prep: Prepared, weak, span, n_points, confidence, absolute_s
         if tr.kind[full_j] == KIND_UPPER:  # a decreasing map: the ends swap
             ends = ends[::-1]
         profile_ci[names[j]] = tuple(ends)
-    return problem, best, profile_ci
+        values = np.asarray([float(tr.to_value(jnp.asarray(problem.theta_fixed).at[full_j].set(t))
+                                   [full_j]) for t in centre + grid])
+        profiles[names[j]] = ProfileLikelihood(
+            names[j], values, chi2, delta, conv, q,
+            tuple(-np.inf if e is None and i == 0 else np.inf if e is None else e
+                  for i, e in enumerate(ends)), confidence)
+    return problem, best, profile_ci, profiles
 
 
 def _replace(result, **changes):

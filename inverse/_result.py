@@ -29,6 +29,13 @@ def _bound_text(lower, upper, confidence) -> str:
     return f"in [{lower:.3g}, {upper:.3g}] at {pct} (profile likelihood)"
 
 
+def _profile_group(pr) -> dict:
+    return {"values": pr.values, "chi2": pr.chi2, "delta": pr.delta,
+            "converged": pr.converged.astype(np.int8),
+            "attrs": {"name": pr.name, "threshold": pr.threshold, "ci_lower": pr.ci[0],
+                      "ci_upper": pr.ci[1], "confidence": pr.confidence}}
+
+
 @dataclasses.dataclass(frozen=True)
 class ParameterTable:
     """A ``NonlinearModelFit``-style parameter table (one row per free parameter component).
@@ -128,6 +135,8 @@ class FitResult:
       information; it is then held (stderr inf) and bounded by `profile_ci`.
     - `profile_ci`: ``{component: (lower, upper)}`` profile-likelihood intervals at
       `confidence` (SI; None on an open side: ``(None, 3e-21)`` reads "below 3e-21").
+    - `profiles`: ``{component: ProfileLikelihood}`` of the held (undetermined) components, for
+      plots (``values`` against ``delta``, ``threshold``).
     - `priors`: ``{name: (value, relative_sd)}`` of the parameters constrained by priors.
     - `frame_correlation`: with ``covariance_method="frames"``, the measured pooled correlation
       of the per-frame deviations per field (``lags`` in grid spacings, ``rho``, ``spacing`` m,
@@ -170,6 +179,7 @@ class FitResult:
     profile_ci: dict = dataclasses.field(default_factory=dict)
     priors: dict = dataclasses.field(default_factory=dict)
     frame_correlation: dict | None = None
+    profiles: dict = dataclasses.field(default_factory=dict)
     context: Any = dataclasses.field(default=None, repr=False, compare=False)
 
     def __str__(self) -> str:
@@ -269,10 +279,7 @@ class FitResult:
                 "model_v": mod.v, "units": {"x": "m", "y": "m", "u": "m/s", "v": "m/s",
                                             "model_u": "m/s", "model_v": "m/s"}}
         if self.profile is not None:
-            pr = self.profile
-            fit["profile"] = {"values": pr.values, "chi2": pr.chi2, "delta": pr.delta,
-                              "converged": pr.converged.astype(np.int8),
-                              "attrs": {"name": pr.name, "threshold": pr.threshold,
-                                        "ci_lower": pr.ci[0], "ci_upper": pr.ci[1],
-                                        "confidence": pr.confidence}}
+            fit["profile"] = _profile_group(self.profile)
+        if self.profiles:
+            fit["profiles"] = {name: _profile_group(pr) for name, pr in self.profiles.items()}
         return {"fit": fit}

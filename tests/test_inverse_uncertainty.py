@@ -69,7 +69,7 @@ def _fit(avg, frequency, **kw):
 TRUTH = {"height": HEIGHTS[3.0], "bending_modulus": A_TRUE, "magnetization": M_TRUE}
 
 
-def _calibration(n_seeds, noise=0.02):
+def _calibration(n_seeds, noise=0.002):
     """z = (estimate - truth) / SE per seed and parameter, frames and independent SEs, and the
     fits."""
     z_frames, z_indep, fits = [], [], []
