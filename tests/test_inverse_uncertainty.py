@@ -216,36 +216,29 @@ def test_bad_input_names_the_argument():
 
 def _image_level_case(seed, frequency=3.0):
     """The quick demo's pipeline for one frequency and seed (synthetic images -> PIV ->
-    co-rotating average with its per-frame stack), as jaxfil._demo runs it."""
-    from jaxfil import _demo as demo
+    co-rotating average with its per-frame stack), as jaxfil.app.run_demo runs it."""
+    from jaxfil import app
 
-    imaging, settings, n_seg, _ = demo.demo_settings(True)
-    params = dict(demo.FILAMENT_0)
-    height = dict(zip(demo.DEMO_FREQUENCIES, demo.DEMO_HEIGHTS))[frequency]
+    imaging, settings, n_seg, _ = app.demo_settings(True)
+    params = dict(app.FILAMENT_0)
+    height = dict(zip(app.DEMO_FREQUENCIES, app.DEMO_HEIGHTS))[frequency]
     fil = jaxfil.Filament(params["length"], params["radius"], params["bending_modulus"],
                           params["magnetization"], n_segments=n_seg)
     state = jaxfil.steady_state(fil, params["field"], frequency, height, params["viscosity"])
-    seq = demo.synthesize(state, frequency, imaging, seed, params["length"])
-    res = demo.piv_stage(seq.frames, times=seq.times, settings=settings, progress=False)
+    seq = app.synthesize(state, frequency, imaging, seed, params["length"])
+    res = app.piv_stage(seq.frames, times=seq.times, settings=settings, progress=False)
     window = np.atleast_1d(settings.window)[-1]
     extent = settings.grid * np.floor((min(imaging.shape) / 2 - window / 2) / settings.grid)
-    # the mid-exposure angle, as demo.average_stage corrects it (view from below)
-    angles = np.asarray(res["angles"]) + 0.5 * 360.0 * frequency * seq.dt
-    avg, frames = piv.corotating_average(res["fields"], angles, res["centres"],
-                                         grid=settings.grid, radius=settings.radius,
-                                         extent=extent, per_frame=True, out_unit="m",
-                                         pixel_size=imaging.pixel_size, dt=seq.dt,
-                                         view=imaging.view)
+    staged = app.average_stage(res["fields"], res["angles"], res["centres"],
+                               pixel_size=imaging.pixel_size, dt=seq.dt, view=imaging.view,
+                               frequency=frequency, settings=settings, extent=extent,
+                               footprint=res["footprint"])
     # nodes next to the filament are left out, as the demo's fit stage does
-    staged = demo.average_stage(res["fields"], res["angles"], res["centres"],
-                                pixel_size=imaging.pixel_size, dt=seq.dt, view=imaging.view,
-                                frequency=frequency, settings=settings, extent=extent,
-                                footprint=res["footprint"])
-    avg, _ = demo.exclude_near_filament(avg, staged["distance"],
-                                        demo.near_cutoff(settings.window, imaging.pixel_size))
-    return avg, frames, dict(params=params, height=height, n_segments=n_seg,
-                             window=window * imaging.pixel_size,
-                             averaging_radius=settings.radius * imaging.pixel_size)
+    avg, _ = app.exclude_near_filament(staged["average"], staged["distance"],
+                                       app.near_cutoff(settings.window, imaging.pixel_size))
+    return avg, staged["frames"], dict(params=params, height=height, n_segments=n_seg,
+                                       window=window * imaging.pixel_size,
+                                       averaging_radius=settings.radius * imaging.pixel_size)
 
 
 @pytest.mark.slow

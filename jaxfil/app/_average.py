@@ -29,6 +29,9 @@ SCHEMA = {
                        meaning="line integrals on circles about the centre of rotation"),
     "filament": Group({"distance": "m"}, optional=True,
                       meaning="each /average node's distance to the filament's footprint"),
+    "frames": Group({"x": "m", "y": "m", "u": "m/s", "v": "m/s", "count": "1"}, optional=True,
+                    meaning="each frame's contribution to each node (n_frames, ny, nx), for the "
+                            "correlation-aware standard errors of the fit"),
 }
 
 
@@ -64,7 +67,9 @@ def average_stage(fields, angles, centres, *, pixel_size, dt, view="below", freq
       gives each node's distance to the filament.
 
     **Returns:** dict with ``average_px``, ``average`` (m, m/s, co-rotating frame with the centre of
-    rotation at the origin and the mid-part along +x), with radii ``radii``, ``circulation``,
+    rotation at the origin and the mid-part along +x), ``frames`` (the per-frame stack of
+    ``piv.corotating_average(..., per_frame=True)`` in m, for ``inverse.fit(frames=...)``),
+    with radii ``radii``, ``circulation``,
     ``flux`` (m^2/s), and with a footprint ``distance`` (m, per node, to the nearest filament
     pixel).
     """
@@ -76,10 +81,12 @@ def average_stage(fields, angles, centres, *, pixel_size, dt, view="below", freq
         # from below, a shrinking one from above.
         sense = 1.0 if view == "below" else -1.0
         angles = angles + sense * 0.5 * 360.0 * float(frequency) * float(dt)
-    avg_px = piv.corotating_average(fields, angles, centres, grid=settings.grid,
-                                    radius=settings.radius, extent=extent)
+    avg_px, frames_px = piv.corotating_average(fields, angles, centres, grid=settings.grid,
+                                               radius=settings.radius, extent=extent,
+                                               per_frame=True)
     avg = piv.to_physical(avg_px, pixel_size=pixel_size, dt=dt, view=view)
-    out = {"average_px": avg_px, "average": avg}
+    frames = piv.to_physical(frames_px, pixel_size=pixel_size, dt=dt, view=view)
+    out = {"average_px": avg_px, "average": avg, "frames": frames}
     if radii is None and length is not None:
         # Circles must stay 1.5 grid spacings inside the averaged field to be sampled everywhere.
         reach = min(np.nanmax(np.abs(avg.x)), np.nanmax(np.abs(avg.y)))
@@ -98,8 +105,10 @@ def average_stage(fields, angles, centres, *, pixel_size, dt, view="below", freq
 
 def write_average(path, result, params):
     """``/average`` (m), ``/average_px``, ``/integrals`` and ``/filament`` (:data:`SCHEMA`)."""
-    piv.save(path, {"average": result["average"], "average_px": result["average_px"]},
-             params=params)
+    stages = {"average": result["average"], "average_px": result["average_px"]}
+    if result.get("frames") is not None:
+        stages["frames"] = result["frames"]
+    piv.save(path, stages, params=params)
     if "radii" in result:
         integrals = group_content(
             SCHEMA, "integrals", {k: result[k] for k in ("radii", "circulation", "flux")},
@@ -116,12 +125,14 @@ def write_average(path, result, params):
 
 def read_average(path):
     """``(average, info, params)`` of an average file: the field in metres, ``info`` with the
-    ``integrals`` group (or None) and the nodes' ``distance`` to the filament (m, or None)."""
+    ``integrals`` group (or None), the nodes' ``distance`` to the filament (m, or None) and the
+    per-frame stack ``frames`` (or None, in files written before it existed)."""
     groups, params = read_hdf5(path, required=required(SCHEMA))
     avg = piv.load(path, group="average")
     if avg.unit != "m":
         raise ValueError(f"{path}: /average is in {avg.unit!r}; expected metres")
     info = {"integrals": groups.get("integrals"),
-            "distance": groups["filament"]["distance"] if "filament" in groups else None}
+            "distance": groups["filament"]["distance"] if "filament" in groups else None,
+            "frames": piv.load(path, group="frames") if "frames" in groups else None}
     return avg, info, params
 

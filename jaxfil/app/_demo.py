@@ -112,7 +112,7 @@ def run_demo(out_dir="jaxfil-demo", *, quick=False, seed=0, progress=True,
              "attrs": {"imaging": json.dumps(dataclasses.asdict(imaging)),
                        "piv": json.dumps(dataclasses.asdict(settings)), "seed": int(seed),
                        "quick": bool(quick)}}
-    averages, distances = [], []
+    averages, distances, frame_stacks = [], [], []
     # One co-rotating grid for every frequency: the largest that the image covers at any angle.
     window = np.atleast_1d(settings.window)[-1]
     extent = settings.grid * np.floor((min(imaging.shape) / 2 - window / 2) / settings.grid)
@@ -151,6 +151,7 @@ def run_demo(out_dir="jaxfil-demo", *, quick=False, seed=0, progress=True,
         avg_path = write_average(os.path.join(out_dir, f"average_{name}.h5"), avg, case_params)
         averages.append(avg["average"])
         distances.append(avg["distance"])
+        frame_stacks.append(avg["frames"])
         done(f"average {name}", f"{avg['average'].shape} co-rotating grid -> {avg_path}")
     write_hdf5(os.path.join(out_dir, "truth.h5"), {"truth": truth}, params=params)
 
@@ -167,7 +168,8 @@ def run_demo(out_dir="jaxfil-demo", *, quick=False, seed=0, progress=True,
                                                                         imaging.pixel_size),
                            window=window * imaging.pixel_size,
                            averaging_radius=settings.radius * imaging.pixel_size,
-                           window_order=fit_options["window_order"], progress=progress)
+                           window_order=fit_options["window_order"], frames=frame_stacks,
+                           progress=progress)
         fit_path = write_fit(os.path.join(out_dir, "fit.h5"), result, params)
         done("fit", f"height fit and joint fit -> {fit_path}")
     except StageMissing as err:

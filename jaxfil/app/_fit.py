@@ -112,7 +112,7 @@ def height_lines(avg, length):
 def fit_stage(averages: Sequence, frequencies: Sequence[float], *, params, n_segments=80,
               free=None, initial=None, joint=True, depth_of_correlation=None, distances=None,
               near_cutoff=None, window=None, averaging_radius=None, window_order=2,
-              progress=True):
+              frames=None, priors=None, progress=True):
     """Height fit per frequency and the joint (h, A, M) fit, with the fitted model's shapes.
 
     **Arguments:**
@@ -135,6 +135,10 @@ def fit_stage(averages: Sequence, frequencies: Sequence[float], *, params, n_seg
       (m) the co-rotating average's radius: the joint fit's model is averaged over them
       (``inverse.fit``'s ``window``, ``averaging_radius``) by a `window_order` x `window_order`
       Gauss-Legendre rule; None for both: the model at the nodes.
+    - `frames`: per field, its per-frame stack (``average_stage``'s ``frames``): the joint
+      fit's standard errors are then correlation-aware (``covariance_method="frames"``); None,
+      or a None entry: the independent-vector covariance.
+    - `priors`: ``inverse.fit``'s priors, ``{name: (value, relative_sd)}``.
     - `progress`: show progress bars.
 
     **Returns:** dict with ``frequencies``, ``height`` (one :class:`inverse.FitResult` per
@@ -184,6 +188,10 @@ def fit_stage(averages: Sequence, frequencies: Sequence[float], *, params, n_seg
         if windowed:
             kwargs.update(window=window, averaging_radius=averaging_radius,
                           window_order=int(window_order))
+        if frames is not None and all(fr is not None for fr in frames):
+            kwargs["frames"] = list(frames)
+        if priors:
+            kwargs["priors"] = dict(priors)
         bar = progress_bar(desc="joint fit (h, A, M)", total=1, enabled=progress)
         out["joint"] = fit(data, fil, field=params["field"], frequencies=freqs,
                            viscosity=params["viscosity"], initial={"height": heights0},

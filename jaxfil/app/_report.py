@@ -43,6 +43,36 @@ def _fit_estimate(group, name):
     return value, se
 
 
+def _not_determined(joint):
+    """Free components of a stored joint fit that the data do not determine."""
+    if joint is None:
+        return []
+    return json_list(joint["attrs"].get("not_determined"))
+
+
+def _profile_interval(joint, component):
+    """``(lower, upper)`` (None on an open side) of a held component, from the stored fit."""
+    ends = (joint.get("profile_ci") or {}).get("attrs", {}).get(component)
+    if ends is None:
+        return None
+    lo, hi = (float(e) for e in np.ravel(ends)[:2])
+    return (lo if np.isfinite(lo) else None, hi if np.isfinite(hi) else None)
+
+
+def _bound(interval, scale=1.0):
+    """A profile-likelihood interval in words for the summary table."""
+    if interval is None:
+        return "not determined"
+    lo, hi = interval
+    if lo is None and hi is None:
+        return "not determined (unbounded)"
+    if lo is None:
+        return f"< {hi / scale:.3g} (profile)"
+    if hi is None:
+        return f"> {lo / scale:.3g} (profile)"
+    return f"[{lo / scale:.3g}, {hi / scale:.3g}] (profile)"
+
+
 def report_stage(folder, out_dir=None, *, extra_lines=()):
     """Figures and ``summary.md`` from the result files in ``folder``.
 
@@ -138,6 +168,16 @@ def report_stage(folder, out_dir=None, *, extra_lines=()):
         save(plot.plot_height_vs_frequency(freqs, estimates,
                                            true=None if truth is None else truth["heights"]),
              "height_vs_frequency.png")
+        joint = fit.get("joint")
+        for component, pr in sorted(((joint or {}).get("profiles") or {}).items()):
+            base = component.split("[")[0]
+            unit = str(((joint.get("params") or {}).get("units") or {}).get(base, ""))
+            save(plot.plot_profile_likelihood(
+                pr["values"], pr["delta"], float(pr["attrs"]["threshold"]), name=component,
+                unit=unit, interval=(float(pr["attrs"]["ci_lower"]),
+                                     float(pr["attrs"]["ci_upper"])),
+                title=f"{component}: not determined; profile likelihood"),
+                f"profile_{base}{component[len(base):].strip('[]')}.png")
     if sim_groups is not None:
         sim = sim_groups["simulation"]
         simulation_figures(out_dir, sim, params)
@@ -204,9 +244,18 @@ def summary_text(fit, truth, params, averages, figures, extra_lines=()):
         freqs = np.asarray(fit["frequencies"], float)
         th = None if truth is None else np.asarray(truth["heights"], float)
         joint = fit.get("joint")
+        held = _not_determined(joint)
+        method = "" if joint is None else str(joint["attrs"].get("covariance_method",
+                                                                   "independent"))
+        method_text = {"frames": "correlation-aware, measured from the frames' deviations",
+                       "independent": "every averaged vector independent"}.get(method, method)
         lines += ["## Fitted vs true parameters", "",
                   "Estimates ± one standard error; z = (estimate − truth) / SE; error = "
-                  "(estimate − truth) / truth.", "",
+                  "(estimate − truth) / truth."
+                  + (f" Joint-fit standard errors: {method} covariance ({method_text})."
+                     if joint is not None else "")
+                  + (" A parameter the data do not determine shows its profile-likelihood "
+                     "interval instead." if held else ""), "",
                   "| parameter | true | height fit (rod) | joint fit | z (rod) | z (joint) | "
                   "error (joint) |",
                   "|---|---|---|---|---|---|---|"]
@@ -223,9 +272,13 @@ def summary_text(fit, truth, params, averages, figures, extra_lines=()):
                 lower = float(g["attrs"].get("lower_bound", np.nan))
                 rod = f"unbounded (h > {lower * 1e6:.3g})"
                 unbounded.append(f"{f:g} Hz")
+            joint_text, joint_z = _fmt(jv, jsk, 1e-6), _zscore(jv, jsk, t)
+            if f"height[{k}]" in held:
+                joint_text = _bound(_profile_interval(joint, f"height[{k}]"), 1e-6)
+                joint_z = "—"
             lines.append(f"| h at {f:g} Hz (µm) | {_fmt(t, None, 1e-6)} | {rod} | "
-                         f"{_fmt(jv, jsk, 1e-6)} | {_zscore(h[0], se[0], t)} | "
-                         f"{_zscore(jv, jsk, t)} | {_relative(jv, t)} |")
+                         f"{joint_text} | {_zscore(h[0], se[0], t)} | "
+                         f"{joint_z} | {_relative(jv, t)} |")
         for name, unit in (("bending_modulus", "J m"), ("magnetization", "A m")):
             t = None if truth is None else float(truth[name])
             v, se = _fit_estimate(joint, name)
@@ -233,6 +286,14 @@ def summary_text(fit, truth, params, averages, figures, extra_lines=()):
             text = _fmt(v[0], se[0]) if (v is not None and fitted) else "not fitted"
             z = _zscore(v[0], se[0], t) if (v is not None and fitted) else "—"
             rel = _relative(v[0], t) if (v is not None and fitted) else "—"
+            if fitted and name in held:
+                interval = _profile_interval(joint, name)
+                text, z = _bound(interval), "—"
+                rel = "—"
+                if interval is not None and t is not None:
+                    inside = ((interval[0] is None or interval[0] <= t)
+                              and (interval[1] is None or t <= interval[1]))
+                    rel = "truth inside" if inside else "truth outside"
             lines.append(f"| {name} ({unit}) | {_fmt(t)} | — | {text} | — | {z} | {rel} |")
         lines.append("")
         if joint is not None:
@@ -242,6 +303,10 @@ def summary_text(fit, truth, params, averages, figures, extra_lines=()):
                       f"{a.get('dof')} degrees of freedom; free: "
                       f"{', '.join(json_list(a.get('free')))}; started from "
                       f"{fit['attrs'].get('start')}.", ""]
+            priors = json_list(a.get("priors"))
+            if priors:
+                lines += ["Constrained by priors (Gaussian on the log): " + "; ".join(priors)
+                          + ".", ""]
         else:
             lines += ["Joint fit: not run.", ""]
         cutoff = float(fit["attrs"].get("near_cutoff", np.nan))
@@ -274,9 +339,14 @@ def summary_text(fit, truth, params, averages, figures, extra_lines=()):
                 "undetermined"))
             if undetermined:
                 lines += ["Not determined by these data (Fisher information): "
-                          + "; ".join(undetermined) + ". The estimate along such a direction "
-                          "wanders to wherever the optimiser stops, and its standard error is "
-                          "correspondingly huge.", ""]
+                          + "; ".join(undetermined) + "."
+                          + (" " + ", ".join(held) + " held at the best point of the profile "
+                             "likelihood while the rest converged; the table gives the "
+                             "profile-likelihood interval (one-sided where the data bound it "
+                             "on one side only), the figures the profile." if held else
+                             " The estimate along such a direction wanders to wherever the "
+                             "optimiser stops, and its standard error is correspondingly "
+                             "huge."), ""]
     if averages:
         lines += ["## Averaged fields", "", "| frequency | vectors | max speed (µm/s) |",
                   "|---|---|---|"]

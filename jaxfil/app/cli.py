@@ -549,9 +549,11 @@ def _cmd_fit(args):
         raise UserError("no averaged fields given (outputs of 'jaxfil average')")
     params = _filament_params(args)
     averages, freqs, distances, cutoffs, file_params = [], [], [], [], []
+    frame_stacks = []
     for path in args.averages:
         avg, info, p = read_average(path)
         averages.append(avg)
+        frame_stacks.append(info.get("frames"))
         file_params.append(p)
         freqs.append(p.get("frequency"))
         distances.append(info["distance"])
@@ -598,7 +600,7 @@ def _cmd_fit(args):
             window_order=args.window_order)
     res = fit_stage(averages, freqs, params=params, n_segments=args.n_segments, free=free,
                     joint=not args.height_only, depth_of_correlation=args.depth_of_correlation,
-                    distances=distances, near_cutoff=cutoff, **window)
+                    distances=distances, near_cutoff=cutoff, frames=frame_stacks, **window)
     path = write_fit(args.out, res, dict(params, n_segments=args.n_segments,
                                          files=list(args.averages)))
     for f, r in zip(freqs, res["height"]):

@@ -35,6 +35,7 @@ from matplotlib.figure import Figure  # noqa: E402
 __all__ = [
     "plot_field", "plot_fields", "plot_model_vs_measured", "plot_rod_fields", "plot_height_fit",
     "plot_height_vs_frequency", "plot_line_integrals", "plot_tracer_paths", "plot_shapes",
+    "plot_profile_likelihood",
     "save_figure",
 ]
 
@@ -269,6 +270,38 @@ def plot_height_fit(lines: Sequence[dict], *, title=None):
     ax.axhline(0, color="0.7", lw=0.8)
     ax.set_xlabel("y (µm)")
     ax.set_ylabel("v_y (µm/s)")
+    ax.legend(fontsize=7)
+    if title:
+        ax.set_title(title, fontsize=10)
+    fig.tight_layout()
+    return fig
+
+
+def plot_profile_likelihood(values, delta, threshold, *, name, unit="", interval=None,
+                            title=None):
+    """Profile likelihood of one parameter: delta chi-square against its value (log axis for a
+    positive parameter), the chi-square threshold and the interval it gives.
+
+    **Arguments:**
+    - `values`: (n,) values the parameter was held at (SI); `delta`: (n,) scaled chi-square
+      differences (:class:`inverse.ProfileLikelihood`); `threshold`: the chi-square quantile.
+    - `name`, `unit`: for the axis label; `interval`: ``(lower, upper)``, NaN or None on an open
+      side; `title`: axes title.
+
+    **Returns:** the figure.
+    """
+    values, delta = np.asarray(values, float), np.asarray(delta, float)
+    order = np.argsort(values)
+    fig, ax = plt.subplots(figsize=(5.2, 3.6))
+    ax.plot(values[order], delta[order], "o-", color="C0", ms=4)
+    ax.axhline(threshold, color="C3", lw=1, ls="--", label=f"threshold {threshold:.3g}")
+    for end in (interval or ()):
+        if end is not None and np.isfinite(end):
+            ax.axvline(end, color="C3", lw=0.8, ls=":")
+    if np.all(values > 0):
+        ax.set_xscale("log")
+    ax.set_xlabel(f"{name} ({unit})" if unit else name)
+    ax.set_ylabel("Δχ² (profile)")
     ax.legend(fontsize=7)
     if title:
         ax.set_title(title, fontsize=10)
