@@ -96,9 +96,10 @@ def test_frames_covariance_is_calibrated_and_independent_is_not(calibration):
     z_frames, z_indep, fits = calibration
     cover_f, cover_i = np.mean(np.abs(z_frames) <= 2), np.mean(np.abs(z_indep) <= 2)
     rms_f, rms_i = np.sqrt(np.mean(z_frames**2)), np.sqrt(np.mean(z_indep**2))
+    record = fits[0].frame_correlation
     print(f"\nframes: 2-SE coverage {cover_f:.2f}, z rms {rms_f:.2f}; independent: "
           f"{cover_i:.2f}, {rms_i:.2f} over {len(z_frames)} estimates; band "
-          f"{fits[0].frame_correlation['band']:g}, rho(1) {fits[0].frame_correlation['rho'][0][1]:.2f}")
+          f"{record['band']:g}, rho(1) {record['rho'][0][1]:.2f}")
     # 72 estimates (24 seeds x 3): the sd of a calibrated coverage is 0.026, of the rms ~0.09;
     # the bands are about 4 sd wide, and the independent SEs are ~3x too small (sum of the
     # box-filter correlations 9), far outside them.
