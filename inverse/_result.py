@@ -85,8 +85,10 @@ class ProfileLikelihood:
     - `name`: the profiled parameter component.
     - `values`: (n,) values it was held at (SI).
     - `chi2`: (n,) minimised objective (sum of rho(r^2)) at each value.
-    - `delta`: (n,) ``(chi2 - chi2_min) / s^2``, asymptotically chi-square with one degree of
-      freedom.
+    - `delta`: (n,) ``c (chi2 - chi2_min) / s^2``, asymptotically chi-square with one degree of
+      freedom; ``c`` is 1 for the independent covariance and, for ``covariance_method="frames"``,
+      the median ratio of independent to correlation-aware variances of the determined
+      components (correlated errors carry less information than their chi-square says).
     - `converged`: (n,) whether each constrained fit converged.
     - `threshold`: the chi-square quantile at `confidence`.
     - `ci`: (lower, upper) where `delta` crosses `threshold` (linear interpolation); +-inf when the
