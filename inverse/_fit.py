@@ -513,7 +513,7 @@ def fit(avgs, fil, field=3.44e-3, frequencies=(1.0,), viscosity=1e-3, *, free=DE
         confidence: float = 0.95, profile=None, vectorize: bool = True,
         height_lines=(-0.25, 0.25), identifiability_threshold: float = 1.0,
         undetermined: str = "hold", profile_span: float = 6.0,
-        profile_points: int = 9) -> FitResult:
+        profile_points: int = 13) -> FitResult:
     """Fit per-frequency heights and shared bending modulus and magnetisation to averaged fields.
 
     **Arguments:**
@@ -580,7 +580,9 @@ def fit(avgs, fil, field=3.44e-3, frequencies=(1.0,), viscosity=1e-3, *, free=DE
       of its profile likelihood (`profile_points` values over +-`profile_span` in its fit
       coordinate, e.g. ln A, around the initial value) with the smallest chi-square; its
       standard error is then inf and ``result.profile_ci`` gives its (possibly one-sided)
-      profile-likelihood interval. ``"report"``: only say so (the earlier behaviour).
+      profile-likelihood interval. The covariance of the others adds the spread of their
+      re-fitted values over that interval (they are not known better than the held one
+      allows). ``"report"``: only say so (the earlier behaviour).
 
     **Returns:** a :class:`FitResult`. A failed inner solve never aborts the fit: the trial step
     is rejected; if the model cannot be evaluated at the initial values the result says so
@@ -606,11 +608,11 @@ def fit(avgs, fil, field=3.44e-3, frequencies=(1.0,), viscosity=1e-3, *, free=DE
     weak = weak_components(result.identifiability) if int(out.code) != 3 else []
     scale = _profile_scale(result, weak)
     if undetermined == "hold" and weak:
-        problem, out, profile_ci, profiles = _hold_weak(
+        problem, out, profile_ci, profiles, spread = _hold_weak(
             out, prep, weak, float(profile_span), int(profile_points), confidence,
             absolute_sigma, scale)
         result = _assemble(out, problem, *args, identifiability=result.identifiability,
-                           held=weak, profile_ci=profile_ci, **common)
+                           held=weak, profile_ci=profile_ci, spread=spread, **common)
         result = _replace(result, profiles=profiles)
     result.context["profile_scale"] = scale
     if profile is not None:
@@ -720,6 +722,7 @@ def _hold_weak(out, prep: Prepared, weak, span, n_points, confidence, absolute_s
     grid = np.linspace(-span, span, max(int(n_points), 3))
     grid = np.unique(np.concatenate([grid, [0.0]]))
     best, profile_ci, profiles = None, {}, {}
+    spread = np.zeros((len(free_index), len(free_index)))
     for j in weak:
         full_j = int(free_index[j])
         centre = float(np.asarray(problem.theta_fixed)[full_j])
@@ -743,13 +746,23 @@ def _hold_weak(out, prep: Prepared, weak, span, n_points, confidence, absolute_s
         if tr.kind[full_j] == KIND_UPPER:  # a decreasing map: the ends swap
             ends = ends[::-1]
         profile_ci[names[j]] = tuple(ends)
+        # Where the held component may lie (inside its profile interval) the others take other
+        # values: that spread is part of their uncertainty, not only the conditional covariance.
+        inside = [k for k in np.flatnonzero(ok & (delta <= q))]
+        if len(inside) >= 2:
+            est = np.stack([np.asarray(tr.to_value(full_theta(outs[k][0].theta, outs[k][1],
+                                                              model)))[free_index]
+                            for k in inside])
+            spread += np.cov(est.T, ddof=0)
         values = np.asarray([float(tr.to_value(jnp.asarray(problem.theta_fixed).at[full_j].set(t))
                                    [full_j]) for t in centre + grid])
         profiles[names[j]] = ProfileLikelihood(
             names[j], values, chi2, delta, conv, q,
             tuple(-np.inf if e is None and i == 0 else np.inf if e is None else e
                   for i, e in enumerate(ends)), confidence)
-    return problem, best, profile_ci, profiles
+    spread[np.asarray(weak)] = 0.0
+    spread[:, np.asarray(weak)] = 0.0
+    return problem, best, profile_ci, profiles, spread
 
 
 def _replace(result, **changes):
@@ -788,6 +801,24 @@ def _frames_meat(jac, n_fields, datas, frames):
     return meat, record
 
 
+def _with_spread(st, spread, bounds, confidence):
+    """Statistics whose covariance includes the spread of the estimates over the held
+    components' profile intervals (SI); symmetric intervals for the components it widens."""
+    cov = np.where(np.isfinite(st.covariance), st.covariance, 0.0) + spread
+    cov = np.where(np.isfinite(st.covariance), cov, st.covariance)
+    se = np.sqrt(np.abs(np.diag(cov)))
+    widened = np.diag(spread) > 0
+    q = sps.t.ppf(0.5 + confidence / 2.0, st.dof) if st.dof > 0 else np.inf
+    lo = np.where(widened, np.maximum(st.estimate - q * se, bounds[0]), st.ci_lower)
+    hi = np.where(widened, np.minimum(st.estimate + q * se, bounds[1]), st.ci_upper)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        corr = cov / np.sqrt(np.outer(np.diag(cov), np.diag(cov)))
+        t = st.estimate / se
+    pval = 2.0 * sps.t.sf(np.abs(t), st.dof) if st.dof > 0 else np.full(len(se), np.nan)
+    return dataclasses.replace(st, stderr=se, covariance=cov, correlation=corr, t_value=t,
+                               p_value=pval, ci_lower=lo, ci_upper=hi)
+
+
 def _determined(spec, weak):
     """``{name: bool}`` (an array of bools for per-field parameters) over the free parameters."""
     flags = np.ones(len(spec.free_index), dtype=bool)
@@ -803,7 +834,7 @@ def _determined(spec, weak):
 
 def _assemble(out, problem, model, options, spec, datas, fields, freqs, absolute_sigma,
               confidence, threshold, notes, *, frames=None, priors=None, identifiability=None,
-              held=(), profile_ci=None):
+              held=(), profile_ci=None, spread=None):
     r, jac = out.residuals, out.jacobian
     meat, frame_record = (None, None) if frames is None else _frames_meat(
         jac, model.n_fields, datas, frames)
@@ -838,6 +869,9 @@ def _assemble(out, problem, model, options, spec, datas, fields, freqs, absolute
     ident = st.identifiability if identifiability is None else identifiability
     profile_ci = dict(profile_ci or {})
     ci_lower, ci_upper = np.array(st.ci_lower), np.array(st.ci_upper)
+    if spread is not None and np.any(spread):
+        st = _with_spread(st, spread, (lower, upper), confidence)
+        ci_lower, ci_upper = np.array(st.ci_lower), np.array(st.ci_upper)
     for j in held:  # a held component: its interval is that of its profile likelihood
         lo_j, hi_j = profile_ci.get(comp_names[j], (None, None))
         ci_lower[j] = lower[j] if lo_j is None else lo_j
