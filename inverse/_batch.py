@@ -156,6 +156,10 @@ def fit_batch(experiments, fil, field=3.44e-3, frequencies=(1.0,), viscosity=1e-
       :func:`inverse.fit`, the same for all experiments.
     - `devices`: devices to shard over; default all (``jax.devices()``).
 
+    Undetermined components are reported (``result.determined``) but not held and profiled as
+    :func:`inverse.fit` does (``undetermined="report"``); refit such an experiment with
+    :func:`inverse.fit` for its profile interval. Priors apply as in :func:`inverse.fit`.
+
     **Returns:** a :class:`BatchFit` with a :class:`FitResult` per experiment and (N,) status
     arrays. Bad input raises ``ValueError`` naming the experiment; a fit that fails numerically is
     reported in its status and never stops the others.
