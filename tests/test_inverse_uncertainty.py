@@ -151,24 +151,24 @@ def test_propagate_matches_finite_differences_and_the_spread(calibration):
         inverse.propagate(res, 3.0)
 
 
-def _noisy_one_hz(seed):
-    # an average with ~10 % noise per node (30x what determines A to 20 % in
-    # test_inverse_fit): A is no longer determined at 1 Hz
-    return _frames(1.0, 500 + seed, 0.4)
+def _noisy(seed):
+    # 25x the calibration's noise (sd of ln A ~1.5 > the threshold 1): A is not determined at
+    # 3 Hz, while h (SE ~3 %) and M (~15 %) still are, in their linear regime
+    return _frames(3.0, 500 + seed, 0.05)
 
 
 def test_undetermined_bending_modulus_is_held_and_bounded():
-    n_seeds, inside = 2, []
+    n_seeds, inside = 1, []  # 20 seeds in test_undetermined_profile_interval_over_seeds (slow)
     for seed in range(n_seeds):
-        avg, frames = _noisy_one_hz(seed)
-        res = _fit(avg, 1.0, frames=[frames])
+        avg, frames = _noisy(seed)
+        res = _fit(avg, 3.0, frames=[frames])
         assert res.determined["bending_modulus"] is False
         assert bool(res.determined["height"][0]) and res.determined["magnetization"]
         assert res.converged, res.message
         assert "not determined" in res.message
         assert np.isinf(res.stderr["bending_modulus"])
         for name in ("height", "magnetization"):
-            truth = HEIGHTS[1.0] if name == "height" else M_TRUE
+            truth = HEIGHTS[3.0] if name == "height" else M_TRUE
             est, se = np.ravel(res.params[name])[0], np.ravel(res.stderr[name])[0]
             assert abs(est - truth) <= 2 * se, (name, est, truth, se)
         lo, hi = res.profile_ci["bending_modulus"]
@@ -179,9 +179,9 @@ def test_undetermined_bending_modulus_is_held_and_bounded():
 
 
 def test_prior_on_the_bending_modulus():
-    avg, _ = _noisy_one_hz(0)
+    avg, _ = _noisy(0)
     prior_value = A_TRUE * np.exp(0.1 * np.random.default_rng(3).normal())
-    res = _fit(avg, 1.0, priors={"bending_modulus": (prior_value, 0.1)})
+    res = _fit(avg, 3.0, priors={"bending_modulus": (prior_value, 0.1)})
     assert res.converged, res.message
     assert res.determined["bending_modulus"] is True
     assert res.priors == {"bending_modulus": (prior_value, 0.1)}
@@ -288,8 +288,8 @@ def test_undetermined_profile_interval_over_seeds():
     """The true A lies in the profile interval in >= 90 % of 20 seeds."""
     inside = []
     for seed in range(20):
-        avg, frames = _noisy_one_hz(100 + seed)
-        res = _fit(avg, 1.0, frames=[frames])
+        avg, frames = _noisy(100 + seed)
+        res = _fit(avg, 3.0, frames=[frames])
         assert res.converged, res.message
         if res.determined["bending_modulus"]:
             est, se = res.params["bending_modulus"], res.stderr["bending_modulus"]
