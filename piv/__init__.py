@@ -30,15 +30,24 @@ from .io import read_pivlab as read_pivlab
 from .io import save as save
 # (end correlation section)
 
-# --- geometry, averaging, integrals, synthetic images (piv/_mask.py, _angles.py, _average.py, _integrals.py, _synthetic.py) ---
+# --- geometry, averaging, integrals, synthetic images (piv/_mask.py, _centreline.py, _angles.py, _shape.py, _average.py, _integrals.py, _synthetic.py) ---
+from ._angles import AngleResult as AngleResult
 from ._angles import filament_angle as filament_angle
 from ._angles import frame_shifts as frame_shifts
 from ._angles import rotation_angles as rotation_angles
 from ._angles import rotation_centre as rotation_centre
 from ._average import corotating_average as corotating_average
+from ._centreline import Centreline as Centreline
+from ._centreline import centreline as centreline
+from ._centreline import orient_centrelines as orient_centrelines
 from ._average import ensemble_average as ensemble_average
 from ._integrals import line_integrals as line_integrals
+from ._mask import FilamentSegmentation as FilamentSegmentation
 from ._mask import filament_mask as filament_mask
+from ._mask import segment_filament as segment_filament
+from ._shape import CorotatingShape as CorotatingShape
+from ._shape import corotating_shape as corotating_shape
+from ._shape import points_to_physical as points_to_physical
 from ._synthetic import RotatingSequence as RotatingSequence
 from ._synthetic import SyntheticPair as SyntheticPair
 from ._synthetic import rotating_sequence as rotating_sequence

@@ -8,15 +8,18 @@ half turn). Angle 0 means the filament's mid-part lies along +x, the co-rotating
 
 from __future__ import annotations
 
+import dataclasses
+import warnings
+
 import numpy as np
 from scipy import ndimage
 from skimage.morphology import dilation, disk
 from skimage.registration import phase_cross_correlation
 from skimage.transform import radon
 
-from ._mask import _check_image, _filament_core
+from ._mask import _check_image, _check_priors, _segment
 
-__all__ = ["filament_angle", "rotation_angles", "frame_shifts", "rotation_centre"]
+__all__ = ["AngleResult", "filament_angle", "rotation_angles", "frame_shifts", "rotation_centre"]
 
 
 def _check_images(images, name="images") -> np.ndarray:
@@ -39,12 +42,22 @@ def _check_angles(angles, n) -> np.ndarray:
     return a
 
 
-def _filament_weights(img, threshold=None, min_size=20):
-    """Grey filament-only image: background-subtracted intensity on the (slightly grown) core."""
-    core, _ = _filament_core(img, threshold, min_size, opening_radius=2)
-    core = dilation(core, disk(1))
-    bg = np.median(img)
-    return np.where(core, np.clip(img - bg, 0.0, None), 0.0)
+def _segmentation(img, threshold=None, min_size=20, polarity="auto", bead_diameter=None,
+                  max_gap=None, name="image"):
+    """piv.segment_filament's segmentation (no length check); its errors name the frame."""
+    try:
+        return _segment(img, polarity, bead_diameter, threshold, min_size, 1, max_gap)
+    except ValueError as err:
+        raise ValueError(f"{name}: {err}") from None
+
+
+def _weights_of(seg):
+    """Grey filament-only image: background-subtracted signal on the (slightly grown) core."""
+    return np.where(dilation(seg.core, disk(1)), np.clip(seg.signal, 0.0, None), 0.0)
+
+
+def _filament_weights(img, threshold=None, min_size=20, name="image", **options):
+    return _weights_of(_segmentation(img, threshold, min_size, name=name, **options))
 
 
 def _centroid(w):
@@ -79,7 +92,8 @@ def _angdiff180(a, b):
     return np.mod(np.asarray(a) - np.asarray(b) + 90.0, 180.0) - 90.0
 
 
-def filament_angle(image, *, mid_fraction=0.9, threshold=None, min_size=20) -> float:
+def filament_angle(image, *, mid_fraction=0.9, polarity="auto", bead_diameter=None,
+                   max_gap=None, threshold=None, min_size=20) -> float:
     """Absolute orientation of the filament's mid-part in one image.
 
     The principal axis of the (background-subtracted) filament intensity, from its second image
@@ -97,7 +111,7 @@ def filament_angle(image, *, mid_fraction=0.9, threshold=None, min_size=20) -> f
         Grey image with a bright filament.
     mid_fraction : float
         Fraction of the half-length (from the centroid) used in the centre-line fit, in (0, 1].
-    threshold, min_size
+    polarity, bead_diameter, max_gap, threshold, min_size
         As in :func:`piv.filament_mask`.
 
     Returns
@@ -116,7 +130,10 @@ def filament_angle(image, *, mid_fraction=0.9, threshold=None, min_size=20) -> f
     img = _check_image(image)
     if not 0 < mid_fraction <= 1:
         raise ValueError(f"mid_fraction must be in (0, 1], got {mid_fraction}")
-    return _angle_from_weights(_filament_weights(img, threshold, min_size), mid_fraction)
+    _check_priors(polarity, None, bead_diameter, None, 0.1, max_gap)
+    w = _filament_weights(img, threshold, min_size, polarity=polarity,
+                          bead_diameter=bead_diameter, max_gap=max_gap)
+    return _angle_from_weights(w, mid_fraction)
 
 
 def _angle_from_weights(w, mid_fraction):
@@ -153,11 +170,13 @@ def _sinogram(w, theta):
 
 
 def rotation_angles(images, *, reference=0, theta_step=0.5, upsample=16, absolute=True,
-                    mid_fraction=0.9, threshold=None, min_size=20) -> np.ndarray:
+                    mid_fraction=0.9, polarity="auto", n_beads=None, bead_diameter=None,
+                    length=None, length_tol=0.1, max_gap=None, angle_tol=2.0,
+                    check_centreline=True, full_output=False, threshold=None, min_size=20):
     """Filament angle in every frame by cross-correlating Radon sinograms.
 
-    Each frame's filament (thresholded, largest component, background-subtracted intensity) is
-    centred on its centroid and transformed with :func:`skimage.transform.radon` over
+    Each frame's whole filament (:func:`piv.segment_filament`: every bead, tracers removed; its
+    background-subtracted signal) is centred on its centroid and transformed with :func:`skimage.transform.radon` over
     [0, 180) degrees. A rotation of the image is a circular shift of the sinogram along the angle
     axis (over 360 degrees with the projection axis flipped past 180), so the rotation relative to
     the reference frame is the peak of the circular cross-correlation along the angle axis,
@@ -177,13 +196,29 @@ def rotation_angles(images, *, reference=0, theta_step=0.5, upsample=16, absolut
         Fourier upsampling factor of the correlation along the angle axis.
     absolute : bool
         Return absolute angles (True) or angles relative to the reference frame (False).
-    mid_fraction, threshold, min_size
-        As in :func:`filament_angle` / :func:`piv.filament_mask`.
+    mid_fraction
+        As in :func:`filament_angle`.
+    polarity, n_beads, bead_diameter, length, length_tol, max_gap, threshold, min_size
+        As in :func:`piv.segment_filament`.
+    angle_tol : float
+        Flag a frame whose sinogram angle and centre-line angle (:func:`piv.centreline`'s
+        mid-part direction) disagree by more than this, degrees (relative angles: after removing
+        their mean offset).
+    check_centreline : bool
+        Trace each frame's centre line for that check (and the length check of the priors).
+    full_output : bool
+        Return an :class:`AngleResult` with per-frame flags and reasons instead of the angles.
+        Without it, flagged frames raise a ``UserWarning`` that names them.
 
     Returns
     -------
-    angles : ndarray (n,)
+    angles : ndarray (n,) or AngleResult
         Degrees in [0, 180), image frame (from +x towards +y, clockwise as displayed).
+
+    Raises
+    ------
+    ValueError
+        For bad input, or a frame with no filament candidate at all (named in the message).
 
     Examples
     --------
@@ -203,9 +238,21 @@ def rotation_angles(images, *, reference=0, theta_step=0.5, upsample=16, absolut
     upsample = int(upsample)
     if upsample < 1:
         raise ValueError(f"upsample must be >= 1, got {upsample}")
+    _check_priors(polarity, n_beads, bead_diameter, length, length_tol, max_gap)
+    if not (np.isfinite(angle_tol) and angle_tol > 0):
+        raise ValueError(f"angle_tol must be a positive angle in degrees, got {angle_tol!r}")
     theta = np.arange(0.0, 180.0, theta_step)
     nt = len(theta)
-    weights = [_filament_weights(im, threshold, min_size) for im in imgs]
+    segs = [_segmentation(im, threshold, min_size, polarity, bead_diameter, max_gap,
+                          f"images[{k}]") for k, im in enumerate(imgs)]
+    weights = [_weights_of(seg) for seg in segs]
+    reasons = [seg.reason for seg in segs]
+    lines = [None] * n
+    if check_centreline or n_beads is not None or length is not None:
+        from ._centreline import _centreline_of
+
+        lines = [_centreline_of(seg, n_beads, bead_diameter, length, length_tol) for seg in segs]
+        reasons = [cl.reason for cl in lines]
     sinos = [_sinogram(w, theta) for w in weights]
     size = min(s.shape[0] for s in sinos)
 
@@ -232,8 +279,16 @@ def rotation_angles(images, *, reference=0, theta_step=0.5, upsample=16, absolut
     rel = _mod180((k + delta) * theta_step / upsample)
     # skimage's radon measures theta the other way round from our image angle.
     rel = _mod180(-rel)
-    if not absolute:
-        return rel
+    if absolute:
+        usable = [k for k in range(n) if not reasons[k]] or list(range(n))
+        angles = _mod180(rel + _absolute_offset([weights[k] for k in usable], rel[usable],
+                                                mid_fraction))
+    else:
+        angles = rel
+    return _angle_result(angles, reasons, lines, absolute, angle_tol, full_output)
+
+
+def _absolute_offset(weights, rel, mid_fraction):
     # Absolute orientation: turn every frame's filament back to the reference orientation about
     # its centroid, average (noise, tracers and pixelisation average out), and measure the
     # mid-part of the composite with filament_angle's centre-line fit.
@@ -247,7 +302,56 @@ def rotation_angles(images, *, reference=0, theta_step=0.5, upsample=16, absolut
         c_rc = _centroid(w)[::-1]
         composite += ndimage.affine_transform(w, mat, offset=c_rc - mat @ o, output_shape=(
             size, size), order=1, mode="constant", cval=0.0)
-    return _mod180(rel + _angle_from_weights(composite / n, mid_fraction))
+    return _angle_from_weights(composite / len(weights), mid_fraction)
+
+
+@dataclasses.dataclass(frozen=True)
+class AngleResult:
+    """Per-frame angles with the frames that should not be used.
+
+    Attributes
+    ----------
+    angles : ndarray (n,)
+        Sinogram angles, degrees in [0, 180) (image frame).
+    flags : bool ndarray (n,)
+        True where the frame is flagged.
+    reasons : tuple of str
+        Why each frame is flagged ("" where it is not).
+    centreline_angles : ndarray (n,)
+        Mid-part direction of each frame's centre line, degrees (NaN where not traced).
+    centrelines : tuple
+        :class:`piv.Centreline` of each frame (None where not traced).
+    """
+
+    angles: np.ndarray
+    flags: np.ndarray
+    reasons: tuple
+    centreline_angles: np.ndarray
+    centrelines: tuple
+
+
+def _angle_result(angles, reasons, lines, absolute, angle_tol, full_output):
+    reasons = list(reasons)
+    cl_angles = np.array([np.nan if cl is None or not len(cl.points) else cl.angle
+                          for cl in lines])
+    traced = np.isfinite(cl_angles)
+    if traced.any():
+        diff = np.where(traced, _angdiff180(angles, np.where(traced, cl_angles, 0.0)), 0.0)
+        if not absolute:  # relative angles: the centre lines' common offset is not a disagreement
+            good = traced & np.array([not r for r in reasons])
+            diff = _angdiff180(diff, _circmean180(diff[good if good.any() else traced]))
+        for k in np.flatnonzero(traced & (np.abs(diff) > angle_tol)):
+            reasons[k] = reasons[k] or (
+                f"sinogram angle {angles[k]:.2f} deg and centre-line angle {cl_angles[k]:.2f} "
+                f"deg disagree by more than angle_tol={angle_tol:g} deg")
+    flags = np.array([bool(r) for r in reasons])
+    if full_output:
+        return AngleResult(angles, flags, tuple(reasons), cl_angles, tuple(lines))
+    if flags.any():
+        listed = "; ".join(f"frame {k}: {reasons[k]}" for k in np.flatnonzero(flags))
+        warnings.warn(f"rotation_angles flagged {int(flags.sum())} frame(s) ({listed}); "
+                      "full_output=True returns the flags", UserWarning, stacklevel=3)
+    return angles
 
 
 def _group_angles(angles, tol):
@@ -281,7 +385,8 @@ def _register(reference, moving, upsample_factor, n_iter=3):
     return total
 
 
-def frame_shifts(images, angles, *, tol=1.0, upsample_factor=20, threshold=None, min_size=20):
+def frame_shifts(images, angles, *, tol=1.0, upsample_factor=20, polarity="auto",
+                 bead_diameter=None, max_gap=None, threshold=None, min_size=20):
     """Sub-pixel displacement of each frame's filament relative to the first frame of its angle.
 
     Frames whose angles agree within ``tol`` degrees (modulo 180) form one group; each frame's
@@ -297,7 +402,7 @@ def frame_shifts(images, angles, *, tol=1.0, upsample_factor=20, threshold=None,
         Angle tolerance of a group, degrees.
     upsample_factor : int
         Sub-pixel precision 1 / upsample_factor px.
-    threshold, min_size
+    polarity, bead_diameter, max_gap, threshold, min_size
         As in :func:`piv.filament_mask`.
 
     Returns
@@ -319,7 +424,10 @@ def frame_shifts(images, angles, *, tol=1.0, upsample_factor=20, threshold=None,
     imgs = _check_images(images)
     a = _check_angles(angles, len(imgs))
     groups = _group_angles(a, tol)
-    weights = [_filament_weights(im, threshold, min_size) for im in imgs]
+    _check_priors(polarity, None, bead_diameter, None, 0.1, max_gap)
+    weights = [_filament_weights(im, threshold, min_size, f"images[{k}]", polarity=polarity,
+                                 bead_diameter=bead_diameter, max_gap=max_gap)
+               for k, im in enumerate(imgs)]
     first = {g: int(np.flatnonzero(groups == g)[0]) for g in np.unique(groups)}
     shifts = np.zeros((len(imgs), 2))
     for k, w in enumerate(weights):
@@ -340,7 +448,8 @@ def _symmetry_centre(w):
 
 
 def rotation_centre(images, angles, *, times=None, drift="linear", method="symmetry", tol=1.0,
-                    registration_weight=10.0, upsample_factor=20, threshold=None, min_size=20):
+                    registration_weight=10.0, upsample_factor=20, polarity="auto",
+                    bead_diameter=None, max_gap=None, threshold=None, min_size=20):
     """Centre of rotation in every frame, by least squares over positions and registrations.
 
     Two kinds of observation constrain the per-frame centres ``c_k``:
@@ -369,7 +478,7 @@ def rotation_centre(images, angles, *, times=None, drift="linear", method="symme
         Angle tolerance for grouping same-angle frames, degrees.
     registration_weight : float
         Weight of the registration equations relative to the position equations.
-    upsample_factor, threshold, min_size
+    upsample_factor, polarity, bead_diameter, max_gap, threshold, min_size
         As in :func:`frame_shifts`.
 
     Returns
@@ -398,11 +507,14 @@ def rotation_centre(images, angles, *, times=None, drift="linear", method="symme
     t = np.arange(n, dtype=float) if times is None else np.asarray(times, dtype=float)
     if t.shape != (n,) or not np.all(np.isfinite(t)):
         raise ValueError(f"times must be a finite array of shape ({n},), got {t.shape}")
-    weights = [_filament_weights(im, threshold, min_size) for im in imgs]
+    _check_priors(polarity, None, bead_diameter, None, 0.1, max_gap)
+    options = dict(polarity=polarity, bead_diameter=bead_diameter, max_gap=max_gap)
+    weights = [_filament_weights(im, threshold, min_size, f"images[{k}]", **options)
+               for k, im in enumerate(imgs)]
     find = _symmetry_centre if method == "symmetry" else _centroid
     pos = np.array([find(w) for w in weights])  # (n, 2)
     shifts, groups = frame_shifts(imgs, a, tol=tol, upsample_factor=upsample_factor,
-                                  threshold=threshold, min_size=min_size)
+                                  threshold=threshold, min_size=min_size, **options)
     first = {g: int(np.flatnonzero(groups == g)[0]) for g in np.unique(groups)}
     ref = np.array([first[g] for g in groups])
     # Per-frame centre as a linear map of the unknowns: c_k = B[k] @ p.

@@ -1,16 +1,32 @@
-"""Filament mask: threshold, largest connected component, dilation."""
+"""Filament segmentation: background subtraction, bead-scale cleaning, component grouping, checks.
+
+A real filament is a chain of beads (touching or with small gaps) among tracer particles, some of
+them stuck to it, under uneven illumination that fades over a sequence. The segmentation works on
+the *signal*: the polarity-signed white top-hat of the image with a disk wider than the filament
+(removes the illumination, keeps the filament and tracers). A grey opening with a disk of about a
+third of the bead diameter removes the tracers, also those stuck to the filament, but keeps the
+beads; its local maximum within one bead diameter is the local filament level, and a pixel is
+filament where the cleaned signal exceeds half of that level (the half-maximum edge of each bead,
+whatever the illumination there). Pieces closer
+than ``max_gap`` are grouped into one filament; the largest group is kept.
+"""
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
-from skimage.filters import threshold_otsu
+from scipy import ndimage
+from skimage.filters import gaussian, threshold_otsu
 from skimage.measure import label
-from skimage.morphology import dilation, disk, opening
+from skimage.morphology import dilation, disk, opening, white_tophat
 
-__all__ = ["filament_mask"]
+__all__ = ["FilamentSegmentation", "filament_mask", "segment_filament"]
+
+_POLARITIES = ("auto", "bright", "dark")
 
 
-def _check_image(image, name="image") -> np.ndarray:
+def _check_image(image, name="image", allow_constant=False) -> np.ndarray:
     """One clear ValueError for anything that is not a finite, non-constant 2-D image."""
     arr = np.asarray(image)
     if arr.ndim != 2:
@@ -22,32 +38,241 @@ def _check_image(image, name="image") -> np.ndarray:
     arr = arr.astype(float)
     if not np.all(np.isfinite(arr)):
         raise ValueError(f"{name} contains NaN or infinite pixels")
-    if np.ptp(arr) == 0:
+    if not allow_constant and np.ptp(arr) == 0:
         raise ValueError(f"{name} is constant: no filament to find")
     return arr
 
 
-def filament_mask(image, *, threshold=None, dilation_radius=3, min_size=20,
-                  opening_radius=1) -> np.ndarray:
+@dataclasses.dataclass(frozen=True)
+class FilamentSegmentation:
+    """The filament found in one image.
+
+    Attributes
+    ----------
+    core : bool ndarray (H, W)
+        Filament pixels (half-maximum edge of the beads), not dilated.
+    signal : ndarray (H, W)
+        Background-subtracted, polarity-signed image (filament positive), image units.
+    cleaned : ndarray (H, W)
+        The signal with the tracers removed (grey opening at the bead scale).
+    level : ndarray (H, W)
+        Local filament level (cleaned signal of the beads near each pixel; 0 far from them).
+    polarity : str
+        ``"bright"`` or ``"dark"`` (the one used).
+    bead_diameter : float
+        Bead diameter (filament width) used, px: given or estimated.
+    ok : bool
+        False when the frame should not be used (see ``reason``).
+    reason : str
+        Why the frame is flagged ("" when ok).
+    """
+
+    core: np.ndarray
+    signal: np.ndarray
+    cleaned: np.ndarray
+    level: np.ndarray
+    polarity: str
+    bead_diameter: float
+    ok: bool
+    reason: str
+
+
+def _disk(radius):
+    r = max(int(np.ceil(radius)), 1)
+    return disk(r, decomposition="sequence") if r > 3 else disk(r)
+
+
+def _check_priors(polarity, n_beads, bead_diameter, length, length_tol, max_gap):
+    if polarity not in _POLARITIES:
+        raise ValueError(f"polarity must be one of {_POLARITIES}, got {polarity!r}")
+    if n_beads is not None and (int(n_beads) != n_beads or n_beads < 1):
+        raise ValueError(f"n_beads must be a positive integer, got {n_beads!r}")
+    for name, val in dict(bead_diameter=bead_diameter, length=length, max_gap=max_gap).items():
+        if val is not None and not (np.isfinite(val) and val > 0):
+            raise ValueError(f"{name} must be a positive number of px (or None), got {val!r}")
+    if n_beads is not None and bead_diameter is None:
+        raise ValueError("n_beads needs bead_diameter (px) to predict the filament's length")
+    if not (np.isfinite(length_tol) and 0 < length_tol < 1):
+        raise ValueError(f"length_tol must be a fraction in (0, 1), got {length_tol!r}")
+
+
+def _choose_polarity(img, polarity):
+    """"bright" or "dark": the sign whose tracer-free (opened) high-pass image peaks higher."""
+    if polarity != "auto":
+        return polarity
+    high = img - gaussian(img, sigma=max(img.shape) / 16.0, mode="nearest", preserve_range=True)
+    # Tracers are bright in both kinds of image and a few px wide: the opening removes them, the
+    # beads (several px wide) survive in the right sign only.
+    peaks = [np.percentile(opening(s * high, disk(2)), 99.9) for s in (1.0, -1.0)]
+    return "bright" if peaks[0] >= peaks[1] else "dark"
+
+
+def _estimate_diameter(img, sign):
+    """Filament width, px: twice the largest inscribed radius of the largest bright object."""
+    high = sign * (img - gaussian(img, sigma=max(img.shape) / 16.0, mode="nearest",
+                                  preserve_range=True))
+    high = opening(high, disk(1))
+    if np.ptp(high) == 0:
+        return 4.0
+    objects = label(opening(high > threshold_otsu(high), disk(1)), connectivity=2)
+    if objects.max() == 0:
+        return 4.0
+    biggest = objects == (np.argmax(np.bincount(objects.ravel())[1:]) + 1)
+    return float(max(2.0 * ndimage.distance_transform_edt(biggest).max(), 3.0))
+
+
+def _segment(img, polarity="auto", bead_diameter=None, threshold=None, min_size=20,
+             opening_radius=1, max_gap=None) -> FilamentSegmentation:
+    """Segmentation without the length check; raises ValueError where there is no filament."""
+    pol = _choose_polarity(img, polarity)
+    sign = 1.0 if pol == "bright" else -1.0
+    d = float(bead_diameter) if bead_diameter is not None else _estimate_diameter(img, sign)
+    # background: white top-hat with a disk wider than the filament (it cannot fit inside it)
+    signal = white_tophat(sign * img, _disk(0.5 * d + 3))
+    cleaned = opening(signal, disk(max(1, int(round(0.3 * d)))))  # tracers out, beads kept
+    level = ndimage.maximum_filter(cleaned, footprint=disk(max(1, int(np.ceil(d)))))
+    if threshold is not None:
+        binary = signal > float(threshold)
+        if not binary.any():
+            raise ValueError(f"no pixel above the threshold {float(threshold):.4g}: "
+                             "no filament found")
+    else:
+        if np.ptp(cleaned) == 0:
+            raise ValueError("no bead-sized object in the image: no filament found")
+        floor = threshold_otsu(cleaned)
+        # half the local level on the cleaned image: a bead's rim survives the opening (a
+        # disk contains the smaller disk), tracers on or beside it do not
+        binary = (cleaned > 0.5 * level) & (level > floor)
+    if int(opening_radius) > 0:
+        opened = ndimage.binary_opening(binary, disk(int(opening_radius)))
+        binary = opened if opened.any() else binary
+    pieces = label(binary, connectivity=2)
+    if pieces.max() == 0:
+        raise ValueError("no filament found (nothing left after removing the tracers)")
+    areas = np.bincount(pieces.ravel())[1:]
+    keep = areas >= max(3.0, 0.2 * np.pi * d**2 / 4.0)  # bead-sized pieces only
+    if not keep.any():
+        keep = areas == areas.max()
+    kept = np.isin(pieces, np.flatnonzero(keep) + 1)
+    gap = 0.75 * d if max_gap is None else float(max_gap)
+    # pieces closer than the gap join one group: label the pieces grown by half the gap
+    groups = label(ndimage.binary_dilation(kept, disk(max(1, int(np.ceil(gap / 2))))),
+                   connectivity=2)
+    group_area = np.bincount(groups[kept], minlength=groups.max() + 1)
+    order = np.argsort(group_area)[::-1]
+    best = int(order[0])
+    core = kept & (groups == best)
+    area = int(core.sum())
+    if area < min_size:
+        raise ValueError(f"largest filament candidate has {area} px < min_size={min_size}: "
+                         "no filament found")
+    reason = ""
+    if len(order) > 1 and group_area[order[1]] >= 0.5 * area:
+        reason = "two filament-sized objects in the image"
+    elif core[0].any() or core[-1].any() or core[:, 0].any() or core[:, -1].any():
+        reason = "the filament touches the image border (it may leave the image)"
+    else:
+        rows, cols = np.nonzero(core)
+        cov = np.cov(np.vstack([cols, rows]))
+        extent = np.sqrt(12.0 * np.linalg.eigvalsh(cov)[-1])  # length of a uniform rod
+        if extent < 3.0 * d:
+            reason = (f"no elongated object (extent {extent:.1f} px < 3 bead diameters of "
+                      f"{d:.1f} px): no filament")
+    return FilamentSegmentation(core, signal, cleaned, level, pol, d, reason == "", reason)
+
+
+def _length_reason(length_px, n_beads, bead_diameter, length, length_tol):
+    """Why a measured length contradicts the prior knowledge ("" when it does not)."""
+    if length is not None:
+        if abs(length_px - length) > length_tol * length:
+            return (f"segmented length {length_px:.1f} px differs from the expected {length:.1f} "
+                    f"px by more than length_tol={length_tol:g}")
+    elif n_beads is not None:
+        shortest = n_beads * bead_diameter  # touching beads
+        longest = shortest + (n_beads - 1) * 0.5 * bead_diameter  # gaps of half a diameter
+        if not (1 - length_tol) * shortest <= length_px <= (1 + length_tol) * longest:
+            return (f"segmented length {length_px:.1f} px is outside the {shortest:.1f}-"
+                    f"{longest:.1f} px expected for {n_beads} beads of {bead_diameter:g} px "
+                    f"(length_tol={length_tol:g})")
+    return ""
+
+
+def segment_filament(image, *, polarity="auto", n_beads=None, bead_diameter=None, length=None,
+                     length_tol=0.1, threshold=None, min_size=20, opening_radius=1,
+                     max_gap=None) -> FilamentSegmentation:
+    """Find the whole filament in a µPIV image and say whether the frame can be used.
+
+    Parameters
+    ----------
+    image : array (H, W)
+        Grey image.
+    polarity : {"auto", "bright", "dark"}
+        Filament brighter or darker than the background; "auto" decides per image.
+    n_beads, bead_diameter : int, float, optional
+        Prior knowledge: number of beads and their diameter, px. ``bead_diameter`` alone sets the
+        scale of the cleaning (default: estimated from the image); with ``n_beads`` the segmented
+        length is checked against ``n_beads * bead_diameter`` (touching beads) up to gaps of half
+        a diameter.
+    length : float, optional
+        Prior knowledge: the filament length tip to tip, px (checked within ``length_tol``).
+    length_tol : float
+        Relative tolerance of the length check.
+    threshold : float, optional
+        Fixed threshold on the background-subtracted signal (image units) instead of half the
+        local filament level.
+    min_size : int
+        Smallest accepted filament area, px.
+    opening_radius : int
+        Radius of a binary opening that cuts thin bridges to touching tracers (0: none).
+    max_gap : float, optional
+        Largest gap between beads of one filament, px; default 0.75 bead diameter.
+
+    Returns
+    -------
+    FilamentSegmentation
+        ``ok=False`` with a ``reason`` for two filament-sized objects, a filament touching the
+        border, no elongated object, or a length that contradicts the priors.
+
+    Raises
+    ------
+    ValueError
+        For an image that is not 2-D, has NaN, is constant, or holds no filament candidate at all.
+    """
+    img = _check_image(image)
+    _check_priors(polarity, n_beads, bead_diameter, length, length_tol, max_gap)
+    seg = _segment(img, polarity, bead_diameter, threshold, min_size, opening_radius, max_gap)
+    if seg.ok and (length is not None or n_beads is not None):
+        from ._centreline import _trace  # the length needs the centre line
+
+        traced = _trace(seg)
+        why = traced[2] or _length_reason(traced[1], n_beads, bead_diameter, length, length_tol)
+        if why:
+            seg = dataclasses.replace(seg, ok=False, reason=why)
+    return seg
+
+
+def filament_mask(image, *, polarity="auto", n_beads=None, bead_diameter=None, length=None,
+                  length_tol=0.1, threshold=None, dilation_radius=3, min_size=20,
+                  opening_radius=1, max_gap=None, strict=True) -> np.ndarray:
     """Mask of the filament (True = filament, no fluid) in a µPIV image.
 
-    The image is thresholded (Otsu by default), small bright specks are removed by a morphological
-    opening, the largest connected component (8-connectivity) is kept as the filament and dilated
+    The filament is found by :func:`piv.segment_filament` (background top-hat, tracers removed at
+    the bead scale, half-maximum edge of each bead, pieces within ``max_gap`` grouped) and dilated
     with a disk so that interrogation windows touching its edge are masked too.
 
     Parameters
     ----------
     image : array (H, W)
-        Grey image; the filament is bright.
-    threshold : float, optional
-        Intensity threshold; default :func:`skimage.filters.threshold_otsu` of the image.
+        Grey image.
+    polarity, n_beads, bead_diameter, length, length_tol, threshold, min_size, opening_radius, \
+max_gap
+        As in :func:`piv.segment_filament`.
     dilation_radius : int
         Radius of the disk used to dilate the filament, px (0: no dilation).
-    min_size : int
-        Smallest accepted filament area, px (before dilation).
-    opening_radius : int
-        Radius of the disk of the opening that detaches tracer images touching the filament
-        (0: none).
+    strict : bool
+        Raise a ValueError when the frame is flagged (two filaments, filament at the border, no
+        elongated object, length off the priors); False returns the mask of the largest
+        candidate anyway.
 
     Returns
     -------
@@ -56,8 +281,8 @@ def filament_mask(image, *, threshold=None, dilation_radius=3, min_size=20,
     Raises
     ------
     ValueError
-        If the image is not 2-D, contains NaN, is constant, or holds no bright component of at
-        least ``min_size`` pixels.
+        If the image is not 2-D, contains NaN, is constant, holds no filament of at least
+        ``min_size`` pixels, or (``strict``) the frame is flagged.
 
     Examples
     --------
@@ -67,31 +292,15 @@ def filament_mask(image, *, threshold=None, dilation_radius=3, min_size=20,
     >>> int(m.sum()), bool(m[16, 4]), bool(m[16, 3])
     (168, True, False)
     """
-    img = _check_image(image)
     if int(dilation_radius) < 0 or int(opening_radius) < 0:
         raise ValueError("dilation_radius and opening_radius must be >= 0")
-    mask, _ = _filament_core(img, threshold, min_size, opening_radius)
+    seg = segment_filament(image, polarity=polarity, n_beads=n_beads,
+                           bead_diameter=bead_diameter, length=length, length_tol=length_tol,
+                           threshold=threshold, min_size=min_size,
+                           opening_radius=opening_radius, max_gap=max_gap)
+    if strict and not seg.ok:
+        raise ValueError(f"frame flagged: {seg.reason} (strict=False returns the mask anyway)")
+    mask = seg.core
     if int(dilation_radius) > 0:
         mask = dilation(mask, disk(int(dilation_radius)))
     return mask.astype(bool)
-
-
-def _filament_core(img, threshold, min_size, opening_radius=1):
-    """Largest bright component (undilated) and the threshold used."""
-    thr = threshold_otsu(img) if threshold is None else float(threshold)
-    binary = img > thr
-    if int(opening_radius) > 0:
-        opened = opening(binary, disk(int(opening_radius)))
-        if opened.any():
-            binary = opened
-    labels = label(binary, connectivity=2)
-    if labels.max() == 0:
-        raise ValueError(f"no pixel above the threshold {thr:.4g}: no filament found")
-    areas = np.bincount(labels.ravel())[1:]
-    best = int(np.argmax(areas)) + 1
-    if areas[best - 1] < min_size:
-        raise ValueError(
-            f"largest bright component has {areas[best - 1]} px < min_size={min_size}: "
-            f"no filament found"
-        )
-    return labels == best, thr

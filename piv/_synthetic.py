@@ -22,7 +22,7 @@ import dataclasses
 from collections.abc import Callable
 
 import numpy as np
-from scipy.special import erf
+from scipy.special import erf, erfc
 
 __all__ = ["SyntheticPair", "RotatingSequence", "synthetic_pair", "rotating_sequence"]
 
@@ -109,6 +109,88 @@ def _render_filament(nodes_xy, radius, intensity, shape):
     return _render_particles(pts, amp, shape, sigma)
 
 
+def _bead_centres(nodes_xy, n_beads, radius):
+    """Centres (n_beads, 2) of beads of ``radius`` along a centre line, equally spaced in arc length.
+
+    The first and last beads touch the tips (their outer edges lie on the centre line's ends), so
+    the chain is as long as the centre line; neighbours are ``(L - 2 n r) / (n - 1)`` apart
+    (surface to surface, along the arc).
+    """
+    seg = np.hypot(*np.diff(nodes_xy, axis=0).T)
+    arc = np.concatenate([[0.0], np.cumsum(seg)])
+    if n_beads == 1:
+        s = np.array([arc[-1] / 2.0])
+    else:
+        s = np.linspace(radius, arc[-1] - radius, n_beads)
+    return np.column_stack([np.interp(s, arc, nodes_xy[:, 0]), np.interp(s, arc, nodes_xy[:, 1])])
+
+
+def _render_beads(centres, radius, shape, edge=0.5):
+    """Profile in [0, 1] of uniform disks of ``radius`` px (1 inside), soft edge.
+
+    The edge is ``erfc`` with a width ``edge`` px (pixel integration and optics together), so the
+    half-maximum contour is the disk's rim and a translated chain is the translated image.
+    Overlapping beads take the maximum (one object, not a sum).
+    """
+    h, w = shape
+    out = np.zeros(h * w)
+    if len(centres) == 0:
+        return out.reshape(shape)
+    r = int(np.ceil(radius + 3.0 * edge)) + 1
+    offs = np.arange(-r, r + 1)
+    cols = np.rint(centres[:, 0]).astype(int)[:, None, None] + offs[None, None, :]
+    rows = np.rint(centres[:, 1]).astype(int)[:, None, None] + offs[None, :, None]
+    dist = np.hypot(cols - centres[:, 0, None, None], rows - centres[:, 1, None, None])
+    vals = 0.5 * erfc((dist - radius) / (np.sqrt(2.0) * edge))
+    rr, cc = np.broadcast_arrays(rows, cols)
+    ok = (rr >= 0) & (rr < h) & (cc >= 0) & (cc < w)
+    np.maximum.at(out, (rr * w + cc)[ok], vals[ok])
+    return out.reshape(shape)
+
+
+def _stuck_offsets(rng, n, n_beads, radius, nodes_xy, sigma):
+    """Co-rotating positions (n, 2) px of tracers stuck to the filament's surface."""
+    if n == 0:
+        return np.empty((0, 2))
+    if n_beads is not None:
+        centres = _bead_centres(nodes_xy, n_beads, radius)[rng.integers(0, n_beads, n)]
+    else:
+        centres = _resample_polyline(nodes_xy, rng.uniform(0.0, 1.0, n))
+    phi = rng.uniform(0.0, 2.0 * np.pi, n)
+    return centres + (radius + sigma) * np.column_stack([np.cos(phi), np.sin(phi)])
+
+
+def _resample_polyline(nodes_xy, fractions):
+    arc = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(nodes_xy, axis=0).T))])
+    s = np.asarray(fractions) * arc[-1]
+    return np.column_stack([np.interp(s, arc, nodes_xy[:, 0]), np.interp(s, arc, nodes_xy[:, 1])])
+
+
+def _illumination(shape, amount):
+    """Multiplicative illumination: a tilt from 1 - amount to 1 + amount across the diagonal."""
+    if amount == 0:
+        return 1.0
+    h, w = shape
+    rows, cols = np.indices(shape, dtype=float)
+    return 1.0 + amount * ((cols - (w - 1) / 2) / w + (rows - (h - 1) / 2) / h)
+
+
+def _compose(particles, filament, stuck, background, polarity, filament_intensity, light):
+    """Background, tracers and the filament (bright: over the tracers; dark: absorbing)."""
+    if polarity == "bright":
+        img = background + np.maximum(particles, filament)
+    else:
+        img = (background + particles) * (1.0 - np.clip(filament, 0.0, 1.0))
+    return (img + stuck) * light
+
+
+def _filament_image(nodes_xy, n_beads, radius, intensity, shape, polarity):
+    """The filament alone: tube or bead chain, scaled to its intensity (or absorption)."""
+    if n_beads is None:
+        return _render_filament(nodes_xy, radius, intensity, shape)
+    return intensity * _render_beads(_bead_centres(nodes_xy, n_beads, radius), radius, shape)
+
+
 def _finish(img, rng, noise, bit_depth):
     """Shot + read noise, saturation at 1 and quantisation."""
     if noise > 0:
@@ -120,6 +202,23 @@ def _finish(img, rng, noise, bit_depth):
         levels = 2.0 ** int(bit_depth) - 1.0
         img = np.rint(img * levels) / levels
     return img
+
+
+def _check_filament_options(n_beads, polarity, stuck_tracers, illumination, bleaching,
+                            filament_intensity):
+    if n_beads is not None and (int(n_beads) != n_beads or n_beads < 1):
+        raise ValueError(f"n_beads must be None (a tube) or a positive integer, got {n_beads!r}")
+    if polarity not in ("bright", "dark"):
+        raise ValueError(f"polarity must be 'bright' or 'dark', got {polarity!r}")
+    if polarity == "dark" and not 0 < filament_intensity <= 1:
+        raise ValueError("a dark filament's filament_intensity is its absorption, in (0, 1]; "
+                         f"got {filament_intensity!r}")
+    if int(stuck_tracers) != stuck_tracers or stuck_tracers < 0:
+        raise ValueError(f"stuck_tracers must be a non-negative integer, got {stuck_tracers!r}")
+    if not (np.isfinite(illumination) and abs(illumination) < 1):
+        raise ValueError(f"illumination must be a relative tilt in (-1, 1), got {illumination!r}")
+    if not (np.isfinite(bleaching) and bleaching >= 0):
+        raise ValueError(f"bleaching must be a non-negative rate per frame, got {bleaching!r}")
 
 
 def _check_options(shape, pixel_size, dt, density, particle_diameter, depth, depth_of_field,
@@ -158,6 +257,10 @@ class SyntheticPair:
         position (x, y) in the focal plane (midpoint RK2 over ``dt``).
     pixel_size, dt, view
         The mapping used.
+    filament_nodes : ndarray (n, 2) or None
+        The filament's centre line (x, y) px as given.
+    bead_centres : ndarray (n_beads, 2) or None
+        Bead centres (x, y) px of a bead chain (None for a tube).
     """
 
     frame_a: np.ndarray
@@ -172,6 +275,8 @@ class SyntheticPair:
     pixel_size: float
     dt: float
     view: str
+    filament_nodes: np.ndarray | None = None
+    bead_centres: np.ndarray | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -196,6 +301,10 @@ class RotatingSequence:
         double frame ``frame``. This is what :func:`piv.corotating_average` estimates.
     pixel_size, dt, view, frequency, frame_rate
         The parameters used.
+    filament_nodes : ndarray (n, N, 2)
+        True centre line (x, y) px of the filament at each frame-a exposure, tip to tip.
+    bead_centres : ndarray (n, n_beads, 2) or None
+        True bead centres (x, y) px at each frame-a exposure (None for a tube).
     """
 
     frames: np.ndarray
@@ -208,6 +317,8 @@ class RotatingSequence:
     view: str
     frequency: float
     frame_rate: float
+    filament_nodes: np.ndarray | None = None
+    bead_centres: np.ndarray | None = None
 
 
 def _seed_and_move(rng, vel_t, t0, shape, pad, density, z_lo, z_hi, ps, sgn, dt):
@@ -260,6 +371,10 @@ def synthetic_pair(
     filament_nodes=None,
     bead_radius: float = 3.0,
     filament_intensity: float = 1.0,
+    n_beads: int | None = None,
+    polarity: str = "bright",
+    stuck_tracers: int = 0,
+    illumination: float = 0.0,
     seed: int = 0,
 ) -> SyntheticPair:
     """Render a synthetic µPIV double frame of tracers moving in a 3-D velocity field.
@@ -304,12 +419,26 @@ def synthetic_pair(
     bit_depth : int or None
         Quantisation to ``2**bit_depth`` levels (None: none). Images saturate at 1.
     filament_nodes : array (n, 2), optional
-        Image positions (x, y) in px of the centre line of a bright filament (in order along it),
-        drawn on both frames as a tube with a Gaussian cross-section.
+        Image positions (x, y) in px of the centre line of a filament (in order along it), drawn
+        on both frames as a tube with a Gaussian cross-section or as a chain of beads.
     bead_radius : float
-        e^-2 half-width of the filament's cross-section, px.
+        Tube: e^-2 half-width of the filament's cross-section, px. Bead chain: the beads' radius.
     filament_intensity : float
-        Brightness of the filament's ridge.
+        Brightness of the filament's ridge (bright) or its absorption in (0, 1] (dark: the image
+        under the filament is multiplied by ``1 - filament_intensity``).
+    n_beads : int, optional
+        Draw a chain of ``n_beads`` uniform disks of radius ``bead_radius`` (soft half-maximum
+        rim) along the centre line, equally spaced in arc length, the end beads' rims at the tips;
+        neighbours are ``(L - 2 n_beads bead_radius) / (n_beads - 1)`` px apart (surface to
+        surface). None: a tube.
+    polarity : {"bright", "dark"}
+        Filament brighter than the background (fluorescence) or darker (bright field: use a
+        ``background`` well above 0).
+    stuck_tracers : int
+        Number of tracers stuck to the filament's surface (peak ``intensity``, drawn on top).
+    illumination : float
+        Uneven illumination: the whole image is multiplied by a tilt from ``1 - illumination`` to
+        ``1 + illumination`` across its diagonal.
     seed : int
         Seed of ``numpy.random.default_rng``; the same seed gives the same images.
 
@@ -330,6 +459,8 @@ def synthetic_pair(
     shape = tuple(int(s) for s in shape)
     _check_options(shape, pixel_size, dt, density, particle_diameter, depth, depth_of_field,
                    noise, background, bit_depth, bead_radius)
+    _check_filament_options(n_beads, polarity, stuck_tracers, illumination, 0.0,
+                            filament_intensity)
     sgn = _view_sign(view)
     ps = float(pixel_size)
     sigma = particle_diameter / 4.0
@@ -349,10 +480,19 @@ def synthetic_pair(
         beads = np.asarray(filament_nodes, dtype=float)
         if beads.ndim != 2 or beads.shape[1] != 2 or not np.all(np.isfinite(beads)):
             raise ValueError(f"filament_nodes must be a finite (n, 2) array, got {beads.shape}")
-    fil = _render_filament(beads, bead_radius, filament_intensity, shape)
+    fil = (_filament_image(beads, n_beads, bead_radius, filament_intensity, shape, polarity)
+           if beads is not None else np.zeros(shape))
+    stuck = np.zeros(shape)
+    if beads is not None and stuck_tracers:
+        # their own stream, so that adding them leaves the free tracers and the noise unchanged
+        own = np.random.default_rng([seed, 1])
+        xy = _stuck_offsets(own, int(stuck_tracers), n_beads, bead_radius, beads, sigma)
+        stuck = _render_particles(xy, np.full(len(xy), intensity), shape, sigma)
+    light = _illumination(shape, illumination)
     frames = []
     for xy, amp in ((xy_a, amp_a), (xy_b, amp_b)):
-        img = background + np.maximum(_render_particles(xy, amp, shape, sigma), fil)
+        img = _compose(_render_particles(xy, amp, shape, sigma), fil, stuck, background,
+                       polarity, filament_intensity, light)
         frames.append(_finish(img, rng, noise, bit_depth))
 
     def displacement(x, y):
@@ -363,8 +503,10 @@ def synthetic_pair(
         d = _to_image(q, ps, sgn) - _to_image(p, ps, sgn)
         return d[:, 0].reshape(x.shape), d[:, 1].reshape(x.shape)
 
+    bead_xy = (None if beads is None or n_beads is None
+               else _bead_centres(beads, int(n_beads), bead_radius))
     return SyntheticPair(frames[0], frames[1], pts_a, pts_b, xy_a, xy_b, amp_a, amp_b,
-                         displacement, ps, float(dt), view)
+                         displacement, ps, float(dt), view, beads, bead_xy)
 
 
 def rotating_sequence(
@@ -392,6 +534,11 @@ def rotating_sequence(
     bit_depth: int | None = 12,
     bead_radius: float = 3.0,
     filament_intensity: float = 1.0,
+    n_beads: int | None = None,
+    polarity: str = "bright",
+    stuck_tracers: int = 0,
+    illumination: float = 0.0,
+    bleaching: float = 0.0,
     seed: int = 0,
 ) -> RotatingSequence:
     """Render double frames of tracers around a filament rotating at ``frequency``.
@@ -414,8 +561,8 @@ def rotating_sequence(
         in the co-rotating axes. It is rotated into the lab frame at every instant.
     nodes_corotating : array (n, 2) or (n, 3)
         Filament centre line in the co-rotating frame, metres (only X, Y are used), in order along
-        the filament; drawn as a bright
-        tube (e^-2 half-width ``bead_radius`` px) at the rotated positions.
+        the filament; drawn at the rotated positions as a tube (e^-2 half-width ``bead_radius``
+        px) or, with ``n_beads``, as a chain of beads of radius ``bead_radius``.
     frequency : float
         Rotation frequency, Hz (positive: counter-clockwise seen from +Z).
     frame_rate : float
@@ -431,8 +578,15 @@ def rotating_sequence(
     initial_angle : float
         Filament angle at t = 0 in the image frame, degrees.
     pixel_size, dt, view, density, particle_diameter, depth, focal_plane, depth_of_field, \
-intensity, noise, background, bit_depth, bead_radius, filament_intensity
+intensity, noise, background, bit_depth, bead_radius, filament_intensity, n_beads, polarity, \
+illumination
         As in :func:`synthetic_pair`.
+    stuck_tracers : int
+        Number of tracers stuck to the filament, at fixed places on its surface for the whole
+        sequence (they turn with it).
+    bleaching : float
+        Photobleaching rate per double frame: the filament's and the tracers' brightness (not the
+        background) in double frame k is multiplied by ``exp(-bleaching k)``.
     seed : int
         Seed; each double frame gets an independent child stream.
 
@@ -453,6 +607,8 @@ intensity, noise, background, bit_depth, bead_radius, filament_intensity
     shape = tuple(int(s) for s in shape)
     _check_options(shape, pixel_size, dt, density, particle_diameter, depth, depth_of_field,
                    noise, background, bit_depth, bead_radius)
+    _check_filament_options(n_beads, polarity, stuck_tracers, illumination, bleaching,
+                            filament_intensity)
     sgn = _view_sign(view)
     n_frames = int(n_frames)
     if n_frames < 1:
@@ -498,6 +654,15 @@ intensity, noise, background, bit_depth, bead_radius, filament_intensity
     centres = np.array([centre_px(t) for t in times])
     nodes_xy = nodes[:, :2] / ps * np.array([1.0, sgn])  # co-rotating image coordinates
     streams = np.random.SeedSequence(seed).spawn(n_frames)
+    # tracers stuck to the filament: fixed co-rotating places, from their own stream
+    stuck_xy = _stuck_offsets(np.random.default_rng([seed, 1]), int(stuck_tracers), n_beads,
+                              bead_radius, nodes_xy, sigma)
+    light = _illumination(shape, illumination)
+    true_nodes = np.array([nodes_xy @ _rot2(sgn * phi(t)).T + centre_px(t) for t in times])
+    true_beads = None
+    if n_beads is not None:
+        bead_xy = _bead_centres(nodes_xy, int(n_beads), bead_radius)
+        true_beads = np.array([bead_xy @ _rot2(sgn * phi(t)).T + centre_px(t) for t in times])
     frames = np.empty((n_frames, 2, h, w))
     for k, t in enumerate(times):
         rng = np.random.default_rng(streams[k])
@@ -505,13 +670,19 @@ intensity, noise, background, bit_depth, bead_radius, filament_intensity
         pts_a, pts_b = _seed_and_move(rng, vel_t, t, shape, pad, density,
                                       focal_plane - depth / 2, focal_plane + depth / 2,
                                       ps, sgn, dt)
+        fade = np.exp(-bleaching * k)
         for j, (pts, tj) in enumerate(((pts_a, t), (pts_b, t + dt))):
-            theta = sgn * phi(tj)
-            beads = nodes_xy @ _rot2(theta).T + centre_px(tj)
-            fil = _render_filament(beads, bead_radius, filament_intensity, shape)
-            amp = _amplitudes(pts[:, 2], focal_plane, depth_of_field, intensity)
+            turn = _rot2(sgn * phi(tj)).T
+            beads = nodes_xy @ turn + centre_px(tj)
+            strength = filament_intensity * (fade if polarity == "bright" else 1.0)
+            fil = _filament_image(beads, n_beads, bead_radius, strength, shape, polarity)
+            amp = _amplitudes(pts[:, 2], focal_plane, depth_of_field, intensity) * fade
             img = _render_particles(_to_image(pts, ps, sgn), amp, shape, sigma)
-            frames[k, j] = _finish(background + np.maximum(img, fil), rng, noise, bit_depth)
+            stuck = (_render_particles(stuck_xy @ turn + centre_px(tj),
+                                       np.full(len(stuck_xy), intensity * fade), shape, sigma)
+                     if len(stuck_xy) else 0.0)
+            frames[k, j] = _finish(_compose(img, fil, stuck, background, polarity,
+                                            filament_intensity, light), rng, noise, bit_depth)
 
     def corotating_displacement(x, y, frame=0):
         x, y = np.broadcast_arrays(np.asarray(x, float), np.asarray(y, float))
@@ -526,4 +697,5 @@ intensity, noise, background, bit_depth, bead_radius, filament_intensity
         return d[:, 0].reshape(x.shape), d[:, 1].reshape(x.shape)
 
     return RotatingSequence(frames, angles, centres, times, corotating_displacement, ps,
-                            float(dt), view, float(frequency), float(frame_rate))
+                            float(dt), view, float(frequency), float(frame_rate), true_nodes,
+                            true_beads)
