@@ -171,7 +171,7 @@ def _sinogram(w, theta):
 
 def rotation_angles(images, *, reference=0, theta_step=0.5, upsample=16, absolute=True,
                     mid_fraction=0.9, polarity="auto", n_beads=None, bead_diameter=None,
-                    length=None, length_tol=0.1, max_gap=None, angle_tol=2.0,
+                    length=None, length_tol=0.1, max_gap=None, angle_tol=5.0,
                     check_centreline=True, full_output=False, threshold=None, min_size=20):
     """Filament angle in every frame by cross-correlating Radon sinograms.
 
@@ -281,8 +281,10 @@ def rotation_angles(images, *, reference=0, theta_step=0.5, upsample=16, absolut
     rel = _mod180(-rel)
     if absolute:
         usable = [k for k in range(n) if not reasons[k]] or list(range(n))
-        angles = _mod180(rel + _absolute_offset([weights[k] for k in usable], rel[usable],
-                                                mid_fraction))
+        # the tracer-free (cleaned) filament for the absolute direction: tracers stuck to it
+        # turn with it, so they would not average out of the composite
+        clean = [np.where(dilation(segs[k].core, disk(1)), segs[k].cleaned, 0.0) for k in usable]
+        angles = _mod180(rel + _absolute_offset(clean, rel[usable], mid_fraction))
     else:
         angles = rel
     return _angle_result(angles, reasons, lines, absolute, angle_tol, full_output)

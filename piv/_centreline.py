@@ -136,26 +136,31 @@ def _onto_ridge(points, weights, half_width):
 
 
 def _tip(signal, ridge, end, direction, reach):
-    """Where the signal along ``end + r direction`` first falls below half the ridge level."""
+    """Where the signal along ``end + r direction`` last falls below half the ridge level.
+
+    The last crossing, not the first: ``end`` may lie in a gap before the end bead. ``signal`` is
+    zero outside the filament, so nothing beyond it counts.
+    """
     r = np.arange(0.0, reach, 0.1)
     ray = end[None] + r[:, None] * direction[None]
     values = _sample(signal, ray)
     half = 0.5 * max(ridge, 1e-300)
-    below = np.flatnonzero(values < half)
-    if len(below) == 0 or below[0] == 0:
-        return end
-    j = below[0]
+    above = np.flatnonzero(values >= half)
+    if len(above) == 0 or above[-1] == len(r) - 1:
+        return end if len(above) == 0 else ray[-1]
+    j = above[-1] + 1
     frac = (values[j - 1] - half) / max(values[j - 1] - values[j], 1e-300)
     return end + (r[j - 1] + frac * (r[j] - r[j - 1])) * direction
 
 
-def _mid_angle(points, mid_fraction=0.5):
+def _mid_angle(points, mid_fraction=0.9):
     """Tangent direction at the middle of a centre line, degrees in [0, 180).
 
-    In axes along the chord of the middle part, ``y = p1 x + p3 x^3`` is fitted to the points
-    within ``mid_fraction`` of the half-length of the middle (odd: the filament is point-symmetric
-    about it) and the axes are turned by ``atan(p1)``, twice; a straight fit of the middle part of
-    an S would be tilted by its cubic.
+    In axes along the chord of the middle part, ``y = p1 x + p3 x^3 + p5 x^5`` is fitted to the
+    points within ``mid_fraction`` of the half-length of the middle (odd: the filament is
+    point-symmetric about it) and the axes are turned by ``atan(p1)``, twice. A straight fit of
+    the middle part of an S would be tilted by its cubic, and a short fit by the kinks of a bead
+    chain's polygon.
     """
     s = _arc(points)
     mid = np.abs(s - s[-1] / 2) <= mid_fraction * s[-1] / 2
@@ -167,8 +172,10 @@ def _mid_angle(points, mid_fraction=0.5):
         d = p - centre
         x = d[:, 0] * np.cos(angle) + d[:, 1] * np.sin(angle)
         y = -d[:, 0] * np.sin(angle) + d[:, 1] * np.cos(angle)
-        coef, *_ = np.linalg.lstsq(np.column_stack([x, x**3]), y, rcond=None)
-        angle += np.arctan(coef[0])
+        half = np.abs(x).max()
+        xs = x / half
+        coef, *_ = np.linalg.lstsq(np.column_stack([xs, xs**3, xs**5]), y, rcond=None)
+        angle += np.arctan(coef[0] / half)
     return float(np.mod(np.rad2deg(angle), 180.0))
 
 
@@ -197,8 +204,9 @@ def _trace(seg, n_points=51):
     t = _tangents(inner)
     si = _arc(inner)
     ridge = _sample(seg.signal, inner)
-    start = _tip(seg.signal, np.median(ridge[si <= d]), inner[0], -t[0], 1.5 * d)
-    stop = _tip(seg.signal, np.median(ridge[si >= si[-1] - d]), inner[-1], t[-1], 1.5 * d)
+    own = np.where(ndimage.binary_dilation(seg.core, disk(2)), seg.signal, 0.0)
+    start = _tip(own, np.median(ridge[si <= d]), inner[0], -t[0], 1.5 * d)
+    stop = _tip(own, np.median(ridge[si >= si[-1] - d]), inner[-1], t[-1], 1.5 * d)
     full = np.vstack([start, inner, stop])
     length = float(_arc(full)[-1])
     return _resample(full, int(n_points)), length, ""

@@ -19,7 +19,7 @@ import numpy as np
 from scipy import ndimage
 from skimage.filters import gaussian, threshold_otsu
 from skimage.measure import label
-from skimage.morphology import dilation, disk, opening, white_tophat
+from skimage.morphology import dilation, disk, opening, reconstruction, white_tophat
 
 __all__ = ["FilamentSegmentation", "filament_mask", "segment_filament"]
 
@@ -108,13 +108,15 @@ def _choose_polarity(img, polarity):
 
 
 def _estimate_diameter(img, sign):
-    """Filament width, px: twice the largest inscribed radius of the largest bright object."""
-    high = sign * (img - gaussian(img, sigma=max(img.shape) / 16.0, mode="nearest",
-                                  preserve_range=True))
-    high = opening(high, disk(1))
-    if np.ptp(high) == 0:
+    """Filament width, px: twice the largest inscribed radius of the brightest large object."""
+    base = img if sign > 0 else -opening(img, disk(2))  # bright tracers out of a dark image
+    high = base - gaussian(base, sigma=max(img.shape) / 16.0, mode="nearest",
+                           preserve_range=True)
+    high = opening(high, disk(2))  # tracers out of a bright image, beads kept
+    top = gaussian(high, sigma=1.0, preserve_range=True).max()
+    if not top > 0:
         return 4.0
-    objects = label(opening(high > threshold_otsu(high), disk(1)), connectivity=2)
+    objects = label(high > 0.5 * top, connectivity=2)
     if objects.max() == 0:
         return 4.0
     biggest = objects == (np.argmax(np.bincount(objects.ravel())[1:]) + 1)
@@ -127,9 +129,15 @@ def _segment(img, polarity="auto", bead_diameter=None, threshold=None, min_size=
     pol = _choose_polarity(img, polarity)
     sign = 1.0 if pol == "bright" else -1.0
     d = float(bead_diameter) if bead_diameter is not None else _estimate_diameter(img, sign)
+    small = disk(max(1, int(round(0.3 * d))))  # removes tracers, keeps beads
+    # A dark filament among bright tracers: the tracers go first, or the background estimate
+    # below would follow their troughs in the inverted image. Opening by reconstruction, so
+    # that the bright cusps between touching beads (not tracers: joined to the background)
+    # are given back.
+    base = img if pol == "bright" else -reconstruction(opening(img, small), img)
     # background: white top-hat with a disk wider than the filament (it cannot fit inside it)
-    signal = white_tophat(sign * img, _disk(0.5 * d + 3))
-    cleaned = opening(signal, disk(max(1, int(round(0.3 * d)))))  # tracers out, beads kept
+    signal = white_tophat(base, _disk(0.5 * d + 3))
+    cleaned = opening(signal, small)
     level = ndimage.maximum_filter(cleaned, footprint=disk(max(1, int(np.ceil(d)))))
     if threshold is not None:
         binary = signal > float(threshold)
@@ -162,6 +170,15 @@ def _segment(img, polarity="auto", bead_diameter=None, threshold=None, min_size=
     order = np.argsort(group_area)[::-1]
     best = int(order[0])
     core = kept & (groups == best)
+    if threshold is None:
+        # The rims from the signal itself (the opening rounds them off by the noise), within one
+        # pixel of the tracer-free core, at half-way between the filament's level and the local
+        # background: the top-hat's reference is the noise's lower envelope, not its median.
+        near = ndimage.binary_dilation(core, disk(max(2, int(np.ceil(d)))))
+        ring = near & ~ndimage.binary_dilation(core, disk(2))
+        offset = float(np.median(signal[ring])) if ring.any() else 0.0
+        core = ((signal - offset > 0.5 * (level - offset))
+                & ndimage.binary_dilation(core, disk(1)))
     area = int(core.sum())
     if area < min_size:
         raise ValueError(f"largest filament candidate has {area} px < min_size={min_size}: "

@@ -1,3 +1,143 @@
-def corotating_shape(): pass
-def points_to_physical(): pass
-class CorotatingShape: pass
+"""The measured filament shape: centre lines averaged in the co-rotating frame."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from ._centreline import Centreline, _resample
+from ._physical import _check as _check_mapping
+
+__all__ = ["CorotatingShape", "corotating_shape", "points_to_physical"]
+
+
+@dataclasses.dataclass(frozen=True)
+class CorotatingShape:
+    """Mean centre line in the co-rotating frame, with standard errors.
+
+    Attributes
+    ----------
+    points : ndarray (K, 2)
+        Mean (x, y) of the centre lines at K equally spaced fractions of their arc length, from
+        the tip at -x to the tip at +x; px (co-rotating image axes) or m (physical frame).
+    stderr : ndarray (K, 2)
+        Standard error of each coordinate (sample std / sqrt(count)), same unit.
+    length, length_stderr : float
+        Mean tip-to-tip length and its standard error, same unit.
+    count : int
+        Number of centre lines averaged.
+    used : bool ndarray (n,)
+        Which of the given centre lines were used (``ok`` ones).
+    unit : str
+        ``"px"`` or ``"m"``.
+    """
+
+    points: np.ndarray
+    stderr: np.ndarray
+    length: float
+    length_stderr: float
+    count: int
+    used: np.ndarray
+    unit: str
+
+
+def points_to_physical(points, pixel_size, view="below", origin=(0.0, 0.0)):
+    """Image points (K, 2) px to physical (X, Y) metres, as :func:`piv.to_physical` does fields.
+
+    ``X = (x - x0) * pixel_size``; ``Y = +(y - y0) * pixel_size`` for ``view="below"`` (mirrored
+    image), ``-(y - y0) * pixel_size`` for ``"above"``.
+
+    Examples
+    --------
+    >>> import piv
+    >>> piv.points_to_physical([[10.0, 20.0]], 1e-6, view="above").tolist()
+    [[1e-05, -2e-05]]
+    """
+    s, _, sign, (x0, y0) = _check_mapping(pixel_size, 1.0, view, origin)
+    p = np.asarray(points, dtype=float)
+    if p.ndim != 2 or p.shape[1] != 2:
+        raise ValueError(f"points must have shape (K, 2), got {p.shape}")
+    return np.column_stack([(p[:, 0] - x0) * s, sign * (p[:, 1] - y0) * s])
+
+
+def corotating_shape(centrelines, angles, centres, *, n_points=None, out_unit=None,
+                     pixel_size=None, view="below") -> CorotatingShape:
+    """Average centre lines in the frame co-rotating with the filament.
+
+    Each usable centre line (``ok``) is moved so that its frame's centre of rotation is the origin
+    and turned by ``-angle`` (the convention of :func:`piv.corotating_average`: the filament's
+    mid-part along +x), run from -x to +x, and resampled at ``n_points`` equally spaced fractions
+    of its own arc length; the points at the same fraction are averaged over the frames, with
+    standard errors from their scatter. Frames are independent, so these standard errors are
+    honest for the frame-to-frame noise, not for a bias shared by all frames.
+
+    Parameters
+    ----------
+    centrelines : sequence of piv.Centreline
+        One per frame, e.g. ``[piv.centreline(f) for f in frames]``; those with ``ok=False`` are
+        skipped.
+    angles : array (n,)
+        Filament angle of each frame, degrees in the image frame (:func:`piv.rotation_angles`).
+    centres : array (n, 2)
+        Centre of rotation (x, y) px of each frame (:func:`piv.rotation_centre`).
+    n_points : int, optional
+        Points of the mean line; default the first usable centre line's.
+    out_unit : {None, "px", "m"}
+        "m": converted with :func:`points_to_physical` (needs ``pixel_size`` and ``view``).
+    pixel_size : float, optional
+        Metres per pixel, for ``out_unit="m"``.
+    view : {"below", "above"}
+        As in :func:`piv.to_physical`.
+
+    Returns
+    -------
+    CorotatingShape
+
+    Raises
+    ------
+    ValueError
+        For mismatched shapes, non-finite angles or centres, or fewer than two usable centre
+        lines (no standard error).
+    """
+    lines = list(centrelines)
+    n = len(lines)
+    a = np.asarray(angles, dtype=float)
+    c = np.asarray(centres, dtype=float)
+    if a.shape != (n,) or c.shape != (n, 2):
+        raise ValueError(f"angles must have shape ({n},) and centres ({n}, 2) to match {n} "
+                         f"centre lines, got {a.shape} and {c.shape}")
+    if not (np.all(np.isfinite(a)) and np.all(np.isfinite(c))):
+        raise ValueError("angles and centres must be finite")
+    for k, cl in enumerate(lines):
+        if not isinstance(cl, Centreline):
+            raise ValueError(f"centrelines[{k}] is not a piv.Centreline")
+    used = np.array([cl.ok and len(cl.points) >= 2 for cl in lines], dtype=bool)
+    if used.sum() < 2:
+        raise ValueError(f"only {int(used.sum())} usable centre line(s) of {n}: at least two "
+                         "are needed for a mean with a standard error")
+    k_pts = len(lines[int(np.flatnonzero(used)[0])].points) if n_points is None else int(n_points)
+    if k_pts < 2:
+        raise ValueError(f"n_points must be >= 2, got {n_points!r}")
+    stack, lengths = [], []
+    for k in np.flatnonzero(used):
+        t = np.deg2rad(a[k])
+        rot = np.array([[np.cos(t), -np.sin(t)], [np.sin(t), np.cos(t)]])
+        q = (lines[k].points - c[k]) @ rot  # row vectors @ rot == R(-angle) applied
+        if q[-1, 0] < q[0, 0]:
+            q = q[::-1]
+        stack.append(_resample(q, k_pts))
+        lengths.append(lines[k].length)
+    stack, lengths = np.stack(stack), np.asarray(lengths)
+    m = len(stack)
+    mean, se = stack.mean(axis=0), stack.std(axis=0, ddof=1) / np.sqrt(m)
+    length, length_se = float(lengths.mean()), float(lengths.std(ddof=1) / np.sqrt(m))
+    if out_unit in (None, "px"):
+        return CorotatingShape(mean, se, length, length_se, m, used, "px")
+    if out_unit != "m":
+        raise ValueError(f"out_unit must be None, 'px' or 'm', got {out_unit!r}")
+    if pixel_size is None:
+        raise ValueError("out_unit='m' needs pixel_size (metres per pixel)")
+    s = _check_mapping(pixel_size, 1.0, view, (0.0, 0.0))[0]
+    return CorotatingShape(points_to_physical(mean, pixel_size, view), se * s, length * s,
+                           length_se * s, m, used, "m")

@@ -176,16 +176,23 @@ def _illumination(shape, amount):
 
 
 def _compose(particles, filament, stuck, background, polarity, filament_intensity, light):
-    """Background, tracers and the filament (bright: over the tracers; dark: absorbing)."""
+    """Background, tracers and the filament.
+
+    Bright: the filament over the tracers (``filament`` is its image). Dark: ``filament`` is its
+    profile in [0, 1]; it absorbs ``filament_intensity`` of the background light and hides the
+    tracers behind it.
+    """
     if polarity == "bright":
         img = background + np.maximum(particles, filament)
     else:
-        img = (background + particles) * (1.0 - np.clip(filament, 0.0, 1.0))
+        p = np.clip(filament, 0.0, 1.0)
+        img = background * (1.0 - filament_intensity * p) + particles * (1.0 - p)
     return (img + stuck) * light
 
 
 def _filament_image(nodes_xy, n_beads, radius, intensity, shape, polarity):
-    """The filament alone: tube or bead chain, scaled to its intensity (or absorption)."""
+    """The filament alone: tube or bead chain, its image (bright) or its profile (dark)."""
+    intensity = intensity if polarity == "bright" else 1.0
     if n_beads is None:
         return _render_filament(nodes_xy, radius, intensity, shape)
     return intensity * _render_beads(_bead_centres(nodes_xy, n_beads, radius), radius, shape)
@@ -424,8 +431,9 @@ def synthetic_pair(
     bead_radius : float
         Tube: e^-2 half-width of the filament's cross-section, px. Bead chain: the beads' radius.
     filament_intensity : float
-        Brightness of the filament's ridge (bright) or its absorption in (0, 1] (dark: the image
-        under the filament is multiplied by ``1 - filament_intensity``).
+        Brightness of the filament's ridge (bright) or its absorption in (0, 1] (dark: the
+        background under the filament is multiplied by ``1 - filament_intensity``; the tracers
+        behind it are hidden).
     n_beads : int, optional
         Draw a chain of ``n_beads`` uniform disks of radius ``bead_radius`` (soft half-maximum
         rim) along the centre line, equally spaced in arc length, the end beads' rims at the tips;

@@ -1,0 +1,229 @@
+"""Bead-chain filaments: segmentation, centre lines, angles, the co-rotating shape, bad frames.
+
+Truth comes from the generator (piv.rotating_sequence with n_beads): bead centres and the model's
+centre line at every frame; the segmentation, tracing and angle code never sees it.
+"""
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+import piv
+from piv._centreline import _resample
+
+L_PX = 100.0  # filament length, px (the chain is as long: end beads touch the tips)
+S = np.linspace(-1, 1, 101)
+S_NODES = np.column_stack([S * L_PX / 2, 0.1 * L_PX * S**3]) * 1e-6  # S-shaped, mid-part along +x
+STILL = lambda q: np.zeros_like(q)  # noqa: E731  (the geometry does not need a flow)
+
+BASE = dict(shape=(160, 160), drift=(0.25, -0.15), initial_angle=17.0, density=0.03,
+            intensity=0.33, noise=0.02, n_beads=12, bead_radius=4.0, stuck_tracers=8)
+CASES = {
+    "touching": dict(),
+    "gaps": dict(n_beads=9),  # 3.9 px gaps: half a bead diameter
+    "dark": dict(polarity="dark", background=0.6, filament_intensity=0.7, density=0.01),
+    "uneven": dict(illumination=0.3, bleaching=0.05),
+    "small_beads": dict(n_beads=17, bead_radius=2.9),
+}
+
+
+def _sequence(case, seed, n_frames=4, frequency=1.0):
+    opts = {**BASE, **CASES[case]}
+    return piv.rotating_sequence(STILL, S_NODES, frequency, 6.1, n_frames, seed=seed, **opts), opts
+
+
+@pytest.fixture(scope="module", params=list(CASES))
+def case(request):
+    return request.param, *_sequence(request.param, seed=3)
+
+
+def _true_mask(bead_centres, radius, shape):
+    rows, cols = np.indices(shape)
+    inside = np.zeros(shape, dtype=bool)
+    for x, y in bead_centres:
+        inside |= (cols - x) ** 2 + (rows - y) ** 2 <= radius**2
+    return inside
+
+
+def _dense(nodes, per=20):
+    return np.vstack([np.linspace(nodes[i], nodes[i + 1], per) for i in range(len(nodes) - 1)])
+
+
+def _angle_error(a, b):
+    return np.mod(np.asarray(a) - b + 90.0, 180.0) - 90.0
+
+
+# ------------------------------------------------------------------------------ segmentation
+def test_segmentation_finds_every_bead(case):
+    name, seq, opts = case
+    for k in range(len(seq.frames)):
+        truth = _true_mask(seq.bead_centres[k], opts["bead_radius"], seq.frames.shape[2:])
+        mask = piv.filament_mask(seq.frames[k, 0], dilation_radius=0)
+        covered = (mask & truth).sum() / truth.sum()
+        false = (mask & ~truth).sum() / truth.sum()
+        print(f"\n[{name}] frame {k}: covered {covered:.3f}, false {false:.3f}")
+        assert covered >= 0.98 and false <= 0.05
+
+
+def test_polarity_is_detected(case):
+    name, seq, opts = case
+    seg = piv.segment_filament(seq.frames[0, 0])
+    assert seg.polarity == opts.get("polarity", "bright")
+    assert seg.ok, seg.reason
+    assert seg.bead_diameter == pytest.approx(2 * opts["bead_radius"], rel=0.25)
+
+
+# ------------------------------------------------------------------------------ centre lines
+def test_centreline_rms_and_length(case):
+    name, seq, _ = case
+    length = np.hypot(*np.diff(seq.filament_nodes[0], axis=0).T).sum()
+    for k in range(len(seq.frames)):
+        cl = piv.centreline(seq.frames[k, 0])
+        assert cl.ok, cl.reason
+        rms = np.sqrt(np.mean(cKDTree(_dense(seq.filament_nodes[k])).query(cl.points)[0] ** 2))
+        tips = np.sort([np.hypot(*(cl.points[0] - seq.filament_nodes[k][j])) for j in (0, -1)])
+        print(f"\n[{name}] frame {k}: rms {rms:.3f} px, length {cl.length / length - 1:+.4f}")
+        assert rms <= 0.3
+        assert abs(cl.length / length - 1) <= 0.02
+        assert tips[0] <= 1.0  # it runs from one true tip ...
+        assert np.diff(cl.points, axis=0).shape == (50, 2)
+
+
+def test_orient_centrelines_runs_every_line_from_minus_x():
+    seq, _ = _sequence("touching", seed=5, n_frames=3)
+    lines = [piv.centreline(f).reversed() if k % 2 else piv.centreline(f)
+             for k, f in enumerate(seq.frames[:, 0])]
+    for cl, a in zip(piv.orient_centrelines(lines, seq.angles), seq.angles):
+        t = np.deg2rad(a)
+        assert (cl.points[-1] - cl.points[0]) @ [np.cos(t), np.sin(t)] > 0
+    chained = piv.orient_centrelines(lines)
+    assert (chained[1].points[-1] - chained[1].points[0]) @ (
+        chained[0].points[-1] - chained[0].points[0]) > 0
+
+
+# ------------------------------------------------------------------------- angles and centre
+@pytest.mark.parametrize("name", ["touching", "small_beads", "uneven"])
+def test_angles_and_centre_on_bead_chains(name):
+    seq, _ = _sequence(name, seed=4, n_frames=8, frequency=0.5)  # 6 orientations per turn
+    res = piv.rotation_angles(seq.frames[:, 0], full_output=True)
+    assert not res.flags.any(), res.reasons
+    err = _angle_error(res.angles, seq.angles)
+    _, centres = piv.rotation_centre(seq.frames[:, 0], res.angles)
+    c_err = np.abs(centres - seq.centres).max()
+    print(f"\n[{name}] angle error max {np.abs(err).max():.3f} deg, centre {c_err:.3f} px")
+    assert np.abs(err).max() <= 0.2
+    assert c_err <= 0.5
+
+
+def test_angles_of_a_chain_with_gaps():
+    """Gaps of half a diameter: relative angles as good; the absolute mid-part less sharp."""
+    seq, _ = _sequence("gaps", seed=4, n_frames=8)
+    rel = piv.rotation_angles(seq.frames[:, 0], absolute=False)
+    assert np.abs(_angle_error(rel, seq.angles - seq.angles[0])).max() <= 0.05
+    err = _angle_error(piv.rotation_angles(seq.frames[:, 0]), seq.angles)
+    print(f"\n[gaps] absolute angle error max {np.abs(err).max():.3f} deg")
+    assert np.abs(err).max() <= 0.35  # measured 0.29 (README: the mid-part of a gapped S)
+
+
+# ---------------------------------------------------------------------------- measured shape
+def test_corotating_shape_matches_the_model():
+    seq, _ = _sequence("touching", seed=2, n_frames=8, frequency=0.5)
+    res = piv.rotation_angles(seq.frames[:, 0], full_output=True)
+    _, centres = piv.rotation_centre(seq.frames[:, 0], res.angles)
+    shape = piv.corotating_shape(res.centrelines, res.angles, centres)
+    truth = _resample(S_NODES[:, :2] / 1e-6, len(shape.points))  # view below: y not mirrored
+    err = np.hypot(*(shape.points - truth).T)
+    print(f"\nshape error: max {err.max():.3f} px, rms {np.sqrt(np.mean(err**2)):.3f} px, "
+          f"median SE {np.median(shape.stderr):.3f} px")
+    assert shape.count == 8 and shape.used.all()
+    assert err.max() <= 0.7 and np.sqrt(np.mean(err**2)) <= 0.3
+    assert shape.length == pytest.approx(L_PX * 1.0344, rel=0.02)  # arc length of the S
+    metres = piv.corotating_shape(res.centrelines, res.angles, centres, out_unit="m",
+                                  pixel_size=0.5e-6, view="above")
+    np.testing.assert_allclose(metres.points, piv.points_to_physical(shape.points, 0.5e-6,
+                                                                     view="above"))
+    np.testing.assert_allclose(metres.stderr, shape.stderr * 0.5e-6)
+    with pytest.raises(ValueError, match="usable"):
+        piv.corotating_shape(res.centrelines[:1], res.angles[:1], centres[:1])
+
+
+# -------------------------------------------------------------------------------- bad frames
+def _frame(seed=0, **kw):
+    opts = {**BASE, **kw}
+    opts.pop("drift")
+    return piv.rotating_sequence(STILL, S_NODES, 1.0, 6.1, 1, seed=seed, **opts).frames[0, 0]
+
+
+def test_bad_frames_are_flagged_or_refused():
+    tracers_only = _frame(filament_intensity=1e-9)
+    cl = piv.centreline(tracers_only)
+    assert not cl.ok and "filament" in cl.reason
+    with pytest.raises(ValueError, match="filament"):
+        piv.filament_mask(tracers_only)
+
+    one = _frame(seed=1, centre=(80.0, 52.0), initial_angle=0.0)
+    other = _frame(seed=1, centre=(80.0, 110.0), initial_angle=0.0)
+    two = np.maximum(one, other)
+    assert "two filament" in piv.centreline(two).reason
+    with pytest.raises(ValueError, match="two filament"):
+        piv.filament_mask(two)
+
+    leaving = _frame(seed=2, centre=(20.0, 80.0), initial_angle=0.0)
+    assert "border" in piv.centreline(leaving).reason
+
+    black = np.zeros((160, 160))
+    assert not piv.centreline(black).ok
+    with pytest.raises(ValueError, match="constant"):
+        piv.filament_mask(black)
+    good = _frame(seed=3)
+    with pytest.raises(ValueError, match=r"images\[1\]"):
+        piv.rotation_angles(np.stack([good, black]))
+
+    res = piv.rotation_angles(np.stack([good, two, leaving]), full_output=True)
+    np.testing.assert_array_equal(res.flags, [False, True, True])
+    with pytest.warns(UserWarning, match="flagged 2 frame"):
+        piv.rotation_angles(np.stack([good, two, leaving]))
+
+
+def test_priors_flag_a_wrong_length():
+    img = _frame(seed=4)
+    assert piv.centreline(img, n_beads=12, bead_diameter=8.0).ok
+    assert piv.centreline(img, length=L_PX * 1.0344).ok
+    flagged = piv.centreline(img, n_beads=16, bead_diameter=8.0)
+    assert not flagged.ok and "16 beads" in flagged.reason
+    assert not piv.centreline(img, length=80.0).ok
+    with pytest.raises(ValueError, match="length"):
+        piv.filament_mask(img, length=80.0)
+    assert piv.filament_mask(img, length=80.0, strict=False).any()
+    with pytest.raises(ValueError, match="bead_diameter"):
+        piv.centreline(img, n_beads=12)
+    with pytest.raises(ValueError, match="polarity"):
+        piv.filament_mask(img, polarity="grey")
+
+
+# ------------------------------------------------------------------------- synthetic beads
+def test_bead_chain_rendering():
+    nodes = np.column_stack([np.linspace(20.0, 100.0, 41), np.full(41, 40.0)])
+    opts = dict(density=0.0, noise=0.0, bit_depth=None, filament_nodes=nodes, n_beads=10,
+                bead_radius=4.0, seed=0)
+    pair = piv.synthetic_pair(STILL, (80, 120), **opts)
+    np.testing.assert_allclose(pair.bead_centres[[0, -1], 0], [24.0, 96.0])  # ends at the tips
+    img = pair.frame_a - 0.05
+    assert img[40, 24] == pytest.approx(1.0, abs=1e-6)  # a bead's centre
+    assert img[40, 28] == pytest.approx(0.5, abs=1e-6)  # its half-maximum rim, at the radius
+    assert img[40, 32] < 0.05  # a gap (pitch 8.0 px + 0 gap: rims touch at 28, 36 ...)
+    dark = piv.synthetic_pair(STILL, (80, 120), polarity="dark", background=0.6,
+                              filament_intensity=0.7, **opts)
+    assert dark.frame_a[40, 24] == pytest.approx(0.6 * 0.3, abs=1e-6)
+    stuck = piv.synthetic_pair(STILL, (80, 120), stuck_tracers=5, **opts)
+    assert (stuck.frame_a > pair.frame_a + 0.1).sum() >= 5
+    tilted = piv.synthetic_pair(STILL, (80, 120), illumination=0.2, **opts)
+    assert tilted.frame_a[0, 0] < pair.frame_a[0, 0] < tilted.frame_a[-1, -1]
+    seq = piv.rotating_sequence(STILL, S_NODES, 1.0, 6.1, 3, shape=(128, 128), density=0.0,
+                                noise=0.0, n_beads=12, bead_radius=4.0, bleaching=0.1, seed=0)
+    peaks = seq.frames[:, 0].max(axis=(1, 2)) - 0.05
+    np.testing.assert_allclose(peaks, np.exp(-0.1 * np.arange(3)), rtol=2e-3)
+    with pytest.raises(ValueError, match="n_beads"):
+        piv.synthetic_pair(STILL, (32, 32), n_beads=0)
+    with pytest.raises(ValueError, match="absorption"):
+        piv.synthetic_pair(STILL, (32, 32), polarity="dark", filament_intensity=2.0)
