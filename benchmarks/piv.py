@@ -1,6 +1,9 @@
 """piv.correlate vs OpenPIV on one synthetic image pair: warm time, compile time, RMS error.
 
-    python benchmarks/piv.py [--size 1024] [--repeat 3]
+    python benchmarks/piv.py [--size 1024] [--repeat 3] [--geometry-only]
+
+The last section (``--geometry-only`` runs it alone) times the filament geometry per frame
+(segmentation, centre line, angle) on a 512 x 512 bead-chain frame next to one PIV pass.
 
 Single pass: ``piv.correlate(a, b, window=48, step=16)`` vs
 ``openpiv.pyprocess.extended_search_area_piv`` (window 48, overlap 32, search 48, normalised
@@ -202,5 +205,52 @@ def main(argv=None):
     print(f"\nbefore: see above; after: {after}")
 
 
+# ---- segmentation + centre line + angle per frame, next to one PIV pass (issue 13) -----------
+def geometry(argv=None):
+    """Time per frame of the filament geometry on a bead-chain frame, next to one PIV pass.
+
+    A bright S-shaped chain of 17 beads (diameter 0.08 of the image side) among 0.03 ppp tracers
+    of a third of its brightness, 8 stuck to it, 2 % noise. Timed, interleaved, on the same
+    frame: ``piv.segment_filament``, ``piv.centreline`` (segmentation + centre line) and
+    ``piv.rotation_angles`` of a stack of two frames per frame (its sinogram, segmentation and
+    centre-line check), next to ``piv.correlate(a, b, 48, 16)``; the ratios are to the PIV pass.
+    """
+    parser = argparse.ArgumentParser(description=geometry.__doc__.splitlines()[0])
+    parser.add_argument("--size", type=int, default=512)
+    parser.add_argument("--repeat", type=int, default=3)
+    args, _ = parser.parse_known_args(argv)
+    size = args.size
+    s = np.linspace(-1, 1, 101)
+    length = 0.62 * size
+    nodes = np.column_stack([s * length / 2, 0.1 * length * s**3]) * 1e-6
+    seq = piv.rotating_sequence(lambda q: np.zeros_like(q), nodes, 1.0, 6.1, 2,
+                                shape=(size, size), density=0.03, intensity=0.33, noise=0.02,
+                                n_beads=17, bead_radius=length / 34, stuck_tracers=8, seed=0)
+    a, b = seq.frames[0]
+    piv.correlate(a, b, window=48, step=16)  # compile outside the timing
+    methods = {
+        "piv": lambda: piv.correlate(a, b, window=48, step=16),
+        "segment": lambda: piv.segment_filament(a),
+        "centreline": lambda: piv.centreline(a),
+        "angles": lambda: piv.rotation_angles(seq.frames[:, 0]),
+    }
+    print(f"\nmachine: {machine()}; before: {load()}")
+    best, out = interleaved(methods, args.repeat)
+    best["angles"] /= 2  # per frame
+    err = np.abs(np.mod(out["angles"] - seq.angles + 90, 180) - 90).max()
+    print(f"bead-chain frame {size}x{size}, 17 beads of {2 * length / 34:.1f} px; min over "
+          f"{args.repeat} interleaved rounds; angle error {err:.3f} deg")
+    labels = {"piv": "piv.correlate single pass 48/16 (one frame pair)",
+              "segment": "piv.segment_filament",
+              "centreline": "piv.centreline (segmentation + centre line)",
+              "angles": "piv.rotation_angles per frame (+ segmentation, centre line)"}
+    print(f"{'step':60s} {'best [s]':>9s} {'/ PIV pass':>10s}")
+    for name, label in labels.items():
+        print(f"{label:60s} {best[name]:9.3f} {best[name] / best['piv']:10.2f}")
+    print(f"after: {load()}")
+
+
 if __name__ == "__main__":
-    main()
+    if "--geometry-only" not in sys.argv:
+        main([a for a in sys.argv[1:] if a != "--geometry-only"])
+    geometry([a for a in sys.argv[1:] if a != "--geometry-only"])

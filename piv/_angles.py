@@ -425,13 +425,17 @@ def frame_shifts(images, angles, *, tol=1.0, upsample_factor=20, polarity="auto"
     """
     imgs = _check_images(images)
     a = _check_angles(angles, len(imgs))
-    groups = _group_angles(a, tol)
     _check_priors(polarity, None, bead_diameter, None, 0.1, max_gap)
     weights = [_filament_weights(im, threshold, min_size, f"images[{k}]", polarity=polarity,
                                  bead_diameter=bead_diameter, max_gap=max_gap)
                for k, im in enumerate(imgs)]
+    return _shifts_of(weights, a, tol, upsample_factor)
+
+
+def _shifts_of(weights, a, tol, upsample_factor):
+    groups = _group_angles(a, tol)
     first = {g: int(np.flatnonzero(groups == g)[0]) for g in np.unique(groups)}
-    shifts = np.zeros((len(imgs), 2))
+    shifts = np.zeros((len(weights), 2))
     for k, w in enumerate(weights):
         r = first[groups[k]]
         if r == k:
@@ -515,8 +519,7 @@ def rotation_centre(images, angles, *, times=None, drift="linear", method="symme
                for k, im in enumerate(imgs)]
     find = _symmetry_centre if method == "symmetry" else _centroid
     pos = np.array([find(w) for w in weights])  # (n, 2)
-    shifts, groups = frame_shifts(imgs, a, tol=tol, upsample_factor=upsample_factor,
-                                  threshold=threshold, min_size=min_size, **options)
+    shifts, groups = _shifts_of(weights, a, tol, upsample_factor)
     first = {g: int(np.flatnonzero(groups == g)[0]) for g in np.unique(groups)}
     ref = np.array([first[g] for g in groups])
     # Per-frame centre as a linear map of the unknowns: c_k = B[k] @ p.

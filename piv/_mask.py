@@ -13,7 +13,9 @@ than ``max_gap`` are grouped into one filament; the largest group is kept.
 
 from __future__ import annotations
 
+import collections
 import dataclasses
+import hashlib
 
 import numpy as np
 from scipy import ndimage
@@ -77,6 +79,15 @@ class FilamentSegmentation:
     reason: str
 
 
+def _grow(mask, radius):
+    """Binary dilation by a disk of ``radius`` px, by a distance transform (fast for any radius)."""
+    return ndimage.distance_transform_edt(~mask) <= radius
+
+
+def _high_pass(img):
+    return img - gaussian(img, sigma=max(img.shape) / 16.0, mode="nearest", preserve_range=True)
+
+
 def _disk(radius):
     r = max(int(np.ceil(radius)), 1)
     return disk(r, decomposition="sequence") if r > 3 else disk(r)
@@ -96,23 +107,22 @@ def _check_priors(polarity, n_beads, bead_diameter, length, length_tol, max_gap)
         raise ValueError(f"length_tol must be a fraction in (0, 1), got {length_tol!r}")
 
 
-def _choose_polarity(img, polarity):
+def _choose_polarity(img, polarity, high):
     """"bright" or "dark": the sign whose tracer-free (opened) high-pass image peaks higher."""
     if polarity != "auto":
         return polarity
-    high = img - gaussian(img, sigma=max(img.shape) / 16.0, mode="nearest", preserve_range=True)
-    # Tracers are bright in both kinds of image and a few px wide: the opening removes them, the
-    # beads (several px wide) survive in the right sign only.
-    peaks = [np.percentile(opening(s * high, disk(2)), 99.9) for s in (1.0, -1.0)]
+    # Tracers are bright in both kinds of image and a few px wide: the opening dims them, the
+    # filament (wider) survives in its own sign only; the smallest disk, so that a thin
+    # filament is not taken for the high-pass's ringing around it.
+    peaks = [np.percentile(opening(s * high, disk(1)), 99.9) for s in (1.0, -1.0)]
     return "bright" if peaks[0] >= peaks[1] else "dark"
 
 
-def _estimate_diameter(img, sign):
+def _estimate_diameter(img, sign, high):
     """Filament width, px: twice the largest inscribed radius of the brightest large object."""
-    base = img if sign > 0 else -opening(img, disk(2))  # bright tracers out of a dark image
-    high = base - gaussian(base, sigma=max(img.shape) / 16.0, mode="nearest",
-                           preserve_range=True)
-    high = opening(high, disk(2))  # tracers out of a bright image, beads kept
+    # bright tracers out of a dark image, then out of a bright one; the beads are kept
+    high = high if sign > 0 else _high_pass(-opening(img, disk(2)))
+    high = opening(high, disk(2))
     top = gaussian(high, sigma=1.0, preserve_range=True).max()
     if not top > 0:
         return 4.0
@@ -123,12 +133,39 @@ def _estimate_diameter(img, sign):
     return float(max(2.0 * ndimage.distance_transform_edt(biggest).max(), 3.0))
 
 
+_CACHE: collections.OrderedDict = collections.OrderedDict()
+_CACHE_SIZE = 32
+
+
 def _segment(img, polarity="auto", bead_diameter=None, threshold=None, min_size=20,
              opening_radius=1, max_gap=None) -> FilamentSegmentation:
-    """Segmentation without the length check; raises ValueError where there is no filament."""
-    pol = _choose_polarity(img, polarity)
+    """Segmentation without the length check; raises ValueError where there is no filament.
+
+    Memoised on the image's bytes and the options (the last 32): a pipeline asks for the same
+    frame's filament in rotation_angles, rotation_centre and filament_mask. The arrays of the
+    result are read-only, so no caller can change a cached one.
+    """
+    key = (hashlib.blake2b(np.ascontiguousarray(img).view(np.uint8), digest_size=16).digest(),
+           img.shape, polarity, bead_diameter, threshold, min_size, opening_radius, max_gap)
+    if key in _CACHE:
+        _CACHE.move_to_end(key)
+        return _CACHE[key]
+    seg = _segment_uncached(img, polarity, bead_diameter, threshold, min_size, opening_radius,
+                            max_gap)
+    for a in (seg.core, seg.signal, seg.cleaned, seg.level):
+        a.setflags(write=False)
+    _CACHE[key] = seg
+    if len(_CACHE) > _CACHE_SIZE:
+        _CACHE.popitem(last=False)
+    return seg
+
+
+def _segment_uncached(img, polarity, bead_diameter, threshold, min_size, opening_radius,
+                      max_gap):
+    high = _high_pass(img) if polarity == "auto" or bead_diameter is None else None
+    pol = _choose_polarity(img, polarity, high)
     sign = 1.0 if pol == "bright" else -1.0
-    d = float(bead_diameter) if bead_diameter is not None else _estimate_diameter(img, sign)
+    d = float(bead_diameter) if bead_diameter is not None else _estimate_diameter(img, sign, high)
     small = disk(max(1, int(round(0.3 * d))))  # removes tracers, keeps beads
     # A dark filament among bright tracers: the tracers go first, or the background estimate
     # below would follow their troughs in the inverted image. Opening by reconstruction, so
@@ -164,8 +201,7 @@ def _segment(img, polarity="auto", bead_diameter=None, threshold=None, min_size=
     kept = np.isin(pieces, np.flatnonzero(keep) + 1)
     gap = 0.75 * d if max_gap is None else float(max_gap)
     # pieces closer than the gap join one group: label the pieces grown by half the gap
-    groups = label(ndimage.binary_dilation(kept, disk(max(1, int(np.ceil(gap / 2))))),
-                   connectivity=2)
+    groups = label(_grow(kept, max(1.0, gap / 2)), connectivity=2)
     group_area = np.bincount(groups[kept], minlength=groups.max() + 1)
     order = np.argsort(group_area)[::-1]
     best = int(order[0])
@@ -174,8 +210,8 @@ def _segment(img, polarity="auto", bead_diameter=None, threshold=None, min_size=
         # The rims from the signal itself (the opening rounds them off by the noise), within one
         # pixel of the tracer-free core, at half-way between the filament's level and the local
         # background: the top-hat's reference is the noise's lower envelope, not its median.
-        near = ndimage.binary_dilation(core, disk(max(2, int(np.ceil(d)))))
-        ring = near & ~ndimage.binary_dilation(core, disk(2))
+        distance = ndimage.distance_transform_edt(~core)
+        ring = (distance > 2) & (distance <= max(2.0, np.ceil(d)))
         offset = float(np.median(signal[ring])) if ring.any() else 0.0
         core = ((signal - offset > 0.5 * (level - offset))
                 & ndimage.binary_dilation(core, disk(1)))
