@@ -74,9 +74,9 @@ def corotating_shape(centrelines, angles, centres, *, n_points=None, out_unit=No
 
     Parameters
     ----------
-    centrelines : sequence of piv.Centreline
+    centrelines : sequence of piv.Centreline or of (K, 2) arrays
         One per frame, e.g. ``[piv.centreline(f) for f in frames]``; those with ``ok=False`` are
-        skipped.
+        skipped (arrays of points, tip to tip, px, count as usable).
     angles : array (n,)
         Filament angle of each frame, degrees in the image frame (:func:`piv.rotation_angles`).
     centres : array (n, 2)
@@ -110,8 +110,13 @@ def corotating_shape(centrelines, angles, centres, *, n_points=None, out_unit=No
     if not (np.all(np.isfinite(a)) and np.all(np.isfinite(c))):
         raise ValueError("angles and centres must be finite")
     for k, cl in enumerate(lines):
-        if not isinstance(cl, Centreline):
-            raise ValueError(f"centrelines[{k}] is not a piv.Centreline")
+        if not isinstance(cl, Centreline):  # a (K, 2) array of points: a usable line
+            p = np.asarray(cl, dtype=float)
+            if p.ndim != 2 or p.shape[1] != 2 or not np.all(np.isfinite(p)):
+                raise ValueError(f"centrelines[{k}] is neither a piv.Centreline nor a finite "
+                                 f"(K, 2) array of points, got shape {p.shape}")
+            s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(p, axis=0).T))])
+            lines[k] = Centreline(p, float(s[-1]), float("nan"), True, "")
     used = np.array([cl.ok and len(cl.points) >= 2 for cl in lines], dtype=bool)
     if used.sum() < 2:
         raise ValueError(f"only {int(used.sum())} usable centre line(s) of {n}: at least two "

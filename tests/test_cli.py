@@ -126,9 +126,11 @@ def test_piv_average_fit_report_chain(rod_images, capsys):
     folder, tif, dt, seq = rod_images
     piv_h5, avg_h5, fit_h5 = folder / "piv.h5", folder / "average_2Hz.h5", folder / "fit.h5"
     code, out, err = run(capsys, "piv", tif, "--pixel-size", PIXEL, "--dt", dt, "--frame-rate",
-                         6.1, "--frequency", F_HZ, "--out", piv_h5)
+                         6.1, "--frequency", F_HZ, "--polarity", "bright", "--out", piv_h5)
     assert code == 0, err
     groups, params = read_hdf5(piv_h5, required={"piv": [], "geometry": ["angles", "centres"]})
+    assert not groups["geometry"]["flagged"].any()  # every frame used, none dropped
+    assert groups["geometry"]["centrelines"].shape == (8, 51, 2)
     assert params["pixel_size"] == PIXEL and params["view"] == "below"
     err_deg = np.abs((groups["geometry"]["angles"] - seq.angles + 90) % 180 - 90)
     assert err_deg.max() < 0.5  # the rod's angle in every frame
@@ -146,8 +148,11 @@ def test_piv_average_fit_report_chain(rod_images, capsys):
     right = np.nanmean(avg.v[mid, avg.x[mid] > L / 2 + 5e-6])
     above = np.nanmean(avg.u[avg.y[:, mid] > 10e-6, mid])
     assert right > 0 and above < 0
-    groups, _ = read_hdf5(avg_h5, required={"integrals": ["radii", "circulation", "flux"]})
+    groups, _ = read_hdf5(avg_h5, required={"integrals": ["radii", "circulation", "flux"],
+                                            "shape": ["points", "stderr"]})
     assert np.all(groups["integrals"]["circulation"] > 0)  # counter-clockwise flow
+    ends = groups["shape"]["points"][[0, -1], 0]  # the measured rod, tip at -x to tip at +x, m
+    np.testing.assert_allclose(ends, [-L / 2, L / 2], atol=2 * PIXEL)
 
     code, out, err = run(capsys, "fit", avg_h5, "--height-only", "--out", fit_h5)
     assert code == 0, err

@@ -29,6 +29,10 @@ SCHEMA = {
                        meaning="line integrals on circles about the centre of rotation"),
     "filament": Group({"distance": "m"}, optional=True,
                       meaning="each /average node's distance to the filament's footprint"),
+    "shape": Group({"points": "m", "stderr": "m", "length": "m", "length_stderr": "m",
+                    "count": "1"}, optional=True,
+                   meaning="the measured centre line, averaged in the co-rotating frame "
+                           "(piv.corotating_shape), tip at -x to tip at +x"),
 }
 
 
@@ -45,7 +49,7 @@ def default_radii(length, max_radius=np.inf, n=9):
 
 def average_stage(fields, angles, centres, *, pixel_size, dt, view="below", frequency=None,
                   settings: PivSettings = PivSettings(), extent=None, radii=None,
-                  length=None, footprint=None):
+                  length=None, footprint=None, centrelines=None):
     """Co-rotating average of PIV fields, in metres, and its line integrals.
 
     **Arguments:**
@@ -62,6 +66,8 @@ def average_stage(fields, angles, centres, *, pixel_size, dt, view="below", freq
     - `length`: filament length L (m), for the default radii.
     - `footprint`: (M, 2) co-rotating pixel positions of the filament (from :func:`piv_stage`);
       gives each node's distance to the filament.
+    - `centrelines`: (n, K, 2) px, each frame's centre line (from :func:`piv_stage`); gives the
+      measured shape (:func:`piv.corotating_shape`, m) as ``shape``.
 
     **Returns:** dict with ``average_px``, ``average`` (m, m/s, co-rotating frame with the centre of
     rotation at the origin and the mid-part along +x), with radii ``radii``, ``circulation``,
@@ -71,6 +77,7 @@ def average_stage(fields, angles, centres, *, pixel_size, dt, view="below", freq
     import piv
 
     angles = np.asarray(angles, float)
+    frame_a_angles = angles  # the centre lines are measured on frame a
     if frequency is not None and np.isfinite(frequency):
         # A counter-clockwise turn (seen from +z) is a growing image angle in the mirrored view
         # from below, a shrinking one from above.
@@ -93,6 +100,10 @@ def average_stage(fields, angles, centres, *, pixel_size, dt, view="below", freq
         nodes = np.column_stack([np.ravel(avg_px.x), np.ravel(avg_px.y)])
         d, _ = cKDTree(np.asarray(footprint, float)).query(nodes)
         out["distance"] = d.reshape(avg_px.shape) * pixel_size
+    if centrelines is not None and len(centrelines) >= 2:
+        out["shape"] = piv.corotating_shape(list(np.asarray(centrelines, float)), frame_a_angles,
+                                            centres, out_unit="m", pixel_size=pixel_size,
+                                            view=view)
     return out
 
 
@@ -111,6 +122,12 @@ def write_average(path, result, params):
         near = group_content(SCHEMA, "filament", {"distance": result["distance"]},
                              attrs={"meaning": meaning})
         write_hdf5(path, {"filament": near}, mode="update")
+    if "shape" in result:
+        sh = result["shape"]
+        shape = group_content(SCHEMA, "shape", {
+            "points": sh.points, "stderr": sh.stderr, "length": np.float64(sh.length),
+            "length_stderr": np.float64(sh.length_stderr), "count": np.int64(sh.count)})
+        write_hdf5(path, {"shape": shape}, mode="update")
     return path
 
 

@@ -128,15 +128,16 @@ def run_demo(out_dir="jaxfil-demo", *, quick=False, seed=0, progress=True,
 
         stage(f"piv {name}")
         res = piv_stage(seq.frames, times=seq.times, settings=settings, progress=progress)
-        res["times"], res["window"] = seq.times, settings.window
+        used = res["frame_index"]  # flagged frames are dropped by the stage
+        res["times"], res["window"] = seq.times[used], settings.window
         # The PIV window and averaging radius (px) go with the files: `jaxfil fit` reads them.
         case_params = dict(params, frequency=f, pixel_size=imaging.pixel_size, dt=seq.dt,
                            view=imaging.view, frame_rate=imaging.frame_rate,
                            window=list(np.atleast_1d(settings.window).tolist()),
                            averaging_radius=float(settings.radius))
         piv_path = write_piv(os.path.join(out_dir, f"piv_{name}.h5"), res, case_params)
-        err = np.abs((res["angles"] - seq.angles + 90) % 180 - 90)
-        cerr = np.hypot(*(res["centres"] - seq.centres).T)
+        err = np.abs((res["angles"] - seq.angles[used] + 90) % 180 - 90)
+        cerr = np.hypot(*(res["centres"] - seq.centres[used]).T)
         truth[name]["attrs"].update(angle_error_max=float(err.max()),
                                     centre_error_max=float(cerr.max()))
         done(f"piv {name}", f"angle error <= {err.max():.2f} deg, centre error <= "
@@ -147,7 +148,7 @@ def run_demo(out_dir="jaxfil-demo", *, quick=False, seed=0, progress=True,
                             pixel_size=imaging.pixel_size, dt=seq.dt, view=imaging.view,
                             frequency=f, settings=settings, length=params["length"],
                             extent=extent,
-                            footprint=res["footprint"])
+                            footprint=res["footprint"], centrelines=res["centrelines"])
         avg_path = write_average(os.path.join(out_dir, f"average_{name}.h5"), avg, case_params)
         averages.append(avg["average"])
         distances.append(avg["distance"])

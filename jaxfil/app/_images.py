@@ -45,6 +45,8 @@ class Imaging:
     - `view`: ``"below"`` (inverted microscope, through the wall) or ``"above"``.
     - `shape`: image shape (rows, columns).
     - `n_frames`: double frames per frequency.
+    - `n_beads`: the filament is drawn as a chain of this many beads of its radius (the
+      paper's filaments: 11-17 touching beads); None: a smooth tube.
     """
 
     pixel_size: float = 0.65e-6
@@ -60,6 +62,7 @@ class Imaging:
     view: str = "below"
     shape: tuple = (224, 224)
     n_frames: int = 12
+    n_beads: int | None = 17
 
     def dt(self, frequency: float, length: float) -> float:
         """Inter-frame time (s) giving ``max_displacement`` px at the tips."""
@@ -80,7 +83,8 @@ def synthesize(state, frequency, imaging: Imaging, seed: int, length: float):
         imaging.n_frames, shape=imaging.shape, drift=imaging.drift, pixel_size=pixel, dt=dt,
         view=imaging.view, density=imaging.density, particle_diameter=imaging.particle_diameter,
         depth=depth, focal_plane=height, depth_of_field=imaging.depth_of_field,
-        noise=imaging.noise, bead_radius=float(state.radius) / pixel, seed=seed,
+        noise=imaging.noise, bead_radius=float(state.radius) / pixel, n_beads=imaging.n_beads,
+        seed=seed,
         initial_angle=float(np.random.default_rng(seed).uniform(0, 180)))
 
 

@@ -21,9 +21,13 @@ __all__ = ["SCHEMA", "piv_stage", "write_piv", "read_piv"]
 SCHEMA = {
     "piv": Group({}, meaning="one field per double frame (subgroups 00000, ...), px, px/frame"),
     "geometry": Group({"angles": "deg", "centres": "px", "common_centre": "px",
-                       "masked_fraction": "1", "footprint": "px", "times": "s"},
+                       "masked_fraction": "1", "footprint": "px", "times": "s",
+                       "frame_index": "1", "flagged": "1", "centrelines": "px",
+                       "centreline_lengths": "px"},
                       required=("angles", "centres"),
-                      meaning="filament angle and centre of rotation per double frame"),
+                      meaning="filament angle, centre of rotation and centre line per used "
+                              "double frame (frame_index: which; flagged: every frame's flag, "
+                              "reasons in the attribute 'reasons')"),
 }
 
 
@@ -39,26 +43,38 @@ def piv_stage(frames, *, times=None, settings: PivSettings = PivSettings(), fiel
       frames then only give the geometry.
     - `progress`: show progress bars.
 
-    **Returns:** dict with ``fields`` (list of :class:`piv.VectorField` in px), ``angles`` (n,)
-    degrees in the image frame, ``centres`` (n, 2) px, ``common_centre`` (2,) px,
-    ``masked_fraction`` (n,).
+    **Returns:** dict with ``fields`` (list of :class:`piv.VectorField` in px), ``angles`` (m,)
+    degrees in the image frame, ``centres`` (m, 2) px, ``common_centre`` (2,) px,
+    ``masked_fraction`` (m,), ``centrelines`` (m, K, 2) px and ``centreline_lengths`` (m,) px
+    for the m used frames ``frame_index``; ``flagged`` (n,) and ``reasons`` (n strings) for
+    every frame (flagged frames, see :func:`piv.rotation_angles`, are dropped).
     """
     frames = np.asarray(frames, dtype=float)
     if frames.ndim != 4 or frames.shape[1] != 2:
         raise ValueError(f"frames must be double frames of shape (n, 2, H, W), got {frames.shape}")
-    first = frames[:, 0]
     bar = progress_bar(desc="geometry (angles, centre)", total=2, enabled=progress)
-    angles = piv.rotation_angles(first)
+    found = piv.rotation_angles(frames[:, 0], full_output=True, **settings.filament)
+    used = np.flatnonzero(~found.flags)
+    if len(used) == 0:
+        raise ValueError("every frame is flagged: " + "; ".join(
+            f"frame {k}: {r}" for k, r in enumerate(found.reasons)))
+    frames, angles = frames[used], found.angles[used]
+    times = None if times is None else np.asarray(times, dtype=float)[used]
+    first = frames[:, 0]
     bar.update()
-    common, centres = piv.rotation_centre(first, angles, times=times)
+    common, centres = piv.rotation_centre(first, angles, times=times,
+                                          polarity=settings.filament["polarity"],
+                                          bead_diameter=settings.filament["bead_diameter"])
     bar.update()
     bar.close()
     given = fields is not None
-    fields = list(fields) if given else []
+    fields = [list(fields)[k] for k in used] if given else []
     masked, footprint = [], []
     for k, (a, b) in enumerate(progress_bar(frames, desc="PIV" if not given else "masks",
                                          enabled=progress)):
-        mask = piv.filament_mask(a, dilation_radius=settings.dilation_radius)
+        mask = piv.filament_mask(a, dilation_radius=settings.dilation_radius, strict=False,
+                                 polarity=settings.filament["polarity"],
+                                 bead_diameter=settings.filament["bead_diameter"])
         if not given:
             fields.append(piv.correlate(a, b, window=settings.window, step=settings.step,
                                         mask=mask))
@@ -67,9 +83,13 @@ def piv_stage(frames, *, times=None, settings: PivSettings = PivSettings(), fiel
     # The filament's footprint in the co-rotating frame: every masked pixel of every frame, on a
     # 1 px lattice (duplicates removed).
     footprint = np.unique(np.rint(np.concatenate(footprint)), axis=0)
+    lines = [found.centrelines[k] for k in used]
     return {"fields": fields, "angles": np.asarray(angles), "centres": np.asarray(centres),
             "common_centre": np.asarray(common), "masked_fraction": np.asarray(masked),
-            "footprint": footprint}
+            "footprint": footprint, "frame_index": used, "flagged": found.flags,
+            "reasons": list(found.reasons),
+            "centrelines": np.stack([cl.points for cl in lines]),
+            "centreline_lengths": np.array([cl.length for cl in lines])}
 
 
 def _corotating_pixels(mask, angle_deg, centre):
@@ -83,14 +103,16 @@ def _corotating_pixels(mask, angle_deg, centre):
 def write_piv(path, result, params):
     """Write :func:`piv_stage`'s result: ``/piv`` (fields) and ``/geometry`` (angles, centres)."""
     piv.save(path, result["fields"], group="piv", params=params)
-    names = ("angles", "centres", "common_centre", "masked_fraction", "footprint")
+    names = ("angles", "centres", "common_centre", "masked_fraction", "footprint", "frame_index",
+             "flagged", "centrelines", "centreline_lengths")
     values = {k: result[k] for k in names if k in result}
     if result.get("times") is not None:
         values["times"] = np.asarray(result["times"])
     attrs = {"angles": "image frame, from +x towards +y (clockwise as displayed), filament "
                        "mid-part, modulo 180",
              "footprint": "masked pixels of all frames, co-rotating image frame",
-             "window": json.dumps(np.atleast_1d(result.get("window", 0)).tolist())}
+             "window": json.dumps(np.atleast_1d(result.get("window", 0)).tolist()),
+             "reasons": json.dumps(list(result.get("reasons", [])))}
     geometry = group_content(SCHEMA, "geometry", values, attrs=attrs)
     return write_hdf5(path, {"geometry": geometry}, mode="update")
 

@@ -44,6 +44,8 @@ class PivSettings:
     - `window`, `step`: interrogation window and step (int, or tuples for multi-pass).
     - `dilation_radius`: growth of the filament mask (px).
     - `grid`, `radius`: co-rotating averaging grid spacing and averaging radius (px).
+    - `polarity`, `n_beads`, `bead_diameter` (px): what is known of the filament's image
+      (:func:`piv.segment_filament`).
     """
 
     window: int | tuple = 32
@@ -51,6 +53,15 @@ class PivSettings:
     dilation_radius: int = 3
     grid: float = 16.0
     radius: float = 9.0
+    polarity: str = "auto"
+    n_beads: int | None = None
+    bead_diameter: float | None = None
+
+    @property
+    def filament(self) -> dict:
+        """The filament options of :func:`piv.rotation_angles`."""
+        return {"polarity": self.polarity, "n_beads": self.n_beads,
+                "bead_diameter": self.bead_diameter}
 
 
 def progress_bar(iterable=None, *, desc, total=None, enabled=True):

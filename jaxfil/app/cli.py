@@ -243,6 +243,13 @@ OPTIONS: dict[str, tuple[Option, ...]] = {
                "; several (e.g. 64,32) for multi-pass"),
         Option("step", ints, "px", 16, "window step", ", one or one per pass"),
         Option("dilation-radius", int, "px", 3, "growth of the filament mask"),
+        Option("polarity", str, default="auto", choices=("auto", "bright", "dark"),
+               help="filament brighter or darker than the background"),
+        Option("beads", int, help="number of beads of the filament",
+               more=" (with --bead-diameter: frames of another length are flagged and dropped)",
+               default_text="not checked"),
+        Option("bead-diameter", unit="px", help="bead diameter (filament width)",
+               default_text="estimated per frame"),
         Option("vectors", str, nargs="*", metavar="FILE",
                help="take the vectors from PIVlab or OpenPIV exports (in px, one file per double "
                     "frame, or one PIVlab MAT file) instead of correlating; the images still give "
@@ -466,8 +473,13 @@ def _cmd_piv(args):
                         "metres (e.g. 0.65e-6)")
     frames = read_images(args.images if len(args.images) > 1 else args.images[0])
     times = None if args.frame_rate is None else np.arange(len(frames)) / args.frame_rate
+    if args.beads is not None and (args.beads < 1 or args.bead_diameter is None):
+        raise UserError("--beads needs a positive count and --bead-diameter (px)")
+    if args.bead_diameter is not None:
+        _positive(args, "bead_diameter")
     settings = PivSettings(window=args.window, step=args.step,
-                           dilation_radius=args.dilation_radius)
+                           dilation_radius=args.dilation_radius, polarity=args.polarity,
+                           n_beads=args.beads, bead_diameter=args.bead_diameter)
     vectors = None
     if args.vectors:
         vectors = _read_vectors(args.vectors, args.vectors_format)
@@ -475,13 +487,15 @@ def _cmd_piv(args):
             raise UserError(f"--vectors gives {len(vectors)} fields for {len(frames)} double "
                             "frames; need one per double frame")
     res = piv_stage(frames, times=times, settings=settings, fields=vectors)
-    res["times"] = times
+    res["times"] = None if times is None else times[res["frame_index"]]
     params = {"pixel_size": args.pixel_size, "dt": args.dt, "view": args.view,
               "frame_rate": args.frame_rate, "frequency": args.frequency,
               "window": args.window, "step": args.step, "images": list(args.images)}
     path = write_piv(args.out, res, params)
     print(f"{len(frames)} double frames, {len(np.unique(np.round(res['angles'])))} distinct "
           f"angles, centre {res['common_centre'].round(1).tolist()} px -> {path}")
+    for k in np.flatnonzero(res["flagged"]):
+        print(f"  frame {k} dropped: {res['reasons'][k]}")
     return 0
 
 
@@ -534,7 +548,8 @@ def _cmd_average(args):
                         view=params.get("view", "below"),
                         frequency=frequency if isinstance(frequency, (int, float)) else None,
                         settings=settings, extent=args.extent, radii=args.radii,
-                        length=args.length, footprint=geometry.get("footprint"))
+                        length=args.length, footprint=geometry.get("footprint"),
+                        centrelines=geometry.get("centrelines"))
     out_params = dict(params, grid=args.grid, averaging_radius=args.radius, length=args.length)
     path = write_average(args.out, res, out_params)
     print(f"co-rotating average on {res['average'].shape} nodes -> {path}")
