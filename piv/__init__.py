@@ -30,7 +30,8 @@ from .io import read_pivlab as read_pivlab
 from .io import save as save
 # (end correlation section)
 
-# --- geometry, averaging, integrals, synthetic images (piv/_mask.py, _centreline.py, _angles.py, _shape.py, _average.py, _integrals.py, _synthetic.py) ---
+# --- geometry, averaging, integrals, synthetic images (piv/_mask.py, _centreline.py, _angles.py,
+#     _shape.py, _average.py, _integrals.py, _synthetic.py) ---
 from ._angles import AngleResult as AngleResult
 from ._angles import filament_angle as filament_angle
 from ._angles import frame_shifts as frame_shifts

@@ -176,8 +176,8 @@ def rotation_angles(images, *, reference=0, theta_step=0.5, upsample=16, absolut
     """Filament angle in every frame by cross-correlating Radon sinograms.
 
     Each frame's whole filament (:func:`piv.segment_filament`: every bead, tracers removed; its
-    background-subtracted signal) is centred on its centroid and transformed with :func:`skimage.transform.radon` over
-    [0, 180) degrees. A rotation of the image is a circular shift of the sinogram along the angle
+    background-subtracted signal) is centred on its centroid and transformed with
+    :func:`skimage.transform.radon` over [0, 180) degrees. A rotation of the image is a circular shift of the sinogram along the angle
     axis (over 360 degrees with the projection axis flipped past 180), so the rotation relative to
     the reference frame is the peak of the circular cross-correlation along the angle axis,
     computed by FFT, Fourier-upsampled by ``upsample`` and refined by a parabola through the peak.

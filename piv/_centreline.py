@@ -165,7 +165,8 @@ def _mid_angle(points, mid_fraction=0.9):
     s = _arc(points)
     mid = np.abs(s - s[-1] / 2) <= mid_fraction * s[-1] / 2
     p = points[mid]
-    centre = np.array([np.interp(s[-1] / 2, s, points[:, 0]), np.interp(s[-1] / 2, s, points[:, 1])])
+    centre = np.array([np.interp(s[-1] / 2, s, points[:, 0]),
+                       np.interp(s[-1] / 2, s, points[:, 1])])
     chord = p[-1] - p[0]
     angle = np.arctan2(chord[1], chord[0])
     for _ in range(2):

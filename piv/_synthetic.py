@@ -110,7 +110,7 @@ def _render_filament(nodes_xy, radius, intensity, shape):
 
 
 def _bead_centres(nodes_xy, n_beads, radius):
-    """Centres (n_beads, 2) of beads of ``radius`` along a centre line, equally spaced in arc length.
+    """Centres (n_beads, 2) of beads of ``radius`` along a centre line, equally spaced in arc.
 
     The first and last beads touch the tips (their outer edges lie on the centre line's ends), so
     the chain is as long as the centre line; neighbours are ``(L - 2 n r) / (n - 1)`` apart

@@ -8,6 +8,7 @@ fitted straight-rod curves drawn over the height-fit data.
 from __future__ import annotations
 
 import glob
+import json
 import os
 
 import jax.numpy as jnp
@@ -145,10 +146,32 @@ def report_stage(folder, out_dir=None, *, extra_lines=()):
         figures += [os.path.join(out_dir, n) for n in ("shapes.png", "rod_fields.png",
                                                        "tracer_paths.png")
                     if os.path.exists(os.path.join(out_dir, n))]
-    summary = summary_text(fit, truth, params, averages, figures, extra_lines)
+    summary = summary_text(fit, truth, params, averages, figures,
+                           list(_frame_lines(folder)) + list(extra_lines))
     path = os.path.join(out_dir, "summary.md")
     write_text(path, summary)
     return path
+
+
+def _frame_lines(folder):
+    """Markdown lines on the frames the PIV stage dropped (``piv*.h5``: geometry flags)."""
+    lines = []
+    for path in sorted(glob.glob(os.path.join(folder, "piv*.h5"))):
+        groups, _ = read_optional(path, {"geometry": []})
+        geometry = (groups or {}).get("geometry", {})
+        flagged = np.asarray(geometry.get("flagged", []), dtype=bool)
+        if flagged.size == 0:
+            continue
+        if not lines:
+            lines += ["## Frames", "", "| file | frames | used | dropped (why) |",
+                      "|---|---|---|---|"]
+        reasons = json.loads(geometry.get("attrs", {}).get("reasons", "[]")) if isinstance(
+            geometry.get("attrs"), dict) else []
+        why = "; ".join(f"{k}: {reasons[k] if k < len(reasons) else 'flagged'}"
+                        for k in np.flatnonzero(flagged)) or "none"
+        lines.append(f"| {os.path.basename(path)} | {flagged.size} | {int((~flagged).sum())} | "
+                     f"{why} |")
+    return lines + ([""] if lines else [])
 
 
 def _add_rod_model(lines, height, frequency, params):
