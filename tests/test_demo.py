@@ -55,9 +55,14 @@ def test_geometry_recovered(demo):
     for f in FREQS:
         groups, params = read_hdf5(out / f"piv_{f}.h5")
         geo, tr = groups["geometry"], truth["truth"][f]
-        d_angle = (geo["angles"] - tr["angles"] + 90) % 180 - 90
+        assert not geo["flagged"].any(), geo["attrs"]["reasons"]  # bead chains, none dropped
+        used = geo["frame_index"]
+        d_angle = (geo["angles"] - tr["angles"][used] + 90) % 180 - 90
         assert np.abs(d_angle).max() < 0.3  # degrees
-        assert np.abs(geo["centres"] - tr["centres"]).max() < 0.5  # px, drifting centre
+        assert np.abs(geo["centres"] - tr["centres"][used]).max() < 0.5  # px, drifting centre
+        shape, _ = read_hdf5(out / f"average_{f}.h5", required={"shape": ["points", "stderr"]})
+        length = app.FILAMENT_0["length"]  # the measured centre line, tip to tip, m
+        assert abs(float(shape["shape"]["length"]) - length) < 0.03 * length
         assert params["frame_rate"] == 6.1
 
 
