@@ -209,19 +209,21 @@ def main(argv=None):
 def geometry(argv=None):
     """Time per frame of the filament geometry on a bead-chain frame, next to one PIV pass.
 
-    A bright S-shaped chain of 17 beads (diameter 0.08 of the image side) among 0.03 ppp tracers
+    A bright S-shaped chain of 17 beads of 8 px (136 px long) among 0.03 ppp tracers
     of a third of its brightness, 8 stuck to it, 2 % noise. Timed, interleaved, on the same
     frame: ``piv.segment_filament``, ``piv.centreline`` (segmentation + centre line) and
     ``piv.rotation_angles`` of a stack of two frames per frame (its sinogram, segmentation and
     centre-line check), next to ``piv.correlate(a, b, 48, 16)``; the ratios are to the PIV pass.
+    The segmentation's memo is cleared before every call, so each one does the whole work.
     """
+    from piv import _mask
     parser = argparse.ArgumentParser(description=geometry.__doc__.splitlines()[0])
     parser.add_argument("--size", type=int, default=512)
     parser.add_argument("--repeat", type=int, default=3)
     args, _ = parser.parse_known_args(argv)
     size = args.size
     s = np.linspace(-1, 1, 101)
-    length = 0.62 * size
+    length = 136.0
     nodes = np.column_stack([s * length / 2, 0.1 * length * s**3]) * 1e-6
     seq = piv.rotating_sequence(lambda q: np.zeros_like(q), nodes, 1.0, 6.1, 2,
                                 shape=(size, size), density=0.03, intensity=0.33, noise=0.02,
@@ -230,9 +232,9 @@ def geometry(argv=None):
     piv.correlate(a, b, window=48, step=16)  # compile outside the timing
     methods = {
         "piv": lambda: piv.correlate(a, b, window=48, step=16),
-        "segment": lambda: piv.segment_filament(a),
-        "centreline": lambda: piv.centreline(a),
-        "angles": lambda: piv.rotation_angles(seq.frames[:, 0]),
+        "segment": lambda: (_mask._CACHE.clear(), piv.segment_filament(a))[1],
+        "centreline": lambda: (_mask._CACHE.clear(), piv.centreline(a))[1],
+        "angles": lambda: (_mask._CACHE.clear(), piv.rotation_angles(seq.frames[:, 0]))[1],
     }
     print(f"\nmachine: {machine()}; before: {load()}")
     best, out = interleaved(methods, args.repeat)
