@@ -170,7 +170,10 @@ def report_stage(folder, out_dir=None, *, extra_lines=()):
                                            true=None if truth is None else truth["heights"]),
              "height_vs_frequency.png")
         joint = fit.get("joint")
-        for component, pr in sorted(((joint or {}).get("profiles") or {}).items()):
+        profiles = dict((joint or {}).get("profiles") or {})
+        for key in ("attrs", "units"):  # the group's own metadata, not profiles
+            profiles.pop(key, None)
+        for component, pr in sorted(profiles.items()):
             base = component.split("[")[0]
             unit = str(((joint.get("params") or {}).get("units") or {}).get(base, ""))
             save(plot.plot_profile_likelihood(
