@@ -82,14 +82,13 @@ def axial_flux_of_parameters(params: dict, fil: Filament, field, frequencies, vi
     gives its standard error: ``inverse.propagate(res, lambda p: axial_flux_of_parameters(p,
     fil, field, frequencies, viscosity))``. The disk is that of :func:`mixing_measure`.
     """
-    unknown = set(params) - {"height", "bending_modulus", "magnetization", "length", "radius"}
+    # Other entries of a fit (e.g. nuisance angle offsets) do not change the flow: ignored.
     if "height" not in params:
         raise ValueError("params must contain 'height' (m), one per frequency or a scalar")
     frequencies = jnp.atleast_1d(jnp.asarray(frequencies, dtype=float))
     heights = jnp.broadcast_to(jnp.asarray(params["height"], dtype=float), frequencies.shape)
     changes = {k: params[k] for k in ("bending_modulus", "magnetization", "length", "radius")
                if k in params}
-    del unknown  # other entries of a fit (e.g. nuisance angles) do not change the flow
     fil = fil.replace(**changes) if changes else fil
     values = [mixing_measure(fil, field, f, h, viscosity, disk_offset=disk_offset,
                              disk_radius=disk_radius, n_radial=n_radial,
