@@ -150,6 +150,7 @@ def test_dissipated_power_is_torque_times_omega(rod):
     np.testing.assert_allclose(float(jaxfil.dissipated_power(rod)), expected, rtol=1e-9)
 
 
+@pytest.mark.slow  # 5 min on the loaded 2 cores; the default suite checks autodiff vs FD below
 def test_measure_gradients_match_finite_differences(fil):
     """d(axial flux)/d(frequency, height) and d(flux per power)/d(field) by autodiff through
     steady_state and the flow, against central differences."""
