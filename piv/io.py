@@ -305,8 +305,33 @@ def _pivlab_session(mat, path):
     return out
 
 
+def _pivlab_numbered(mat, path, numbers):
+    """Fields from frames stored as numbered variables (``u_0``, ``v_0``, ``typevector_0``,
+    ``x_0``, ``y_0``, ... one set per frame; ``x``/``y`` shared when a frame has none)."""
+    unit = _pivlab_units(mat, path)
+    out = []
+    for k in numbers:
+        grid = []
+        for comp in ("x", "y"):
+            key = f"{comp}_{k}" if f"{comp}_{k}" in mat else comp
+            if key not in mat:
+                raise ValueError(f"{path}: frame {k} has u_{k} but neither {comp}_{k} nor a shared "
+                                 f"{comp}; export the grid with the frames")
+            grid.append(np.asarray(mat[key], dtype=float))
+        if f"v_{k}" not in mat:
+            raise ValueError(f"{path}: frame {k} has u_{k} but no v_{k}")
+        u, v = (np.asarray(mat[f"{c}_{k}"], dtype=float) for c in ("u", "v"))
+        t = mat.get(f"typevector_{k}")
+        flags = None if _empty(t) else _pivlab_flags(t, u)
+        out.append(VectorField(x=grid[0], y=grid[1], u=u, v=v, flags=flags, unit=unit))
+    return out
+
+
 def _read_pivlab_mat(path):
     mat = _mat_variables(path)
+    numbers = sorted(int(m.group(1)) for key in mat if (m := re.fullmatch(r"u_(\d+)", key)))
+    if numbers:
+        return _pivlab_numbered(mat, path, numbers)
     if "resultslist" in mat and "x" not in mat:
         return _pivlab_session(mat, path)
     missing = [k for k in ("x", "y") if k not in mat]
@@ -362,6 +387,8 @@ def read_pivlab(path):
       A saved session (``resultslist``: one column per frame, rows x, y, u, v, type, ...,
       u_filtered, v_filtered, type_filtered) gives the fields in pixels, as PIVlab stores them;
       calibrate with :func:`piv.to_physical` (``pixel_size`` = the session's ``calxy``).
+      Frames stored as numbered variables (``u_0``, ``v_0``, ``typevector_0``, ``x_0``,
+      ``y_0``, ..., or a shared ``x``, ``y``) are read in frame-number order.
       MATLAB v5/v7 files are read with scipy, v7.3 files (HDF5, the default for large variables)
       with h5py; both give the same result.
 

@@ -276,6 +276,30 @@ def test_read_pivlab_mat_v73_equals_v5(tmp_path):
     np.testing.assert_allclose(one.u, f1.u * 100e-6)
 
 
+def test_read_pivlab_mat_numbered_frames(tmp_path):
+    """Frames as numbered variables (u_0, v_0, typevector_0, x_0, y_0, ...), v7.3 and v5 alike,
+    in frame-number order (not the files' variable order)."""
+    from scipy.io import savemat
+
+    (f1, f2), (t1, t2), export, _ = _pivlab_variables()
+    numbered = {"calxy": 1.0, "units": "[px] respectively [px/frame]"}
+    for k, (f, t) in zip((10, 2), ((f2, t2), (f1, t1))):
+        numbered.update({f"x_{k}": f.x, f"y_{k}": f.y, f"u_{k}": f.u, f"v_{k}": f.v,
+                         f"typevector_{k}": t})
+    savemat(tmp_path / "numbered_v5.mat", numbered)
+    _write_mat73(tmp_path / "numbered_v73.mat", numbered)
+    got = piv.read_pivlab(tmp_path / "numbered_v73.mat")
+    _same_fields(got, piv.read_pivlab(tmp_path / "numbered_v5.mat"))
+    assert [g.unit for g in got] == ["px", "px"]
+    np.testing.assert_allclose(got[0].u, f1.u)  # frame 2 before frame 10
+    np.testing.assert_allclose(got[1].u, f2.u)
+    assert got[1].flags[1, 1] == FLAG_REPLACED and got[0].flags[0, 0] == FLAG_MASKED
+    del numbered["v_10"]
+    _write_mat73(tmp_path / "no_v.mat", numbered)
+    with pytest.raises(ValueError, match="frame 10 has u_10 but no v_10"):
+        piv.read_pivlab(tmp_path / "no_v.mat")
+
+
 def test_read_pivlab_mat_errors(tmp_path):
     (f1, _), _, export, session = _pivlab_variables()
     displacement = dict(export, units="[m] respectively [m/frame]")
