@@ -9,7 +9,7 @@ import tifffile
 import inverse
 import jaxfil
 import piv
-from jaxfil.cli import main
+from jaxfil.app.cli import main
 
 L, A_RAD, BEND, MAG = 72.4e-6, 2.13e-6, 2.7e-21, 3.3e-8
 FIELD, H, ETA = 3.44e-3, 11.6e-6, 1e-3
