@@ -9,6 +9,7 @@ file, whose layout is the stage's ``SCHEMA`` table:
 stage (``jaxfil ...``)    function                                 file, reader
 ========================  =======================================  ==============================
 simulate                  :func:`simulate_stage`                   ``simulation.h5``,
+                                                                   :func:`write_simulation`,
                                                                    :func:`read_simulation`
 images (demo only)        :func:`synthesize`                       ``images_<f>Hz.tif``,
                                                                    :func:`write_images` /
@@ -65,6 +66,7 @@ _EXPORTS = {
     "circle_integrals": ("_shared", "circle_integrals"),
     "flow": ("_shared", "flow"),
     "read_simulation": ("_simulate", "read_simulation"),
+    "write_simulation": ("_simulate", "write_simulation"),
     "simulate_stage": ("_simulate", "simulate_stage"),
     "simulation_figures": ("_simulate", "simulation_figures"),
     "SCHEMAS": ("_schemas", "SCHEMAS"),

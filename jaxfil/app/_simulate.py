@@ -109,10 +109,15 @@ def simulate_stage(out_dir, *, params=None, frequencies=DEMO_FREQUENCIES, height
                                                  int(grid_points))
     if tracers:
         groups["simulation"]["tracers"] = _tracer_group(params, fil, freqs, hs, states, progress)
-    path = write_hdf5(os.path.join(out_dir, file_name), groups, params=params)
+    path = write_simulation(os.path.join(out_dir, file_name), groups["simulation"], params)
     if figures:
         simulation_figures(out_dir, groups["simulation"], params)
     return path, states
+
+
+def write_simulation(path, simulation, params):
+    """Write the ``/simulation`` group (layout :data:`SCHEMA`) atomically; returns the path."""
+    return write_hdf5(path, {"simulation": simulation}, params=params)
 
 
 def read_simulation(path):
