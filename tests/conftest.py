@@ -23,3 +23,20 @@ def _free_compiled_code():
     """
     yield
     jax.clear_caches()
+
+
+# The paper's filament 0 (Table 1) at N = 40 and its steady state at 3.44 mT, 3 Hz, h = 11.6 µm in
+# water: the bent filament that test_flow and test_mixing probe (a module that defines its own
+# `fil` or `bent` overrides these).
+@pytest.fixture(scope="module")
+def fil():
+    import jaxfil
+
+    return jaxfil.Filament(72.4e-6, 2.13e-6, 2.7e-21, 3.3e-8, n_segments=40)
+
+
+@pytest.fixture(scope="module")
+def bent(fil):
+    import jaxfil
+
+    return jaxfil.steady_state(fil, 3.44e-3, 3.0, 11.6e-6, 1e-3)

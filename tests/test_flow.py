@@ -28,16 +28,6 @@ def free_doublet(r):
 
 
 @pytest.fixture(scope="module")
-def fil():
-    return jaxfil.Filament(L, A_RAD, BEND, MAG, n_segments=40)
-
-
-@pytest.fixture(scope="module")
-def bent(fil):
-    return jaxfil.steady_state(fil, FIELD, 3.0, H, ETA)
-
-
-@pytest.fixture(scope="module")
 def stiff(fil):
     return jaxfil.steady_state(fil.replace(bending_modulus=BEND * 1e6), FIELD, 1.0, H, ETA)
 

@@ -21,16 +21,6 @@ SMALL = dict(n_radial=24, n_angular=64)  # enough at L/4 from the filament (READ
 
 
 @pytest.fixture(scope="module")
-def fil():
-    return jaxfil.Filament(L, A_RAD, BEND, MAG, n_segments=40)
-
-
-@pytest.fixture(scope="module")
-def bent(fil):
-    return jaxfil.steady_state(fil, FIELD, 3.0, H, ETA)
-
-
-@pytest.fixture(scope="module")
 def rod(bent):
     """A perfectly straight rod along x through the axis, f = zeta_perp omega x e_y."""
     n = bent.nodes.shape[0]
