@@ -147,6 +147,19 @@ def _convert(avg, out_unit, pixel_size, dt, view):
     return to_physical(avg, pixel_size=pixel_size, dt=dt, view=view)
 
 
+def checked_angles_and_centres(angles, centres, n, what):
+    """``(angles, centres)`` as float arrays of shapes (n,) and (n, 2), finite, or a ValueError
+    naming ``what`` they must match (e.g. "frame pairs", "centre lines")."""
+    a = np.asarray(angles, dtype=float)
+    c = np.asarray(centres, dtype=float)
+    if a.shape != (n,) or c.shape != (n, 2):
+        raise ValueError(f"angles must have shape ({n},) and centres ({n}, 2) to match "
+                         f"{n} {what}, got {a.shape} and {c.shape}")
+    if not (np.all(np.isfinite(a)) and np.all(np.isfinite(c))):
+        raise ValueError("angles and centres must be finite")
+    return a, c
+
+
 def corotating_average(fields, angles, centres, grid=16, radius=9, *, extent=None, out_unit=None,
                        pixel_size=None, dt=None, view="below", per_frame=False):
     """Average µPIV fields in the frame co-rotating with the filament.
@@ -293,13 +306,7 @@ def ensemble_average(frame_pairs, angles, centres, window=32, step=16, *, angle_
     for k in range(n):
         for j in range(2):
             _check_image(pairs[k, j], f"frame_pairs[{k}, {j}]")
-    a = np.asarray(angles, dtype=float)
-    c = np.asarray(centres, dtype=float)
-    if a.shape != (n,) or c.shape != (n, 2):
-        raise ValueError(f"angles must have shape ({n},) and centres ({n}, 2) to match "
-                         f"{n} frame pairs, got {a.shape} and {c.shape}")
-    if not (np.all(np.isfinite(a)) and np.all(np.isfinite(c))):
-        raise ValueError("angles and centres must be finite")
+    a, c = checked_angles_and_centres(angles, centres, n, "frame pairs")
     from ._angles import _circmean180, _group_angles
 
     groups = _group_angles(a, angle_tol)

@@ -6,6 +6,7 @@ import dataclasses
 
 import numpy as np
 
+from ._average import checked_angles_and_centres
 from ._centreline import Centreline, _resample
 from ._physical import _check as _check_mapping
 
@@ -102,13 +103,7 @@ def corotating_shape(centrelines, angles, centres, *, n_points=None, out_unit=No
     """
     lines = list(centrelines)
     n = len(lines)
-    a = np.asarray(angles, dtype=float)
-    c = np.asarray(centres, dtype=float)
-    if a.shape != (n,) or c.shape != (n, 2):
-        raise ValueError(f"angles must have shape ({n},) and centres ({n}, 2) to match {n} "
-                         f"centre lines, got {a.shape} and {c.shape}")
-    if not (np.all(np.isfinite(a)) and np.all(np.isfinite(c))):
-        raise ValueError("angles and centres must be finite")
+    a, c = checked_angles_and_centres(angles, centres, n, "centre lines")
     for k, cl in enumerate(lines):
         if not isinstance(cl, Centreline):  # a (K, 2) array of points: a usable line
             p = np.asarray(cl, dtype=float)
