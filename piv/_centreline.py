@@ -188,7 +188,8 @@ def _trace(seg, n_points=51):
     closed = ndimage.binary_fill_holes(closed)[int(d) + 2 : -int(d) - 2, int(d) + 2 : -int(d) - 2]
     path = _longest_path(skeletonize(closed | seg.core))
     if len(path) < 4 or _arc(path)[-1] < d:
-        return np.empty((0, 2)), float("nan"), "centre line shorter than one bead diameter"
+        return (np.empty((0, 2)), float("nan"),
+                "no filament: centre line shorter than one bead diameter")
     # the ridge of the cleaned signal: tracers on the filament's edge would pull it sideways
     weights = np.where(ndimage.binary_dilation(seg.core, disk(1)), seg.cleaned, 0.0)
     line = _smooth(path, 0.5, 0.7)
@@ -275,7 +276,8 @@ def _centreline_of(seg, n_beads=None, bead_diameter=None, length=None, length_to
     points, arc, why = _trace(seg, n_points)
     if why:
         nan = float("nan")
-        return Centreline(np.empty((0, 2)), nan, nan, False, why, seg.polarity, seg.bead_diameter)
+        return Centreline(np.empty((0, 2)), nan, nan, False, seg.reason or why, seg.polarity,
+                          seg.bead_diameter)
     why = seg.reason or _length_reason(arc, n_beads, bead_diameter, length, length_tol)
     return Centreline(points, arc, _mid_angle(points), not why, why, seg.polarity,
                       seg.bead_diameter)

@@ -5,10 +5,12 @@ them stuck to it, under uneven illumination that fades over a sequence. The segm
 the *signal*: the polarity-signed white top-hat of the image with a disk wider than the filament
 (removes the illumination, keeps the filament and tracers). A grey opening with a disk of about a
 third of the bead diameter removes the tracers, also those stuck to the filament, but keeps the
-beads; its local maximum within one bead diameter is the local filament level, and a pixel is
-filament where the cleaned signal exceeds half of that level (the half-maximum edge of each bead,
-whatever the illumination there). Pieces closer
-than ``max_gap`` are grouped into one filament; the largest group is kept.
+beads; a pixel is filament where the cleaned signal exceeds half of its local maximum. Pieces
+closer than ``max_gap`` are grouped into one filament; the largest group is kept. The rims are
+then re-measured on the signal itself, at half-way between the local background and the mean
+signal of the bead interiors nearby (the half-maximum edge of each bead, whatever the
+illumination there). Bright tracers stuck on a dark filament's rim are found as regional maxima
+next to it and inpainted before a second pass.
 """
 
 from __future__ import annotations
@@ -21,11 +23,14 @@ import numpy as np
 from scipy import ndimage
 from skimage.filters import gaussian, threshold_otsu
 from skimage.measure import label
-from skimage.morphology import dilation, disk, opening, reconstruction, white_tophat
+from skimage.restoration import inpaint_biharmonic
+from skimage.morphology import dilation, disk, h_maxima, opening, reconstruction, white_tophat
 
 __all__ = ["FilamentSegmentation", "filament_mask", "segment_filament"]
 
 _POLARITIES = ("auto", "bright", "dark")
+_STUCK_REACH = 2.5  # px: a tracer peak this close to a dark filament's core is stuck on it
+_SPOT_RADIUS = 1.5  # px: the part of a stuck tracer's spot that is inpainted
 
 
 def _check_image(image, name="image", allow_constant=False) -> np.ndarray:
@@ -58,7 +63,8 @@ class FilamentSegmentation:
     cleaned : ndarray (H, W)
         The signal with the tracers removed (grey opening at the bead scale).
     level : ndarray (H, W)
-        Local filament level (cleaned signal of the beads near each pixel; 0 far from them).
+        Local filament level: mean signal of the bead interiors near each pixel (0 far from
+        them; with ``threshold``, the cleaned signal's local maximum).
     polarity : str
         ``"bright"`` or ``"dark"`` (the one used).
     bead_diameter : float
@@ -118,6 +124,47 @@ def _choose_polarity(img, polarity, high):
     return "bright" if peaks[0] >= peaks[1] else "dark"
 
 
+def _noise_sigma(img):
+    """Pixel noise, image units: MAD of the differences of horizontal neighbours / sqrt 2.
+
+    Edges and tracers are a small share of the pixels, so the median ignores them.
+    """
+    diff = np.diff(img, axis=1).ravel()
+    return float(1.4826 * np.median(np.abs(diff - np.median(diff))) / np.sqrt(2.0))
+
+
+def _plateau_level(signal, core, d):
+    """Local filament level: mean signal of the bead interiors near each pixel (normalised
+    Gaussian convolution, width half a bead diameter).
+
+    The interior is the core deeper than a quarter diameter: the rims, and tracers stuck on them,
+    are out. A grey opening's maximum would do on large beads but underestimates the level of a
+    bead only a few px across (the opening's disk hardly fits in its plateau), and so lowers the
+    half-maximum threshold.
+    """
+    depth = ndimage.distance_transform_edt(np.pad(core, 1))[1:-1, 1:-1]
+    deep = depth >= max(1.0, 0.25 * d)
+    if deep.sum() < 3:
+        deep = core
+    sigma = max(0.5 * d, 1.0)
+    weight = gaussian(deep.astype(float), sigma=sigma, mode="constant")
+    total = gaussian(np.where(deep, signal, 0.0), sigma=sigma, mode="constant",
+                     preserve_range=True)
+    return np.where(weight > 1e-6, total / np.maximum(weight, 1e-6), 0.0)
+
+
+def _tracer_peaks(img, lift, max_area):
+    """Bright tracers: regional maxima of at least ``lift`` (h-maxima) of at most ``max_area`` px.
+
+    Tracers are bright in either polarity. The area bound keeps a bright filament's own plateau
+    (or, with no tracers, the background's) out.
+    """
+    peaks = label(h_maxima(img, lift), connectivity=2)
+    area = np.bincount(peaks.ravel())
+    area[0] = max_area + 1
+    return (area <= max_area)[peaks]
+
+
 def _estimate_diameter(img, sign, high):
     """Filament width, px: twice the largest inscribed radius of the brightest large object."""
     # bright tracers out of a dark image, then out of a bright one; the beads are kept
@@ -161,7 +208,7 @@ def _segment(img, polarity="auto", bead_diameter=None, threshold=None, min_size=
 
 
 def _segment_uncached(img, polarity, bead_diameter, threshold, min_size, opening_radius,
-                      max_gap):
+                      max_gap, _inpainted=False):
     high = _high_pass(img) if polarity == "auto" or bead_diameter is None else None
     pol = _choose_polarity(img, polarity, high)
     sign = 1.0 if pol == "bright" else -1.0
@@ -213,8 +260,21 @@ def _segment_uncached(img, polarity, bead_diameter, threshold, min_size, opening
         distance = ndimage.distance_transform_edt(~core)
         ring = (distance > 2) & (distance <= max(2.0, np.ceil(d)))
         offset = float(np.median(signal[ring])) if ring.any() else 0.0
+        level = _plateau_level(signal, core, d)
         core = ((signal - offset > 0.5 * (level - offset))
                 & ndimage.binary_dilation(core, disk(1)))
+        if pol == "dark" and not _inpainted:
+            # A bright tracer stuck on a dark bead's rim lifts the rim pixels under it above half
+            # the level (its tail adds to the rim's slope: no opening takes it off): a notch in
+            # the bead. Such tracers are regional maxima next to the filament (a cusp between
+            # beads is not a maximum); their spots are inpainted from around them and the frame
+            # segmented again.
+            lift = 5.0 * max(_noise_sigma(img), 1e-3 * float(np.ptp(img)))  # not noise
+            stuck = _tracer_peaks(img, lift, small.sum()) & _grow(core, _STUCK_REACH)
+            if stuck.any():
+                spots = _grow(stuck, _SPOT_RADIUS)
+                return _segment_uncached(inpaint_biharmonic(img, spots), pol, d, threshold,
+                                         min_size, opening_radius, max_gap, _inpainted=True)
     area = int(core.sum())
     if area < min_size:
         raise ValueError(f"largest filament candidate has {area} px < min_size={min_size}: "
