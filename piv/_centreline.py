@@ -135,22 +135,43 @@ def _onto_ridge(points, weights, half_width):
     return (points + shift[:, None] * normal)[keep]
 
 
-def _tip(signal, ridge, end, direction, reach):
-    """Where the signal along ``end + r direction`` last falls below half the ridge level.
+def _end_curvature(points, direction, span):
+    """Curvature (1/px, towards the normal ``direction`` turned +90 deg) of the last ``span`` px.
 
-    The last crossing, not the first: ``end`` may lie in a gap before the end bead. ``signal`` is
-    zero outside the filament, so nothing beyond it counts.
+    A parabola ``v = kappa u^2 / 2`` in the axes of the end (``u`` along ``direction``, behind
+    the end negative), least squares.
+    """
+    d = points - points[-1]
+    normal = np.array([-direction[1], direction[0]])
+    u, v = d @ direction, d @ normal
+    near = u >= -span
+    if near.sum() < 4:
+        return 0.0
+    return float(2.0 * np.sum(v[near] * u[near] ** 2) / np.sum(u[near] ** 4))
+
+
+def _tip(signal, ridge, end, direction, reach, curvature=0.0):
+    """The path (m, 2) from ``end`` to where the signal along the end's continuation last falls
+    below half the ridge level (the tip: its last point).
+
+    The continuation is ``end + r direction + curvature r^2 / 2 normal``: on a bent filament a
+    straight ray would leave the centre line (by 0.2 px over half a bead on the S chain's
+    tips). The last crossing, not the first: ``end`` may lie in a gap before the end bead.
+    ``signal`` is zero outside the filament, so nothing beyond it counts.
     """
     r = np.arange(0.0, reach, 0.1)
-    ray = end[None] + r[:, None] * direction[None]
+    normal = np.array([-direction[1], direction[0]])
+    ray = end[None] + r[:, None] * direction[None] + (0.5 * curvature * r**2)[:, None] * normal
     values = _sample(signal, ray)
     half = 0.5 * max(ridge, 1e-300)
     above = np.flatnonzero(values >= half)
-    if len(above) == 0 or above[-1] == len(r) - 1:
-        return end if len(above) == 0 else ray[-1]
+    if len(above) == 0:
+        return end[None]
+    if above[-1] == len(r) - 1:
+        return ray[1:]
     j = above[-1] + 1
     frac = (values[j - 1] - half) / max(values[j - 1] - values[j], 1e-300)
-    return end + (r[j - 1] + frac * (r[j] - r[j - 1])) * direction
+    return np.vstack([ray[1:j], ray[j - 1] + frac * (ray[j] - ray[j - 1])])
 
 
 def _mid_angle(points, mid_fraction=0.9):
@@ -207,9 +228,12 @@ def _trace(seg, n_points=51):
     si = _arc(inner)
     ridge = _sample(seg.signal, inner)
     own = np.where(ndimage.binary_dilation(seg.core, disk(2)), seg.signal, 0.0)
-    start = _tip(own, np.median(ridge[si <= d]), inner[0], -t[0], 1.5 * d)
-    stop = _tip(own, np.median(ridge[si >= si[-1] - d]), inner[-1], t[-1], 1.5 * d)
-    full = np.vstack([start, inner, stop])
+    start = _tip(own, np.median(ridge[si <= d]), inner[0], -t[0], 1.5 * d,
+                 _end_curvature(inner[::-1], -t[0], 4.0 * d))
+    stop = _tip(own, np.median(ridge[si >= si[-1] - d]), inner[-1], t[-1], 1.5 * d,
+                _end_curvature(inner, t[-1], 4.0 * d))
+    # the tips joined to the line along their continuations (a chord would cut the bend)
+    full = np.vstack([start[::-1], inner, stop])
     length = float(_arc(full)[-1])
     return _resample(full, int(n_points)), length, ""
 
