@@ -134,22 +134,39 @@ def test_angles_of_a_chain_with_gaps():
     assert np.abs(_angle_error(rel, seq.angles - seq.angles[0])).max() <= 0.05
     err = _angle_error(piv.rotation_angles(seq.frames[:, 0], check_centreline=False), seq.angles)
     print(f"\n[gaps] absolute angle error max {np.abs(err).max():.3f} deg")
-    assert np.abs(err).max() <= 0.35  # measured 0.29 (README: the mid-part of a gapped S)
+    assert np.abs(err).max() <= 0.3  # measured 0.235 (README: the mid-part of a gapped S)
 
 
 # ---------------------------------------------------------------------------- measured shape
-def test_corotating_shape_matches_the_model():
-    seq, _ = _sequence("touching", seed=2, n_frames=6, frequency=0.5)
-    res = piv.rotation_angles(seq.frames[:, 0], full_output=True)
-    _, centres = piv.rotation_centre(seq.frames[:, 0], res.angles)
-    shape = piv.corotating_shape(res.centrelines, res.angles, centres)
+SHAPE_SEEDS = (0, 1, 2)
+
+
+@pytest.fixture(scope="module")
+def shapes():
+    """(sequence, angle result, centres, shape) of 6 frames (0.5 Hz: 6 orientations) per seed."""
+    out = {}
+    for seed in SHAPE_SEEDS:
+        seq, _ = _sequence("touching", seed=seed, n_frames=6, frequency=0.5)
+        res = piv.rotation_angles(seq.frames[:, 0], full_output=True)
+        _, centres = piv.rotation_centre(seq.frames[:, 0], res.angles)
+        out[seed] = seq, res, centres, piv.corotating_shape(res.centrelines, res.angles, centres)
+    return out
+
+
+def _shape_error(shape):
     truth = _resample(S_NODES[:, :2] / 1e-6, len(shape.points))  # view below: y not mirrored
-    err = np.hypot(*(shape.points - truth).T)
-    print(f"\nshape error: max {err.max():.3f} px, rms {np.sqrt(np.mean(err**2)):.3f} px, "
-          f"median SE {np.median(shape.stderr):.3f} px")
-    assert shape.count == 6 and shape.used.all()
-    assert err.max() <= 0.7 and np.sqrt(np.mean(err**2)) <= 0.3
-    assert shape.length == pytest.approx(L_PX * 1.0344, rel=0.02)  # arc length of the S
+    return shape.points - truth
+
+
+def test_corotating_shape_matches_the_model(shapes):
+    for seed, (_, _, _, shape) in shapes.items():
+        err = np.hypot(*_shape_error(shape).T)
+        print(f"\n[seed {seed}] shape error: max {err.max():.3f} px, "
+              f"rms {np.sqrt(np.mean(err**2)):.3f} px, median SE {np.median(shape.stderr):.3f} px")
+        assert shape.count == 6 and shape.used.all()
+        assert err.max() <= 0.4 and np.sqrt(np.mean(err**2)) <= 0.25  # measured <= 0.29 / 0.19
+        assert shape.length == pytest.approx(L_PX * 1.0344, rel=0.02)  # arc length of the S
+    _, res, centres, shape = shapes[2]
     metres = piv.corotating_shape(res.centrelines, res.angles, centres, out_unit="m",
                                   pixel_size=0.5e-6, view="above")
     np.testing.assert_allclose(metres.points, piv.points_to_physical(shape.points, 0.5e-6,
@@ -157,6 +174,16 @@ def test_corotating_shape_matches_the_model():
     np.testing.assert_allclose(metres.stderr, shape.stderr * 0.5e-6)
     with pytest.raises(ValueError, match="usable"):
         piv.corotating_shape(res.centrelines[:1], res.angles[:1], centres[:1])
+
+
+@pytest.mark.xfail(strict=True, reason="issue 13: the standard errors (frame-to-frame scatter, "
+                   "~0.01 px) miss the errors shared by all frames (absolute angle offset up to "
+                   "0.28 deg, centre-line bias ~0.1 px at the bends and tips)")
+def test_corotating_shape_within_two_standard_errors(shapes):
+    within = [np.mean(np.abs(_shape_error(shape)) <= 2.0 * shape.stderr)
+              for *_, shape in shapes.values()]
+    print(f"\nfraction of coordinates within 2 SE, per seed: {np.round(within, 2)}")
+    assert min(within) >= 0.5  # "at most points"; measured 0.17-0.45
 
 
 # -------------------------------------------------------------------------------- bad frames
