@@ -14,7 +14,7 @@ import dataclasses
 
 import numpy as np
 from scipy import ndimage
-from scipy.interpolate import make_splprep
+from scipy.interpolate import make_lsq_spline, make_splprep
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
 from skimage.morphology import disk, skeletonize
@@ -111,6 +111,28 @@ def _smooth(points, spacing, noise):
     spl, _ = make_splprep([pts[:, 0], pts[:, 1]], u=s / s[-1], k=3, s=len(pts) * noise**2)
     u = np.linspace(0.0, 1.0, max(int(np.ceil(s[-1] / spacing)), 4) + 1)
     return np.asarray(spl(u)).T
+
+
+def _fit_line(points, spacing, knot_spacing):
+    """Least-squares cubic spline through ordered points (knots every ``knot_spacing`` px of arc),
+    sampled every ``spacing`` px.
+
+    No roughness penalty: a smoothing spline shrinks the curvature of a bent filament, which
+    turns the middle of an S towards its chord (0.38 deg on the test's S chain). Knots a bead
+    diameter or more apart do not follow the bead-scale ripple of a chain's ridge.
+    """
+    pts = points[np.r_[True, np.hypot(*np.diff(points, axis=0).T) > 1e-9]]
+    s = _arc(pts)
+    n_inner = int(s[-1] // knot_spacing) - 1
+    if len(pts) < 8 or n_inner < 0:
+        return _smooth(points, spacing, 0.3)
+    inner = np.linspace(0.0, s[-1], n_inner + 2)[1:-1]
+    knots = np.r_[[0.0] * 4, inner, [s[-1]] * 4]
+    try:
+        spl = make_lsq_spline(s, pts, knots, k=3, axis=0)
+    except (ValueError, np.linalg.LinAlgError):  # too few points between two knots
+        return _smooth(points, spacing, 0.3)
+    return spl(np.linspace(0.0, s[-1], max(int(np.ceil(s[-1] / spacing)), 4) + 1))
 
 
 def _sample(img, xy):
@@ -218,7 +240,7 @@ def _trace(seg, n_points=51):
         ridge = _onto_ridge(line, weights, 0.6 * d)
         if len(ridge) < 4:
             break
-        line = _smooth(ridge, 0.5, 0.3)
+        line = _fit_line(ridge, 0.5, 2.5 * d)
     # trim the ends (where the skeleton and the ridge are poorly defined), re-measure the tips
     s = _arc(line)
     inner = line[(s >= 0.5 * d) & (s <= s[-1] - 0.5 * d)]

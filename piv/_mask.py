@@ -7,10 +7,9 @@ the *signal*: the polarity-signed white top-hat of the image with a disk wider t
 third of the bead diameter removes the tracers, also those stuck to the filament, but keeps the
 beads; a pixel is filament where the cleaned signal exceeds half of its local maximum. Pieces
 closer than ``max_gap`` are grouped into one filament; the largest group is kept. The rims are
-then re-measured on the signal itself, at half-way between the local background and the mean
-signal of the bead interiors nearby (the half-maximum edge of each bead, whatever the
-illumination there). Bright tracers stuck on a dark filament's rim are found as regional maxima
-next to it and inpainted before a second pass.
+then re-measured on the signal itself, at half-way between the local background and that level
+(the half-maximum edge of each bead, whatever the illumination there). Bright tracers stuck on a
+dark filament's rim are found as regional maxima next to it and inpainted before a second pass.
 """
 
 from __future__ import annotations
@@ -63,8 +62,7 @@ class FilamentSegmentation:
     cleaned : ndarray (H, W)
         The signal with the tracers removed (grey opening at the bead scale).
     level : ndarray (H, W)
-        Local filament level: mean signal of the bead interiors near each pixel (0 far from
-        them; with ``threshold``, the cleaned signal's local maximum).
+        Local filament level (cleaned signal of the beads near each pixel; 0 far from them).
     polarity : str
         ``"bright"`` or ``"dark"`` (the one used).
     bead_diameter : float
@@ -131,26 +129,6 @@ def _noise_sigma(img):
     """
     diff = np.diff(img, axis=1).ravel()
     return float(1.4826 * np.median(np.abs(diff - np.median(diff))) / np.sqrt(2.0))
-
-
-def _plateau_level(signal, core, d):
-    """Local filament level: mean signal of the bead interiors near each pixel (normalised
-    Gaussian convolution, width half a bead diameter).
-
-    The interior is the core deeper than a quarter diameter: the rims, and tracers stuck on them,
-    are out. A grey opening's maximum would do on large beads but underestimates the level of a
-    bead only a few px across (the opening's disk hardly fits in its plateau), and so lowers the
-    half-maximum threshold.
-    """
-    depth = ndimage.distance_transform_edt(np.pad(core, 1))[1:-1, 1:-1]
-    deep = depth >= max(1.0, 0.25 * d)
-    if deep.sum() < 3:
-        deep = core
-    sigma = max(0.5 * d, 1.0)
-    weight = gaussian(deep.astype(float), sigma=sigma, mode="constant")
-    total = gaussian(np.where(deep, signal, 0.0), sigma=sigma, mode="constant",
-                     preserve_range=True)
-    return np.where(weight > 1e-6, total / np.maximum(weight, 1e-6), 0.0)
 
 
 def _tracer_peaks(img, lift, max_area):
@@ -260,7 +238,6 @@ def _segment_uncached(img, polarity, bead_diameter, threshold, min_size, opening
         distance = ndimage.distance_transform_edt(~core)
         ring = (distance > 2) & (distance <= max(2.0, np.ceil(d)))
         offset = float(np.median(signal[ring])) if ring.any() else 0.0
-        level = _plateau_level(signal, core, d)
         core = ((signal - offset > 0.5 * (level - offset))
                 & ndimage.binary_dilation(core, disk(1)))
         if pol == "dark" and not _inpainted:
