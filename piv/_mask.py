@@ -380,7 +380,7 @@ max_gap
     >>> img = np.zeros((32, 32)); img[14:18, 6:26] = 1.0
     >>> m = piv.filament_mask(img, dilation_radius=2)
     >>> int(m.sum()), bool(m[16, 4]), bool(m[16, 3])
-    (168, True, False)
+    (180, True, False)
     """
     if int(dilation_radius) < 0 or int(opening_radius) < 0:
         raise ValueError("dilation_radius and opening_radius must be >= 0")

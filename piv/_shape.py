@@ -52,7 +52,7 @@ def points_to_physical(points, pixel_size, view="below", origin=(0.0, 0.0)):
     Examples
     --------
     >>> import piv
-    >>> piv.points_to_physical([[10.0, 20.0]], 1e-6, view="above").tolist()
+    >>> piv.points_to_physical([[10.0, 20.0]], 1e-6, view="above").round(12).tolist()
     [[1e-05, -2e-05]]
     """
     s, _, sign, (x0, y0) = _check_mapping(pixel_size, 1.0, view, origin)
