@@ -14,7 +14,7 @@ import dataclasses
 
 import numpy as np
 from scipy import ndimage
-from scipy.interpolate import make_splprep
+from scipy.interpolate import make_lsq_spline, make_splprep
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
 from skimage.morphology import disk, skeletonize
@@ -113,6 +113,28 @@ def _smooth(points, spacing, noise):
     return np.asarray(spl(u)).T
 
 
+def _fit_line(points, spacing, knot_spacing):
+    """Least-squares cubic spline through ordered points (knots every ``knot_spacing`` px of arc),
+    sampled every ``spacing`` px.
+
+    No roughness penalty: a smoothing spline shrinks the curvature of a bent filament, which
+    turns the middle of an S towards its chord (0.38 deg on the test's S chain). Knots a bead
+    diameter or more apart do not follow the bead-scale ripple of a chain's ridge.
+    """
+    pts = points[np.r_[True, np.hypot(*np.diff(points, axis=0).T) > 1e-9]]
+    s = _arc(pts)
+    n_inner = int(s[-1] // knot_spacing) - 1
+    if len(pts) < 8 or n_inner < 0:
+        return _smooth(points, spacing, 0.3)
+    inner = np.linspace(0.0, s[-1], n_inner + 2)[1:-1]
+    knots = np.r_[[0.0] * 4, inner, [s[-1]] * 4]
+    try:
+        spl = make_lsq_spline(s, pts, knots, k=3, axis=0)
+    except (ValueError, np.linalg.LinAlgError):  # too few points between two knots
+        return _smooth(points, spacing, 0.3)
+    return spl(np.linspace(0.0, s[-1], max(int(np.ceil(s[-1] / spacing)), 4) + 1))
+
+
 def _sample(img, xy):
     return ndimage.map_coordinates(img, [xy[..., 1], xy[..., 0]], order=1, mode="constant",
                                    cval=0.0)
@@ -135,22 +157,43 @@ def _onto_ridge(points, weights, half_width):
     return (points + shift[:, None] * normal)[keep]
 
 
-def _tip(signal, ridge, end, direction, reach):
-    """Where the signal along ``end + r direction`` last falls below half the ridge level.
+def _end_curvature(points, direction, span):
+    """Curvature (1/px, towards the normal ``direction`` turned +90 deg) of the last ``span`` px.
 
-    The last crossing, not the first: ``end`` may lie in a gap before the end bead. ``signal`` is
-    zero outside the filament, so nothing beyond it counts.
+    A parabola ``v = kappa u^2 / 2`` in the axes of the end (``u`` along ``direction``, behind
+    the end negative), least squares.
+    """
+    d = points - points[-1]
+    normal = np.array([-direction[1], direction[0]])
+    u, v = d @ direction, d @ normal
+    near = u >= -span
+    if near.sum() < 4:
+        return 0.0
+    return float(2.0 * np.sum(v[near] * u[near] ** 2) / np.sum(u[near] ** 4))
+
+
+def _tip(signal, ridge, end, direction, reach, curvature=0.0):
+    """The path (m, 2) from ``end`` to where the signal along the end's continuation last falls
+    below half the ridge level (the tip: its last point).
+
+    The continuation is ``end + r direction + curvature r^2 / 2 normal``: on a bent filament a
+    straight ray would leave the centre line (by 0.2 px over half a bead on the S chain's
+    tips). The last crossing, not the first: ``end`` may lie in a gap before the end bead.
+    ``signal`` is zero outside the filament, so nothing beyond it counts.
     """
     r = np.arange(0.0, reach, 0.1)
-    ray = end[None] + r[:, None] * direction[None]
+    normal = np.array([-direction[1], direction[0]])
+    ray = end[None] + r[:, None] * direction[None] + (0.5 * curvature * r**2)[:, None] * normal
     values = _sample(signal, ray)
     half = 0.5 * max(ridge, 1e-300)
     above = np.flatnonzero(values >= half)
-    if len(above) == 0 or above[-1] == len(r) - 1:
-        return end if len(above) == 0 else ray[-1]
+    if len(above) == 0:
+        return end[None]
+    if above[-1] == len(r) - 1:
+        return ray[1:]
     j = above[-1] + 1
     frac = (values[j - 1] - half) / max(values[j - 1] - values[j], 1e-300)
-    return end + (r[j - 1] + frac * (r[j] - r[j - 1])) * direction
+    return np.vstack([ray[1:j], ray[j - 1] + frac * (ray[j] - ray[j - 1])])
 
 
 def _mid_angle(points, mid_fraction=0.9):
@@ -188,7 +231,8 @@ def _trace(seg, n_points=51):
     closed = ndimage.binary_fill_holes(closed)[int(d) + 2 : -int(d) - 2, int(d) + 2 : -int(d) - 2]
     path = _longest_path(skeletonize(closed | seg.core))
     if len(path) < 4 or _arc(path)[-1] < d:
-        return np.empty((0, 2)), float("nan"), "centre line shorter than one bead diameter"
+        return (np.empty((0, 2)), float("nan"),
+                "no filament: centre line shorter than one bead diameter")
     # the ridge of the cleaned signal: tracers on the filament's edge would pull it sideways
     weights = np.where(ndimage.binary_dilation(seg.core, disk(1)), seg.cleaned, 0.0)
     line = _smooth(path, 0.5, 0.7)
@@ -196,7 +240,7 @@ def _trace(seg, n_points=51):
         ridge = _onto_ridge(line, weights, 0.6 * d)
         if len(ridge) < 4:
             break
-        line = _smooth(ridge, 0.5, 0.3)
+        line = _fit_line(ridge, 0.5, 2.5 * d)
     # trim the ends (where the skeleton and the ridge are poorly defined), re-measure the tips
     s = _arc(line)
     inner = line[(s >= 0.5 * d) & (s <= s[-1] - 0.5 * d)]
@@ -206,9 +250,12 @@ def _trace(seg, n_points=51):
     si = _arc(inner)
     ridge = _sample(seg.signal, inner)
     own = np.where(ndimage.binary_dilation(seg.core, disk(2)), seg.signal, 0.0)
-    start = _tip(own, np.median(ridge[si <= d]), inner[0], -t[0], 1.5 * d)
-    stop = _tip(own, np.median(ridge[si >= si[-1] - d]), inner[-1], t[-1], 1.5 * d)
-    full = np.vstack([start, inner, stop])
+    start = _tip(own, np.median(ridge[si <= d]), inner[0], -t[0], 1.5 * d,
+                 _end_curvature(inner[::-1], -t[0], 4.0 * d))
+    stop = _tip(own, np.median(ridge[si >= si[-1] - d]), inner[-1], t[-1], 1.5 * d,
+                _end_curvature(inner, t[-1], 4.0 * d))
+    # the tips joined to the line along their continuations (a chord would cut the bend)
+    full = np.vstack([start[::-1], inner, stop])
     length = float(_arc(full)[-1])
     return _resample(full, int(n_points)), length, ""
 
@@ -275,7 +322,8 @@ def _centreline_of(seg, n_beads=None, bead_diameter=None, length=None, length_to
     points, arc, why = _trace(seg, n_points)
     if why:
         nan = float("nan")
-        return Centreline(np.empty((0, 2)), nan, nan, False, why, seg.polarity, seg.bead_diameter)
+        return Centreline(np.empty((0, 2)), nan, nan, False, seg.reason or why, seg.polarity,
+                          seg.bead_diameter)
     why = seg.reason or _length_reason(arc, n_beads, bead_diameter, length, length_tol)
     return Centreline(points, arc, _mid_angle(points), not why, why, seg.polarity,
                       seg.bead_diameter)
