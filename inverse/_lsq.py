@@ -7,6 +7,11 @@ whose ``aux["ok"]`` says whether every inner solve (steady state, drag law) succ
 the model has no solution then looks like a catastrophic increase of the loss and is rejected by
 the trust region (LM) or the line search (L-BFGS), instead of aborting the fit with NaN.
 
+For the same reason the model is traced without the input checks' ``eqx.error_if`` callbacks
+(:func:`jaxfil._checks.host_checked`), and the optimisers run with ``throw=False``: a failure is a
+status code checked on the host, and the compiled fit holds no host callback, so JAX's persistent
+compilation cache can store it (a second process loads it instead of compiling again).
+
 Everything here is a pure function of arrays, so a fit can be vmapped over independent items.
 """
 
@@ -18,6 +23,8 @@ import jax.numpy as jnp
 import optax
 import optax.tree_utils as otu
 import optimistix as optx
+
+from jaxfil._checks import host_checked
 
 LOSSES = ("linear", "huber", "cauchy")
 METHODS = ("lm", "lbfgs", "adam")
@@ -136,7 +143,14 @@ def lm_solve(fn, theta0, args, *, loss="linear", f_scale=1.0, rtol=1e-8, atol=1e
 
     **Returns:** a :class:`SolverOutcome`. A model that fails at ``theta0`` makes every residual
     :data:`FAILED_RESIDUAL` with zero Jacobian, so LM stays at ``theta0`` and reports code 3.
+
+    The model is traced inside :func:`jaxfil._checks.host_checked` (see the module docstring).
     """
+    with host_checked():
+        return _lm_solve(fn, theta0, args, loss, f_scale, rtol, atol, max_steps)
+
+
+def _lm_solve(fn, theta0, args, loss, f_scale, rtol, atol, max_steps):
     safe = guarded(fn)
 
     def robust(theta):
@@ -186,8 +200,15 @@ def scalar_solve(fn, theta0, args, *, method="lbfgs", loss="linear", f_scale=1.0
     - `max_steps`: iteration limit.
     - `learning_rate`: Adam's step (in the unconstrained coordinates, which are O(1)).
 
-    **Returns:** a :class:`SolverOutcome`.
+    **Returns:** a :class:`SolverOutcome`. The model is traced inside
+    :func:`jaxfil._checks.host_checked` (see the module docstring).
     """
+    with host_checked():
+        return _scalar_solve(fn, theta0, args, method, loss, f_scale, tol, max_steps,
+                             learning_rate)
+
+
+def _scalar_solve(fn, theta0, args, method, loss, f_scale, tol, max_steps, learning_rate):
     safe = guarded(fn)
 
     def value(theta):

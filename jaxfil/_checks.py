@@ -1,6 +1,18 @@
-"""Input validation that works both eagerly (clear ValueError) and under jit (equinox error_if)."""
+"""Input validation that works both eagerly (clear ValueError) and under jit (equinox error_if).
+
+An ``eqx.error_if`` is a host callback, and JAX's persistent compilation cache never stores a
+program holding one. So where the caller has already checked the inputs on the host (an eager call
+of a public entry point) or turns failures into status flags itself (the optimisers), the compiled
+program is traced inside :func:`host_checked`: :func:`check` then attaches nothing, and the
+program can be cached. A jitted function traced in that mode must take the mode as a static
+argument (see :func:`traced_checks_skipped`), so that a user's own ``jit`` of the same function
+gets a separate, checked compilation.
+"""
 
 from __future__ import annotations
+
+import contextlib
+import contextvars
 
 import equinox as eqx
 import jax
@@ -17,15 +29,41 @@ def is_traced(*trees) -> bool:
     return any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree_util.tree_leaves(trees))
 
 
+_SKIP_TRACED_CHECKS = contextvars.ContextVar("jaxfil_skip_traced_checks", default=False)
+
+
+def traced_checks_skipped() -> bool:
+    """Whether we are inside :func:`host_checked` (traced :func:`check` calls attach nothing)."""
+    return _SKIP_TRACED_CHECKS.get()
+
+
+@contextlib.contextmanager
+def host_checked(skip: bool = True):
+    """Trace a program without ``eqx.error_if`` callbacks from :func:`check` (when ``skip``).
+
+    Only for callers that have checked on the host what those callbacks would check, or that
+    turn a failure into a status flag of their own: the program then carries no host callback and
+    JAX's persistent compilation cache can store it. Eager :func:`check` calls still raise.
+    """
+    token = _SKIP_TRACED_CHECKS.set(bool(skip) or _SKIP_TRACED_CHECKS.get())
+    try:
+        yield
+    finally:
+        _SKIP_TRACED_CHECKS.reset(token)
+
+
 def check(value, bad, message: str, error=ValueError):
     """Return ``value``; raise ``error(message)`` where ``bad`` holds.
 
     Outside tracing this raises immediately. Inside ``jit`` it attaches an ``eqx.error_if`` so the
-    compiled function raises at run time instead of returning NaN.
+    compiled function raises at run time instead of returning NaN, unless the program is traced
+    inside :func:`host_checked` (the caller has checked, or checks the outcome, on the host).
     """
     if not is_traced(bad):
         if np.any(np.asarray(bad)):
             raise error(message)
+        return value
+    if traced_checks_skipped():
         return value
     return eqx.error_if(value, bad, message)
 

@@ -264,7 +264,15 @@ def simulate(fil: Filament, field, frequency, height, viscosity, t1=None, n_save
         raise ValueError("ts must be a non-empty 1-D array of save times")
     if not is_traced(ts) and (bool(jnp.any(ts < 0)) or bool(jnp.any(jnp.diff(ts) < 0))):
         raise ValueError("ts must be non-decreasing and non-negative")
-    return _integrate(x0, ts, sc, omega, z, dim, rtol, atol, max_steps, throw)
+    eager = not is_traced(x0, ts, sc, omega, z)
+    # Eagerly, the solver's status is checked here on the host rather than by diffrax's
+    # ``eqx.error_if`` inside the program: a program with a host callback is never stored in the
+    # persistent compilation cache. Under jit/vmap diffrax's own check stays.
+    sol = _integrate(x0, ts, sc, omega, z, dim, rtol, atol, max_steps, throw and not eager)
+    if throw and eager and not bool(sol.result == diffrax.RESULTS.successful):
+        # The exception type diffrax raises, with its message.
+        raise eqx.EquinoxRuntimeError(f"simulate: {diffrax.RESULTS[sol.result]}")
+    return sol
 
 
 @eqx.filter_jit

@@ -13,12 +13,13 @@ The centre line lies in a plane z = const (always so for :class:`SteadyState`).
 
 from __future__ import annotations
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from ._checks import check
+from ._checks import check, host_checked, is_traced
 from ._drag import drag_log_factors
 from ._kernels import planar_kernel_terms
 from ._quadrature import gauss_sources, map_tiles, point_force_sum, window_sum
@@ -250,14 +251,35 @@ def velocity_field(state: SteadyState, points: Float[Array, "... 3"], viscosity=
     co-rotating axes at the instant the filament has the state's orientation. Points closer than
     the radius to the centre line get the filament's velocity.
     """
+    viscosity = None if viscosity is None else jnp.asarray(viscosity, dtype=float)
+    if is_traced(state, points, viscosity):
+        return _velocity(state, points, viscosity, exact)
+    # Eagerly: the checks raise here, and one compiled program without host callbacks (which
+    # the persistent compilation cache stores) computes the flow.
+    _velocity_inputs(state, points, viscosity)
+    return _velocity_checked_on_host(state, jnp.asarray(points, dtype=float), viscosity, exact)
+
+
+def _velocity_inputs(state, points, viscosity):
     wall = jnp.isfinite(state.height)
     flat, shape = _check_points(points, wall)
-    eta = state.viscosity if viscosity is None else jnp.asarray(viscosity, dtype=float)
+    eta = state.viscosity if viscosity is None else viscosity
     eta = check(eta, eta <= 0, "velocity_field: viscosity must be positive")
+    return wall, flat, shape, eta
+
+
+def _velocity(state, points, viscosity, exact):
+    wall, flat, shape, eta = _velocity_inputs(state, points, viscosity)
     force = state.force_density * (eta / state.viscosity)
     u = filament_flow(flat, state.nodes, force, state.velocity, state.radius, eta, wall,
                       exact=exact)
     return u.reshape(shape + (3,))
+
+
+@eqx.filter_jit
+def _velocity_checked_on_host(state, points, viscosity, exact):
+    with host_checked():
+        return _velocity(state, points, viscosity, exact)
 
 
 def rod_velocity(points: Float[Array, "... 3"], height, omega, radius, length
@@ -280,11 +302,30 @@ def rod_velocity(points: Float[Array, "... 3"], height, omega, radius, length
     """
     height, omega, radius, length = (jnp.asarray(v, dtype=float)
                                      for v in (height, omega, radius, length))
+    if is_traced(points, height, omega, radius, length):
+        return _rod(points, height, omega, radius, length)
+    # Eagerly: the checks raise here; the compiled program holds no host callback (see above).
+    _rod_inputs(points, height, radius, length)
+    return _rod_checked_on_host(jnp.asarray(points, dtype=float), height, omega, radius, length)
+
+
+def _rod_inputs(points, height, radius, length):
     _, c_perp, valid = drag_log_factors(length, radius, height)
     c_perp = check(c_perp, ~valid, "rod_velocity: need height > radius > 0 and length > 0 with a "
                    "slender rod")
     wall = jnp.isfinite(height)
     flat, shape = _check_points(points, wall)
+    return c_perp, wall, flat, shape
+
+
+@eqx.filter_jit
+def _rod_checked_on_host(points, height, omega, radius, length):
+    with host_checked():
+        return _rod(points, height, omega, radius, length)
+
+
+def _rod(points, height, omega, radius, length):
+    c_perp, wall, flat, shape = _rod_inputs(points, height, radius, length)
     z = jnp.where(wall, height, 0.0)
     ends = jnp.stack([jnp.array([-0.5, 0.0, 0.0]) * length, jnp.array([0.5, 0.0, 0.0]) * length])
     ends = ends.at[:, 2].set(z)

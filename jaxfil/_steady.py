@@ -21,7 +21,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float
 
-from ._checks import check_steady_state_inputs, is_traced
+from ._checks import check_steady_state_inputs, host_checked, is_traced, traced_checks_skipped
+from ._drag import drag_coefficients
 from ._filament import (
     Filament,
     inextensible_projection,
@@ -254,10 +255,21 @@ def _usable_linear_guess(n, cm, omega):
 
 @eqx.filter_jit
 def _solve(fil: Filament, field, frequency, height, viscosity, drag, q0, rtol, atol, max_steps,
-           q0_groups=None):
+           q0_groups=None, checked_on_host: bool = False):
     """The steady state from ``q0`` (default: the small-deflection shape). With ``q0_groups`` =
     (cm, omega tau) that ``q0`` was solved at, the change of the small-deflection shape between
-    those and the new groups is added to it (continuation; ~1 Newton step fewer)."""
+    those and the new groups is added to it (continuation; ~1 Newton step fewer).
+
+    ``checked_on_host`` (static, so a separate compilation): the caller has checked the inputs,
+    the program is traced without ``eqx.error_if`` callbacks and the persistent compilation cache
+    can store it."""
+    with host_checked(checked_on_host):
+        return _solve_traced(fil, field, frequency, height, viscosity, drag, q0, rtol, atol,
+                             max_steps, q0_groups)
+
+
+def _solve_traced(fil: Filament, field, frequency, height, viscosity, drag, q0, rtol, atol,
+                  max_steps, q0_groups):
     n = fil.n_segments
     sc = model_scales(fil, field, height, viscosity, drag)
     omega = 2.0 * jnp.pi * jnp.asarray(frequency, dtype=float)
@@ -317,8 +329,9 @@ def _solve(fil: Filament, field, frequency, height, viscosity, drag, q0, rtol, a
 
 
 def _check_configuration(fil, height, viscosity, drag):
-    """Eager ValueErrors for a bad wall distance, viscosity or drag override (inside jit the same
-    conditions are caught by ``eqx.error_if`` in :func:`drag_coefficients`)."""
+    """Eager ValueErrors for a bad wall distance, viscosity, drag law or drag override: all that
+    :func:`drag_coefficients` and the override's check would catch inside the compiled solve
+    (which is then traced without them; under jit they are ``eqx.error_if`` checks there)."""
     if np.any(np.asarray(height) <= np.asarray(fil.radius)):
         raise ValueError(f"height must exceed the radius (got height={height}, radius="
                          f"{fil.radius}); the filament would touch or cross the wall")
@@ -327,6 +340,8 @@ def _check_configuration(fil, height, viscosity, drag):
     if drag is not None and (np.any(~(np.asarray(drag[0]) > 0)) or
                              np.any(~(np.asarray(drag[1]) > 0))):
         raise ValueError(f"drag=(zeta_par, zeta_perp) must be positive, got {drag}")
+    if drag is None:  # the rest of the drag law's conditions (slenderness, L, a): its own errors
+        drag_coefficients(fil.length, fil.radius, height, viscosity)
 
 
 def steady_state(fil: Filament, field, frequency, height, viscosity, drag=None, *, initial=None,
@@ -355,14 +370,17 @@ def steady_state(fil: Filament, field, frequency, height, viscosity, drag=None, 
                                            for v in (field, frequency, height, viscosity))
     if drag is not None:
         drag = tuple(jnp.asarray(d, dtype=float) for d in drag)
-    if not is_traced(fil, field, frequency, height, viscosity, drag):
+    eager = not is_traced(fil, field, frequency, height, viscosity, drag)
+    if eager:
         check_steady_state_inputs(field, frequency, height)
         _check_configuration(fil, height, viscosity, drag)
     q0 = groups = None
     if initial is not None:
         q0, groups = _guess_from_state(initial, n), _groups_of_state(initial, fil)
+    # Inputs checked here (eager) or failures flagged by the caller (an optimiser): the compiled
+    # solve holds no host callback, so the persistent compilation cache stores it.
     state = _solve(fil, field, frequency, height, viscosity, drag, q0, rtol, atol, max_steps,
-                   groups)
+                   groups, checked_on_host=eager or traced_checks_skipped())
     if throw:
         if is_traced(state):
             message = ("steady_state found no rigidly co-rotating state: the frequency is probably "

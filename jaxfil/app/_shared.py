@@ -93,10 +93,18 @@ def steady(fil, field, frequency, height, viscosity, throw=True):
 _JITTED = {}
 
 
+# Called eagerly, these check their inputs on the host and run one compiled program without host
+# callbacks, which the persistent compilation cache stores; a jit here would trace their checks
+# into the program as eqx.error_if callbacks, and the program would be compiled in every process.
+_COMPILE_THEMSELVES = ("velocity_field", "rod_velocity")
+
+
 def jitted(name):
     """``jaxfil.<name>`` under ``eqx.filter_jit``, made once (so its compilations are reused)."""
     if not hasattr(jaxfil, name):
         raise StageMissing(f"jaxfil.{name} is not available in this installation")
+    if name in _COMPILE_THEMSELVES:
+        return getattr(jaxfil, name)
     if name not in _JITTED:
         _JITTED[name] = eqx.filter_jit(getattr(jaxfil, name))
     return _JITTED[name]
