@@ -44,8 +44,10 @@ def host_checked(skip: bool = True):
     Only for callers that have checked on the host what those callbacks would check, or that
     turn a failure into a status flag of their own: the program then carries no host callback and
     JAX's persistent compilation cache can store it. Eager :func:`check` calls still raise.
+    ``skip=False`` turns the checks back on inside: a jitted function keyed by a static flag sets
+    exactly that mode, so that its cached trace matches the flag.
     """
-    token = _SKIP_TRACED_CHECKS.set(bool(skip) or _SKIP_TRACED_CHECKS.get())
+    token = _SKIP_TRACED_CHECKS.set(bool(skip))
     try:
         yield
     finally:
