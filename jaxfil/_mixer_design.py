@@ -16,6 +16,7 @@ Should one fail anyway, the objective there is a large penalty that the line sea
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 
 import equinox as eqx
@@ -89,12 +90,24 @@ def axial_flux_of_parameters(params: dict, fil: Filament, field, frequencies, vi
     heights = jnp.broadcast_to(jnp.asarray(params["height"], dtype=float), frequencies.shape)
     changes = {k: params[k] for k in ("bending_modulus", "magnetization", "length", "radius")
                if k in params}
-    fil = fil.replace(**changes) if changes else fil
-    values = [mixing_measure(fil, field, f, h, viscosity, disk_offset=disk_offset,
-                             disk_radius=disk_radius, n_radial=n_radial,
-                             n_angular=n_angular)[0]
-              for f, h in zip(frequencies, heights)]
-    return jnp.stack(values)
+    fil = fil.replace(**{k: jnp.asarray(v, dtype=float) for k, v in changes.items()})
+    fil = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype=float), fil)
+    return _flux_per_frequency(fil, jnp.asarray(field, dtype=float), frequencies, heights,
+                               jnp.asarray(viscosity, dtype=float),
+                               jnp.asarray(disk_offset, dtype=float),
+                               jnp.asarray(disk_radius, dtype=float), int(n_radial),
+                               int(n_angular))
+
+
+@eqx.filter_jit
+def _flux_per_frequency(fil, field, frequencies, heights, viscosity, disk_offset, disk_radius,
+                        n_radial, n_angular):
+    """The flux at each (frequency, height), one vmapped solve; compiled once per shape."""
+    def one(f, h):
+        return mixing_measure(fil, field, f, h, viscosity, disk_offset=disk_offset,
+                              disk_radius=disk_radius, n_radial=n_radial,
+                              n_angular=n_angular)[0]
+    return jax.vmap(one)(frequencies, heights)
 
 
 class MixerDesign(eqx.Module):
@@ -152,6 +165,85 @@ def _step_out_bound(fil, design, viscosity, margin):
     return margin * rigid_step_out_frequency(f, design["field"], sc.zeta_perp)
 
 
+@dataclasses.dataclass(frozen=True)
+class _Spec:
+    """The static part of an optimisation (choices and shapes): one compilation per value."""
+
+    variables: tuple[str, ...]
+    measure: str
+    n_radial: int
+    n_angular: int
+    rtol: float
+    atol: float
+    max_steps: int
+
+    @property
+    def others(self):
+        return tuple(v for v in self.variables if v != "frequency")
+
+
+# Everything numeric (the filament, the base design, the box in log, the disk, the margin, the
+# objective's scale) travels in one pytree of arrays `data`, so that a repeated call with other
+# values but the same _Spec and shapes reuses the compiled programs below.
+def _to_design(spec, data, theta):
+    """Design dict from the unconstrained variables: log-logistic in each box, the frequency's
+    upper end the step-out bound at the other variables' current values."""
+    design = dict(data["base"])
+    for i, name in enumerate(spec.others):
+        lo, hi = data["log_lo"][i], data["log_hi"][i]
+        design[name] = jnp.exp(lo + (hi - lo) * jax.nn.sigmoid(theta[spec.variables.index(name)]))
+    if "frequency" in spec.variables:
+        f_lo = data["f_lo"]
+        bound = _step_out_bound(data["fil"], design, data["viscosity"], data["margin"])
+        upper = jnp.maximum(jnp.minimum(data["f_hi"], bound), f_lo * (1.0 + 1e-9))
+        s = jax.nn.sigmoid(theta[spec.variables.index("frequency")])
+        design["frequency"] = jnp.exp(jnp.log(f_lo) + (jnp.log(upper) - jnp.log(f_lo)) * s)
+    return design
+
+
+def _measure_of(spec, data, design):
+    return mixing_measure(data["fil"].replace(length=design["length"]), design["field"],
+                          design["frequency"], design["height"], data["viscosity"],
+                          measure=spec.measure, disk_offset=data["disk_offset"],
+                          disk_radius=data["disk_radius"], n_radial=spec.n_radial,
+                          n_angular=spec.n_angular, throw=False)
+
+
+@eqx.filter_jit
+def _start(spec, data, theta):
+    return _measure_of(spec, data, _to_design(spec, data, theta))
+
+
+def _objective(theta, args):
+    spec, data = args
+    value, state = _measure_of(spec, data, _to_design(spec, data, theta))
+    # A failed solve (not expected below the margin) is a high value the line search rejects.
+    return jnp.where(state.converged, -value / data["scale"], 10.0)
+
+
+@eqx.filter_jit
+def _optimise(spec, data, theta0):
+    """BFGS from theta0, then the autodiff gradient at the optimum and at +-1e-3 in each log
+    variable (for the Hessian by central differences of the gradient), vmapped."""
+    solver = optx.BFGS(rtol=spec.rtol, atol=spec.atol)
+    sol = optx.minimise(_objective, solver, theta0, args=(spec, data),
+                        max_steps=spec.max_steps, throw=False)
+    best = _to_design(spec, data, sol.value)
+    log_best = jnp.log(jnp.stack([best[v] for v in spec.variables]))
+
+    def value_of_log(log_x):
+        return _measure_of(spec, data, _design(data["base"], spec.variables, jnp.exp(log_x)))
+
+    k = len(spec.variables)
+    shifts = jnp.concatenate([jnp.zeros((1, k)), _HESSIAN_STEP * jnp.eye(k),
+                              -_HESSIAN_STEP * jnp.eye(k)])
+    grads, (values, states) = jax.vmap(_gradient_and_value(value_of_log))(log_best + shifts)
+    return sol.result, sol.stats["num_steps"], log_best, grads, values, states
+
+
+_HESSIAN_STEP = 1e-3
+
+
 def optimize_mixer(fil: Filament, field, frequency, height, viscosity, *,
                    variables=("frequency",), bounds: dict | None = None,
                    measure: str = "axial_flux", disk_offset: float = 0.25,
@@ -192,7 +284,8 @@ def optimize_mixer(fil: Filament, field, frequency, height, viscosity, *,
         raise ValueError("optimize_mixer runs an optimisation loop; call it outside jit/vmap")
     bounds = dict(bounds or {})
     base = {"frequency": jnp.asarray(frequency, dtype=float), "field": jnp.asarray(field, float),
-            "length": fil.length, "height": jnp.asarray(height, dtype=float)}
+            "length": jnp.asarray(fil.length, dtype=float),
+            "height": jnp.asarray(height, dtype=float)}
     if not bool(jnp.isfinite(base["height"])):
         raise ValueError("height must be finite: the disk is placed relative to the filament")
     for name in variables:
@@ -228,23 +321,20 @@ def optimize_mixer(fil: Filament, field, frequency, height, viscosity, *,
             f"({step_out_margin} x f_c = {f_min:.4g} Hz) somewhere in the box of {others}: "
             "lower the frequency or narrow the box")
 
-    def to_design(theta):
-        design = dict(base)
-        for name in others:
-            lo, hi = (np.log(float(v)) for v in bounds[name])
-            design[name] = jnp.exp(lo + (hi - lo) * jax.nn.sigmoid(theta[variables.index(name)]))
-        if "frequency" in variables:
-            upper = jnp.minimum(f_hi, _step_out_bound(fil, design, eta, step_out_margin))
-            upper = jnp.maximum(upper, f_lo * (1.0 + 1e-9))
-            s = jax.nn.sigmoid(theta[variables.index("frequency")])
-            design["frequency"] = jnp.exp(jnp.log(f_lo) + (jnp.log(upper) - jnp.log(f_lo)) * s)
-        return design
-
-    def measure_of(design):
-        return mixing_measure(fil.replace(length=design["length"]), design["field"],
-                              design["frequency"], design["height"], eta, measure=measure,
-                              disk_offset=disk_offset, disk_radius=disk_radius,
-                              n_radial=n_radial, n_angular=n_angular, throw=False)
+    spec = _Spec(variables=variables, measure=measure, n_radial=int(n_radial),
+                 n_angular=int(n_angular), rtol=float(rtol), atol=float(atol),
+                 max_steps=int(max_steps))
+    box = [tuple(np.log(float(v)) for v in bounds[name]) for name in others]
+    data = {"fil": jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype=float), fil),
+            "base": base, "viscosity": eta,
+            "log_lo": jnp.asarray([lo for lo, _ in box], dtype=float).reshape(len(others)),
+            "log_hi": jnp.asarray([hi for _, hi in box], dtype=float).reshape(len(others)),
+            "f_lo": jnp.asarray(f_lo if "frequency" in variables else 1.0, dtype=float),
+            "f_hi": jnp.asarray(f_hi if "frequency" in variables else np.inf, dtype=float),
+            "margin": jnp.asarray(step_out_margin, dtype=float),
+            "disk_offset": jnp.asarray(disk_offset, dtype=float),
+            "disk_radius": jnp.asarray(disk_radius, dtype=float),
+            "scale": jnp.asarray(1.0)}
 
     # Starting point inside the box (logit of the fractional log position).
     def logit_of(value, lo, hi):
@@ -256,40 +346,21 @@ def optimize_mixer(fil: Filament, field, frequency, height, viscosity, *,
     for name in others:
         theta0[variables.index(name)] = logit_of(float(base[name]), *bounds[name])
     if "frequency" in variables:
-        start = to_design(jnp.asarray(theta0))
+        start = _to_design(spec, data, jnp.asarray(theta0))
         upper = min(f_hi, float(_step_out_bound(fil, start, eta, step_out_margin)))
         theta0[variables.index("frequency")] = logit_of(float(base["frequency"]), f_lo, upper)
     theta0 = jnp.asarray(theta0)
-    start_value, start_state = jax.jit(lambda t: measure_of(to_design(t)))(theta0)
+    start_value, start_state = _start(spec, data, theta0)
     if not bool(start_state.converged):
         raise ValueError("the starting design has no steady state; start at a lower frequency")
-    scale = jnp.abs(start_value)
+    data["scale"] = jnp.abs(start_value)
 
-    def objective(theta, args):
-        value, state = measure_of(to_design(theta))
-        # A failed solve (not expected below the margin) is a high value the line search rejects.
-        return jnp.where(state.converged, -value / scale, 10.0)
-
-    solver = optx.BFGS(rtol=rtol, atol=atol)
-    sol = optx.minimise(objective, solver, theta0, max_steps=max_steps, throw=False)
-    best = to_design(sol.value)
-    log_best = jnp.log(jnp.stack([best[v] for v in variables]))
-
-    def value_of_log(log_x):
-        value, state = measure_of(_design(base, variables, jnp.exp(log_x)))
-        return value, state
-
-    # The gradient at the optimum and at +-step in each log variable (for the Hessian by central
-    # differences of the autodiff gradient), in one compiled, vmapped call.
-    step = 1e-3
+    result, n_steps, log_best, grads, values, states = _optimise(spec, data, theta0)
     k = len(variables)
-    shifts = jnp.concatenate([jnp.zeros((1, k)), step * jnp.eye(k), -step * jnp.eye(k)])
-    grads, (values, states) = jax.jit(jax.vmap(_gradient_and_value(value_of_log)))(
-        log_best + shifts)
     g = grads[0]
     value = values[0]
     state = jax.tree_util.tree_map(lambda leaf: leaf[0], states)
-    hessian = (grads[1:k + 1] - grads[k + 1:]) / (2 * step)
+    hessian = (grads[1:k + 1] - grads[k + 1:]) / (2 * _HESSIAN_STEP)
     hessian = 0.5 * (hessian + hessian.T)
     x_best = jnp.exp(log_best)
     best = _design(base, variables, x_best)
@@ -308,5 +379,5 @@ def optimize_mixer(fil: Filament, field, frequency, height, viscosity, *,
         start_value=start_value, gradient={v: g[i] / x_best[i] for i, v in enumerate(variables)},
         elasticity={v: g[i] / value for i, v in enumerate(variables)}, hessian=hessian,
         at_bound=at_bound, frequency_bound=f_bound,
-        state=state, converged=(sol.result == optx.RESULTS.successful) & state.converged,
-        n_steps=sol.stats["num_steps"])
+        state=state, converged=(result == optx.RESULTS.successful) & state.converged,
+        n_steps=n_steps)

@@ -25,6 +25,7 @@ filament 0 (README, section Mixing): relative error below 1e-6 for d >= L / 16.
 from __future__ import annotations
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
@@ -132,46 +133,166 @@ def cylinder_outflow(state: SteadyState, top, radius, *, n_radial: int = N_RADIA
     return q_top + side
 
 
+#: Circle rule: fixed breakpoints (equal arcs), at most this many filament-surface crossings, and
+#: Gauss-Legendre nodes per arc between consecutive breakpoints.
+N_ARCS, MAX_CROSSINGS, N_PER_ARC = 16, 16, 16
+
+
+def _surface_crossings(nodes, radius_eff, r):
+    """Angles (M,) at which the circle |x| = r (in the filament's plane) crosses the surface of
+    the filament's tube (in-plane distance ``radius_eff`` from the centre-line polygon) or,
+    inside it, the bisector of a joint; a mask of which entries are real; their number.
+
+    The tube's boundary is made of the segments' two offset lines and circles about the nodes;
+    every crossing of the circle with one of them is a candidate (closed form: a quadratic and a
+    two-circle intersection), and it is a crossing of the surface when no other part of the tube
+    contains it (its distance to the polygon is not below ``radius_eff``). Extra breakpoints
+    would be harmless; a missing one would not: all candidates are tested.
+    """
+    xy = nodes[:, :2]
+    p0, p1 = xy[:-1], xy[1:]
+    d = p1 - p0
+    length = jnp.sqrt(jnp.sum(d * d, axis=-1))
+    normal = jnp.stack([-d[:, 1], d[:, 0]], -1) / length[:, None]
+    angles, ok = [], []
+    for sign in (1.0, -1.0):  # the two offset lines of every segment
+        q = p0 + sign * radius_eff * normal
+        a2, b = jnp.sum(d * d, -1), jnp.sum(q * d, -1)
+        c = jnp.sum(q * q, -1) - r * r
+        disc = b * b - a2 * c
+        root = jnp.sqrt(jnp.where(disc > 0, disc, 1.0))
+        for s in ((-b - root) / a2, (-b + root) / a2):
+            x = q + s[:, None] * d
+            angles.append(jnp.arctan2(x[:, 1], x[:, 0]))
+            ok.append((disc > 0) & (s >= 0) & (s <= 1))
+    # The circles of radius_eff about the nodes (the joints and the end caps).
+    dist = jnp.sqrt(jnp.sum(xy * xy, -1))
+    safe = jnp.where(dist > 0, dist, 1.0)
+    along = (r * r - radius_eff**2 + dist**2) / (2 * safe)
+    h2 = r * r - along**2
+    across = jnp.sqrt(jnp.where(h2 > 0, h2, 1.0))
+    unit = xy / safe[:, None]
+    perp = jnp.stack([-unit[:, 1], unit[:, 0]], -1)
+    for sign in (1.0, -1.0):
+        x = along[:, None] * unit + sign * across[:, None] * perp
+        angles.append(jnp.arctan2(x[:, 1], x[:, 0]))
+        ok.append((h2 > 0) & (dist > 0))
+    angles = jnp.concatenate(angles) % (2 * jnp.pi)
+    ok = jnp.concatenate(ok) & (radius_eff > 0) & (r > 0)
+    # On the surface, not inside another part of the tube (tolerance: round-off of the formulas).
+    pts = jnp.stack([r * jnp.cos(angles), r * jnp.sin(angles)], -1)
+    dx = pts[:, None, :] - p0[None]
+    s = jnp.clip(jnp.sum(dx * d[None], -1) / (length**2)[None], 0.0, 1.0)
+    gap = jnp.min(jnp.sum((dx - s[..., None] * d[None]) ** 2, -1), axis=1)
+    ok = ok & (gap >= (radius_eff * (1.0 - 1e-9)) ** 2)
+    # Inside, the filament's velocity is interpolated at the nearest centre-line point, which
+    # jumps from one segment to the next on the bisector of each interior joint: split there too
+    # (the bisector's chord of length 2 radius_eff through the node).
+    bisector = normal[:-1] + normal[1:]
+    bisector = bisector / jnp.sqrt(jnp.sum(bisector**2, -1, keepdims=True))
+    node = xy[1:-1]
+    b, c = jnp.sum(node * bisector, -1), jnp.sum(node * node, -1) - r * r
+    disc = b * b - c
+    root = jnp.sqrt(jnp.where(disc > 0, disc, 1.0))
+    joints, joint_ok = [], []
+    for t in (-b - root, -b + root):
+        x = node + t[:, None] * bisector
+        joints.append(jnp.arctan2(x[:, 1], x[:, 0]) % (2 * jnp.pi))
+        joint_ok.append((disc > 0) & (jnp.abs(t) < radius_eff) & (r > 0))
+    joints, joint_ok = jnp.concatenate(joints), jnp.concatenate(joint_ok)
+    # The surface first (where the integrand jumps most), then the joints, by angle.
+    key = jnp.concatenate([jnp.where(ok, angles, jnp.inf),
+                           jnp.where(joint_ok, joints + 8.0, jnp.inf)])
+    everything = jnp.concatenate([angles, joints])
+    order = jnp.argsort(key)[:MAX_CROSSINGS]
+    surface = jnp.concatenate([ok, jnp.zeros_like(joint_ok)])[order]
+    return everything[order], jnp.isfinite(key[order]), surface
+
+
+def _circle_rule(nodes, radius, radius_eff, r, n_arcs, n_per_arc):
+    """Angles (K,) and weights (K,) (rad) of a quadrature on [0, 2 pi) that is Gauss-Legendre on
+    each arc between consecutive breakpoints: ``n_arcs`` equal arcs, split further at every
+    crossing of the filament's surface, where the integrand (the filament's own velocity inside,
+    the flow outside) jumps. Each piece is smooth, so the rule converges fast and its value is
+    continuous in r (no node ever steps across the surface)."""
+    crossings, ok, surface = _surface_crossings(nodes, radius_eff, r)
+    fixed = 2 * np.pi * np.arange(n_arcs + 1) / n_arcs
+    # Next to the surface (above all at the tips) the outside flow varies on the scale of the
+    # radius: breakpoints 2 radii to either side grade the nodes there.
+    width = 2.0 * radius_eff / jnp.where(r > 0, r, 1.0)
+    graded = [jnp.where(surface, (crossings + side * width) % (2 * np.pi), 0.0)
+              for side in (-1.0, 1.0)]
+    # A circle passing just outside a tip sees the end of the line of forces: grade there too.
+    tips = nodes[jnp.array([0, -1]), :2]
+    tip_angle = jnp.arctan2(tips[:, 1], tips[:, 0])
+    near_tip = jnp.abs(jnp.sqrt(jnp.sum(tips**2, -1)) - r) < 4.0 * radius
+    tip_width = 2.0 * radius / jnp.where(r > 0, r, 1.0)
+    graded += [jnp.where(near_tip & (r > 0), (tip_angle + side * tip_width) % (2 * np.pi), 0.0)
+               for side in (-1.0, 0.0, 1.0)]
+    breaks = jnp.sort(jnp.concatenate([jnp.asarray(fixed), jnp.where(ok, crossings, 0.0),
+                                       *graded]))
+    lo, hi = breaks[:-1], breaks[1:]
+    t, w = _unit_rule(n_per_arc)
+    phi = (lo[:, None] + (hi - lo)[:, None] * t[None]).ravel()
+    return phi, ((hi - lo)[:, None] * w[None]).ravel()
+
+
 def circle_integrals(state: SteadyState, radii: Float[Array, " R"], height=None, *,
-                     n_points: int = 720) -> tuple[Float[Array, " R"], Float[Array, " R"]]:
+                     n_arcs: int = N_ARCS, n_per_arc: int = N_PER_ARC
+                     ) -> tuple[Float[Array, " R"], Float[Array, " R"]]:
     """Circulation and outward flux of the horizontal flow on circles about the rotation axis.
 
     The paper's line integrals of the flow in the filament's plane: on the circle of radius r at
     the given height, ``circulation = int u . t ds`` (t counter-clockwise seen from +z, the sense
     of positive frequency) and ``flux = int u . n ds`` (n outward; the radial inflow is -flux).
     Where a circle crosses the filament, the filament's own velocity is used (as the paper does and
-    as :func:`velocity_field` gives), so both are continuous in r through the filament. The
-    integrand jumps at the filament's surface (next to a tip the slender-body flow is ~3x slower
-    than the tip itself), so the trapezoid sum steps by (node spacing) x (jump) whenever a node
-    enters or leaves the filament: about 1-2 % of the maximum at the default 720 nodes, and not
-    much less at 2880 (where a circle grazes a tip the integral has a square-root onset).
+    as :func:`velocity_field` gives). The integrand jumps at the filament's surface, so the angle
+    integral is split there: the crossing angles of the circle with the surface of the tube of
+    radius a about the centre-line polygon (the points :func:`velocity_field` counts as inside)
+    are found in closed form, and each arc between them (and between ``n_arcs`` equal
+    breakpoints, and graded ones two radii to either side of each crossing and of a tip the
+    circle passes close to) gets a Gauss-Legendre rule. The result is continuous in r through
+    the filament; at the defaults it is within 4e-8 of the maximum of a rule 3x finer and
+    independent of the filament's orientation to 1e-13 (paper's filament 0, N = 40, 3 Hz;
+    tests/test_mixing.py).
 
     **Arguments:**
     - `state`: a :class:`SteadyState`.
     - `radii`: (R,) circle radii (m), >= 0 (0 gives zeros).
     - `height`: the plane's height (m); default the filament's plane.
-    - `n_points`: trapezoid nodes per circle.
+    - `n_arcs`, `n_per_arc`: equal arcs before the split at the filament, and Gauss-Legendre
+      nodes per arc (the rule has ``(n_arcs + 54) * n_per_arc`` nodes per circle; a circle that
+      crosses the filament's surface (and its joints' bisectors inside it) more than 16 times,
+      which a steady state's does not, would be split only at the first 16).
 
     **Returns:** ``(circulation, flux)``, each (R,) in m^2/s (a 2-D flux: per unit depth), the
     conventions of ``piv.line_integrals`` for a field in metres.
     """
-    _check_orders(n_points=n_points)
+    _check_orders(n_arcs=n_arcs, n_per_arc=n_per_arc)
     radii = jnp.atleast_1d(jnp.asarray(radii, dtype=float))
     if radii.ndim != 1:
         raise ValueError(f"radii must be a 1-D array, got shape {radii.shape}")
     radii = check(radii, ~jnp.all(jnp.isfinite(radii) & (radii >= 0)),
                   "radii must be finite and >= 0")
-    if height is None:
-        height = jnp.where(jnp.isfinite(state.height), state.height, 0.0)
-    height = jnp.asarray(height, dtype=float)
-    phi = 2.0 * np.pi * np.arange(int(n_points)) / int(n_points)
-    c, s = np.cos(phi), np.sin(phi)
+    plane = jnp.where(jnp.isfinite(state.height), state.height, 0.0)
+    height = plane if height is None else jnp.asarray(height, dtype=float)
+    return _circle_integrals(state, radii, height, int(n_arcs), int(n_per_arc))
+
+
+@eqx.filter_jit
+def _circle_integrals(state, radii, height, n_arcs, n_per_arc):
+    # The tube's cross-section with the plane: in-plane radius sqrt(a^2 - dz^2).
+    dz = height - state.nodes[0, 2]
+    radius_eff = jnp.sqrt(jnp.maximum(state.radius**2 - dz**2, 0.0))
+    phi, w = jax.vmap(lambda r: _circle_rule(state.nodes, state.radius, radius_eff, r, n_arcs,
+                                              n_per_arc))(
+        radii)
+    c, s = jnp.cos(phi), jnp.sin(phi)
     points = jnp.stack([radii[:, None] * c, radii[:, None] * s,
-                        jnp.broadcast_to(height, (radii.size, phi.size))], axis=-1)
-    u = velocity_field(state, points.reshape(-1, 3)).reshape(radii.size, phi.size, 3)
-    ds = 2.0 * np.pi * radii / phi.size
-    circulation = jnp.sum(-u[..., 0] * s + u[..., 1] * c, axis=1) * ds
-    flux = jnp.sum(u[..., 0] * c + u[..., 1] * s, axis=1) * ds
+                        jnp.broadcast_to(height, phi.shape)], axis=-1)
+    u = velocity_field(state, points.reshape(-1, 3)).reshape(phi.shape + (3,))
+    circulation = jnp.sum(w * (-u[..., 0] * s + u[..., 1] * c), axis=1) * radii
+    flux = jnp.sum(w * (u[..., 0] * c + u[..., 1] * s), axis=1) * radii
     return circulation, flux
 
 

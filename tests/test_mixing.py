@@ -94,21 +94,28 @@ def test_no_net_outflow_from_a_closed_cylinder(bent):
 
 
 def test_circle_integrals_are_continuous_through_the_filament(bent):
-    """The largest change between neighbouring radii (where the circle grazes the filament's
-    tips, a square-root onset) is spread over its interval, not a jump: refining that interval
-    10x leaves sub-steps well below the interval's step. The rule agrees (720 vs 2880
-    nodes) to its documented node-entry error (2 % of the maximum); the inflow peaks near L/2."""
-    radii = np.linspace(0.01, 1.5, 300) * L
-    circ, flux = (np.asarray(v) for v in jaxfil.circle_integrals(bent, radii))
-    fine = np.stack([np.asarray(v) for v in jaxfil.circle_integrals(bent, radii, n_points=2880)])
-    for k, values in enumerate((circ, flux)):
-        scale = np.abs(values).max()
-        np.testing.assert_allclose(values, fine[k], atol=0.02 * scale)
-        steps = np.abs(np.diff(values))
-        i = int(np.argmax(steps))
-        sub = np.asarray(jaxfil.circle_integrals(bent, np.linspace(radii[i], radii[i + 1], 11))[k])
-        assert np.abs(np.diff(sub)).max() < 0.5 * steps[i]
-    inflow = -flux
+    """The angle integral is split where the circle crosses the filament's surface (and the
+    joints' bisectors inside it), so no quadrature node ever steps across the jump of the
+    integrand. The exact integrals do not change when the filament is turned about the axis,
+    while every crossing moves relative to the rule's fixed breakpoints: the two agree to 1e-9
+    of the maximum on every circle, those through the filament and past its tips included (the
+    former trapezoid rule's node steps were 1-2 %; 6e-14 measured). On circles through the
+    filament's arms the values change in proportion to the step in r (Lipschitz, no jump).
+    The inflow peaks near L/2. One compiled rule throughout (24 radii each time)."""
+    radii = np.linspace(0.01, 1.5, 24) * L
+    values = np.stack([np.asarray(v) for v in jaxfil.circle_integrals(bent, radii)])
+    turned = np.stack([np.asarray(v) for v in jaxfil.circle_integrals(rotated(bent, 0.37),
+                                                                      radii)])
+    scale = np.abs(values).max(axis=1, keepdims=True)
+    error = (np.abs(values - turned) / scale).max(axis=1)
+    assert np.all(error < 1e-9), error
+    steps = []
+    for spacing in (1e-4 * L, 1e-5 * L):
+        near = np.stack([np.asarray(v) for v in jaxfil.circle_integrals(
+            bent, 0.37 * L + spacing * np.arange(24))])
+        steps.append(np.abs(np.diff(near, axis=1)).max(axis=1))
+    assert np.all(steps[1] < 0.2 * steps[0])
+    inflow = -values[1]
     peak = radii[np.argmax(inflow)] / L
     assert inflow.max() > 0 and 0.3 < peak < 0.7
 
@@ -162,18 +169,19 @@ def test_measure_gradients_match_finite_differences(fil):
     np.testing.assert_allclose(float(gp), fd, rtol=1e-4)
 
 
-def test_flux_of_fit_parameters_and_its_gradient(fil):
-    """The function inverse.propagate takes: parameters -> flux per frequency; its Jacobian
-    (for the delta method) against central differences in log parameters."""
+def test_flux_of_fit_parameters_and_its_gradient():
+    """The function inverse.propagate takes: parameters -> flux per frequency; its forward-mode
+    Jacobian (what the delta method uses) against central differences in the parameters."""
+    fil16 = jaxfil.Filament(L, A_RAD, BEND, MAG, n_segments=16)
     params = {"height": jnp.array([9e-6, 12e-6]), "bending_modulus": BEND,
               "magnetization": MAG, "angle_offset": jnp.zeros(2)}
 
     def fn(p):
-        return jaxfil.axial_flux_of_parameters(p, fil, FIELD, [1.0, 3.0], ETA, **SMALL)
+        return jaxfil.axial_flux_of_parameters(p, fil16, FIELD, [1.0, 3.0], ETA, **SMALL)
 
     q = np.asarray(fn(params))
     assert q.shape == (2,) and np.all(q > 0) and q[1] > q[0]
-    jac = jax.jacrev(lambda p: fn(p))(params)
+    jac = jax.jacfwd(fn)(params)
     for name, index in [("height", 1), ("magnetization", None)]:
         rel = 1e-4
         up, dn = dict(params), dict(params)

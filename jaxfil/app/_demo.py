@@ -21,6 +21,7 @@ from jaxfil.io import write_hdf5
 from ._average import average_stage, write_average
 from ._fit import fit_stage, near_cutoff, write_fit
 from ._images import Imaging, synthesize, write_images
+from ._mixing_stage import fitted_flux, write_fitted_flux
 from ._piv import piv_stage, write_piv
 from ._report import report_stage
 from ._shared import (
@@ -175,6 +176,12 @@ def run_demo(out_dir="jaxfil-demo", *, quick=False, seed=0, progress=True,
                            progress=progress)
         fit_path = write_fit(os.path.join(out_dir, "fit.h5"), result, params)
         done("fit", f"height fit and joint fit -> {fit_path}")
+        if result.get("joint") is not None:
+            stage("mixing")
+            pumped = fitted_flux(result["joint"], params, freqs, n_segments, true_heights=hs)
+            flux_path = write_fitted_flux(os.path.join(out_dir, "fitted_flux.h5"), pumped,
+                                          params)
+            done("mixing", f"axial flux of the fitted filament -> {flux_path}")
     except StageMissing as err:
         missing["fit"] = str(err)
         timings["fit"] = time.perf_counter() - timings["fit"]

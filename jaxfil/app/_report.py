@@ -19,6 +19,7 @@ from piv import VectorField
 from . import plot
 from ._average import read_average
 from ._fit import SCHEMA as FIT_SCHEMA
+from ._mixing_stage import read_fitted_flux
 from ._shared import FILAMENT_0, case_name, jitted, json_list, read_optional, required, write_text
 from ._simulate import SCHEMA as SIMULATION_SCHEMA
 from ._simulate import simulation_figures
@@ -182,6 +183,11 @@ def report_stage(folder, out_dir=None, *, extra_lines=()):
                                      float(pr["attrs"]["ci_upper"])),
                 title=f"{component}: not determined; profile likelihood"),
                 f"profile_{base}{component[len(base):].strip('[]')}.png")
+    pumped = read_fitted_flux(os.path.join(folder, "fitted_flux.h5"))
+    if pumped is not None:
+        save(plot.plot_fitted_flux(pumped["frequencies"], pumped["flux"], pumped["stderr"],
+                                   true=pumped.get("true_flux"), rod=pumped.get("rod_flux")),
+             "fitted_flux.png")
     if sim_groups is not None:
         sim = sim_groups["simulation"]
         simulation_figures(out_dir, sim, params)
@@ -190,10 +196,30 @@ def report_stage(folder, out_dir=None, *, extra_lines=()):
                                                        "tracer_paths.png")
                     if os.path.exists(os.path.join(out_dir, n))]
     summary = summary_text(fit, truth, params, averages, figures,
-                           list(_frame_lines(folder)) + list(extra_lines))
+                           list(_frame_lines(folder)) + _flux_lines(pumped) + list(extra_lines))
     path = os.path.join(out_dir, "summary.md")
     write_text(path, summary)
     return path
+
+
+def _flux_lines(pumped):
+    """The Markdown line on the fitted filament's axial flux against the rod's."""
+    if pumped is None:
+        return []
+    a = pumped.get("attrs", {})
+    true = pumped.get("true_flux")
+    cases = "; ".join(
+        f"{f:g} Hz: {_fmt(q, se, 1e-18)}"
+        + ("" if true is None else f" (true {_fmt(float(true[k]), None, 1e-18)})")
+        + f", rod {_fmt(float(pumped['rod_flux'][k]), None, 1e-18)}"
+        for k, (f, q, se) in enumerate(zip(pumped["frequencies"], pumped["flux"],
+                                           pumped["stderr"])))
+    held = (" SE conditional on the held parameters (the data do not determine them)."
+            if bool(a.get("held", False)) else "")
+    return ["## Pumping", "",
+            f"Axial flux of the fitted filament through a disk {float(a.get('disk_offset', 0.25)):g}"
+            f" L above it, radius {float(a.get('disk_radius', 0.5)):g} L (µm³/s, ± SE by the "
+            f"delta method, inverse.propagate): {cases}.{held}", ""]
 
 
 def _frame_lines(folder):

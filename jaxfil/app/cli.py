@@ -1,4 +1,5 @@
-"""The ``jaxfil`` command line: ``demo``, ``simulate``, ``piv``, ``average``, ``fit``, ``report``.
+"""The ``jaxfil`` command line: ``demo``, ``simulate``, ``piv``, ``average``, ``fit``, ``mixing``,
+``report``.
 
 Every subcommand is a thin layer over one stage function of :mod:`jaxfil.app` (the same ones the
 demo chains): it parses its options, checks them, calls the stage and writes the stage's file.
@@ -293,6 +294,29 @@ OPTIONS: dict[str, tuple[Option, ...]] = {
         Option("height-only", FLAG, help="only the straight-rod height fit"),
         _out("fit.h5"),
     ),
+    "mixing": (
+        Option("frequencies", floats, "Hz", help="field frequencies f", more=", comma-separated",
+               default_text="--n-frequencies from 0.1 to 1.0 times the rigid step-out frequency"),
+        Option("n-frequencies", int, default=8, metavar="N",
+               help="number of default frequencies"),
+        Option("height", unit="m", default=11.6e-6, help="height h of the filament above the wall"),
+        *_filament_options(),
+        Option("bending-moduli", floats, "J m", help="other bending moduli A to compare",
+               more=", comma-separated", default_text="A/4, 4A"),
+        Option("tracers", int, default=8, metavar="N", help="tracers of the lifted-fraction cloud",
+               more=" (in the filament's plane, 0.3 to 0.45 L from the axis)"),
+        Option("rotations", float, default=30.0, metavar="N",
+               help="rotations the tracers are followed for"),
+        Option("lift", float, default=0.25, metavar="X",
+               help="a tracer counts as lifted above the filament's plane + X L"),
+        Option("disk-offset", float, default=0.25, metavar="X",
+               help="axial-flux disk X L above the filament's plane"),
+        Option("disk-radius", float, default=0.5, metavar="X", help="axial-flux disk radius X L"),
+        Option("grid-points", int, default=25, metavar="N",
+               help="grid points per side of the streamline plane"),
+        Option("no-figures", FLAG, help="HDF5 only, no PNG"),
+        _out("jaxfil-mixing", ": mixing.h5, mixing_flux.png, mixing_streamlines.png"),
+    ),
     "report": (
         Option("folder", str, nargs="?", positional=True, metavar="DIR",
                help="where the result files are"),
@@ -326,6 +350,13 @@ DESCRIPTIONS = {
             "Fits averaged fields (outputs of 'jaxfil average', one per frequency): the "
             "straight-rod height fit along x = ±L/4 per field, then the joint fit of "
             "per-frequency heights and shared A and M with the full model."),
+    "mixing": ("pumping of the bent filament vs a straight rod, over frequency (HDF5 + PNG)",
+               "Steady states of the filament, of the same filament at other bending moduli and "
+               "of a straight rigid rod of the same length, at frequencies up to step-out: the "
+               "axial flux through a disk above the filament (upward > 0), the radial inflow on "
+               "circles in its plane (peak over r), and the fraction of a tracer cloud lifted "
+               "above a height after some rotations. Writes /mixing and figures of them against "
+               "frequency and of the streamlines in a vertical plane through the axis."),
     "report": ("figures and summary.md from result files",
                "Reads average_*.h5, fit.h5 and (when present) simulation.h5 and truth.h5 in a "
                "folder and writes PNG figures and summary.md."),
@@ -633,6 +664,41 @@ def _cmd_fit(args):
     return 0
 
 
+def _cmd_mixing(args):
+    from ._mixing_stage import mixing_stage
+
+    params = _filament_params(args)
+    _check_heights([args.height], 1, params["radius"])
+    if args.frequencies is not None:
+        _positive(args, "frequencies")
+    if args.n_frequencies < 1:
+        raise UserError(f"--n-frequencies must be at least 1, got {args.n_frequencies}")
+    if args.bending_moduli is not None:
+        _positive(args, "bending_moduli")
+    _positive(args, "rotations", "lift", "disk_offset", "disk_radius")
+    if args.tracers < 1 or args.grid_points < 2:
+        raise UserError("--tracers must be at least 1 and --grid-points at least 2")
+    path, res = mixing_stage(args.out, params=params, height=args.height,
+                             frequencies=args.frequencies, n_frequencies=args.n_frequencies,
+                             bending_moduli=args.bending_moduli, n_segments=args.n_segments,
+                             disk_offset=args.disk_offset, disk_radius=args.disk_radius,
+                             n_tracers=args.tracers, n_rotations=args.rotations, lift=args.lift,
+                             grid_points=args.grid_points, figures=not args.no_figures)
+    freqs = res["frequencies"]
+    for name in res["attrs"]["cases"]:
+        case = res[name]
+        ok = case["converged"]
+        q = case["axial_flux"]
+        best = int(np.nanargmax(q)) if ok.any() else None
+        text = ("no steady state at these frequencies" if best is None else
+                f"max axial flux {q[best] * 1e18:.4g} µm^3/s at {freqs[best]:.3g} Hz, lifted "
+                f"fraction {case['lifted_fraction'][best]:.2f}")
+        steps = f"; steps out above {freqs[ok].max():.3g} Hz" if ok.any() and not ok.all() else ""
+        print(f"{case['attrs']['label']}: {text}{steps}")
+    print(f"wrote {path}")
+    return 0
+
+
 def _cmd_report(args):
     from ._report import report_stage
 
@@ -644,7 +710,8 @@ def _cmd_report(args):
 
 
 _COMMANDS = {"demo": _cmd_demo, "simulate": _cmd_simulate, "piv": _cmd_piv,
-             "average": _cmd_average, "fit": _cmd_fit, "report": _cmd_report}
+             "average": _cmd_average, "fit": _cmd_fit, "mixing": _cmd_mixing,
+             "report": _cmd_report}
 
 
 def _user_errors():

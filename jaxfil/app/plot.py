@@ -15,7 +15,10 @@ The figure set:
 - :func:`plot_height_vs_frequency`: fitted height against frequency with error bars;
 - :func:`plot_line_integrals`: circulation and flux against r (model lines, measured crosses);
 - :func:`plot_tracer_paths`: tracer trajectories coloured by time;
-- :func:`plot_shapes`: steady filament shapes for several frequencies.
+- :func:`plot_shapes`: steady filament shapes for several frequencies;
+- :func:`plot_mixing_sweep`, :func:`plot_meridional_flow`, :func:`plot_fitted_flux`: pumping
+  against frequency, the time-averaged flow in a vertical plane through the axis, and the fitted
+  filament's axial flux with its standard error.
 """
 
 from __future__ import annotations
@@ -35,7 +38,7 @@ from matplotlib.figure import Figure  # noqa: E402
 __all__ = [
     "plot_field", "plot_fields", "plot_model_vs_measured", "plot_rod_fields", "plot_height_fit",
     "plot_height_vs_frequency", "plot_line_integrals", "plot_tracer_paths", "plot_shapes",
-    "plot_profile_likelihood",
+    "plot_profile_likelihood", "plot_mixing_sweep", "plot_meridional_flow", "plot_fitted_flux",
     "save_figure",
 ]
 
@@ -450,5 +453,97 @@ def plot_shapes(nodes: Sequence, labels: Sequence[str], *, title=None):
     ax.axhline(0, color="0.8", lw=0.6)
     ax.legend(fontsize=8)
     ax.set_title(title or "steady shapes in the co-rotating frame", fontsize=10)
+    fig.tight_layout()
+    return fig
+
+
+def plot_mixing_sweep(frequencies, cases: dict):
+    """Pumping against field frequency for several filaments: axial flux, peak radial inflow and
+    the lifted fraction of a tracer cloud (``jaxfil mixing``).
+
+    **Arguments:**
+    - `frequencies`: (F,) Hz.
+    - `cases`: ``{label: group}``, each group with ``axial_flux`` (F,) m^3/s, ``peak_inflow``
+      (F,) m^2/s and ``lifted_fraction`` (F,); NaN (above step-out) is left out.
+
+    **Returns:** the figure.
+    """
+    f = np.asarray(frequencies, float)
+    panels = (("axial_flux", 1e-18, "axial flux (µm³/s)"),
+              ("peak_inflow", 1e-12, "peak radial inflow (µm²/s)"),
+              ("lifted_fraction", 1.0, "lifted fraction"))
+    fig, axes = plt.subplots(1, 3, figsize=(12.0, 3.6))
+    for ax, (key, unit, ylabel) in zip(axes, panels):
+        for label, group in cases.items():
+            y = np.asarray(group[key], float) / unit
+            ok = np.isfinite(y)
+            ax.plot(f[ok], y[ok], "o-", ms=3, label=label)
+        ax.set_xlabel("field frequency f (Hz)")
+        ax.set_ylabel(ylabel)
+        ax.axhline(0, color="0.8", lw=0.6)
+    axes[0].legend(fontsize=7)
+    fig.suptitle("bent filament vs straight rod, up to step-out", fontsize=10)
+    fig.tight_layout()
+    return fig
+
+
+def plot_meridional_flow(fields: Sequence[dict], titles: Sequence[str], *, height=None):
+    """Streamlines of the time-averaged flow in a vertical plane through the rotation axis.
+
+    **Arguments:**
+    - `fields`: one dict per panel with ``x``, ``z`` (m, regular grid, x across the axis, z up
+      from the wall) and ``u``, ``w`` (m/s, horizontal and vertical velocity).
+    - `titles`: one per panel.
+    - `height`: the filament's plane (m), drawn as a dashed line.
+
+    **Returns:** the figure.
+    """
+    fig, axes = plt.subplots(1, len(fields), figsize=(4.6 * len(fields), 4.0), squeeze=False)
+    for ax, fld, title in zip(axes[0], fields, titles):
+        x, z = np.asarray(fld["x"], float), np.asarray(fld["z"], float)
+        u, w = np.asarray(fld["u"], float), np.asarray(fld["w"], float)
+        speed = np.hypot(u, w)
+        mesh = ax.pcolormesh(x[0] / UM, z[:, 0] / UM, speed / UM, shading="nearest",
+                             cmap="viridis")
+        if np.isfinite(speed).sum() > 4 and np.nanmax(speed) > 0:
+            ax.streamplot(x[0] / UM, z[:, 0] / UM, u, w, color="w", linewidth=0.6, density=1.0,
+                          arrowsize=0.7)
+        if height is not None:
+            ax.axhline(height / UM, color="w", ls="--", lw=0.8)
+        ax.set_aspect("equal")
+        ax.set_xlabel("x (µm)")
+        ax.set_ylabel("z (µm)")
+        ax.set_title(title, fontsize=9)
+        fig.colorbar(mesh, ax=ax, shrink=0.8, label="|(u, w)| (µm/s)")
+    fig.tight_layout()
+    return fig
+
+
+def plot_fitted_flux(frequencies, flux, stderr, *, true=None, rod=None):
+    """The fitted filament's axial flux (±2 SE, delta method) against the rod's (and the truth).
+
+    **Arguments:**
+    - `frequencies`: (F,) Hz.
+    - `flux`, `stderr`: (F,) m^3/s, the fitted filament's flux and its standard error.
+    - `true`: optional (F,) m^3/s, the flux of the true filament (the demo's truth).
+    - `rod`: optional (F,) m^3/s, the straight rod's flux.
+
+    **Returns:** the figure.
+    """
+    f = np.asarray(frequencies, float)
+    fig, ax = plt.subplots(figsize=(4.8, 3.6))
+    se = np.nan_to_num(np.asarray(stderr, float), nan=0.0)
+    ax.errorbar(f, np.asarray(flux, float) / 1e-18, yerr=2 * se / 1e-18, fmt="s", capsize=3,
+                label="fitted filament (±2 SE)")
+    if true is not None:
+        ax.plot(f, np.asarray(true, float) / 1e-18, "o", mfc="none", mec="k", ms=9,
+                label="true filament")
+    if rod is not None:
+        ax.plot(f, np.asarray(rod, float) / 1e-18, "^-", color="C3", label="straight rod")
+    ax.axhline(0, color="0.8", lw=0.6)
+    ax.set_xlabel("field frequency f (Hz)")
+    ax.set_ylabel("axial flux (µm³/s)")
+    ax.set_title("pumping of the fitted filament", fontsize=10)
+    ax.legend(fontsize=8)
     fig.tight_layout()
     return fig
