@@ -10,6 +10,7 @@ import tifffile
 
 import jaxfil
 import piv
+from jaxfil.app._shared import json_list
 from jaxfil.app.cli import main
 from jaxfil.io import read_hdf5
 
@@ -47,6 +48,7 @@ def assert_user_error(code, err, *words):
     ("fit", ["(Hz)", "(m)", "(J m)", "(A m)"]),
     ("demo", ["--quick", "--seed", "--out"]),
     ("report", ["DIR"]),
+    ("mixing", ["(Hz)", "(m)", "(J m)", "--rotations"]),
 ])
 def test_help_shows_units(capsys, command, units):
     assert main([command, "--help"]) == 0
@@ -103,6 +105,33 @@ def test_simulate_config_file_and_flag_precedence(tmp_path, capsys):
     assert sim["2Hz"]["nodes"].shape == (17, 3)  # n_segments from the file
     assert sim["2Hz"]["u"].shape == (7, 7)  # the flag wins over the file's grid_points
     assert not (tmp_path / "s" / "shapes.png").exists()
+
+
+# ---------------------------------------------------------------------------------- mixing
+def test_mixing_compares_the_bent_filament_with_a_rod(tmp_path, capsys):
+    """`jaxfil mixing` on a small case: the bent filament pumps upward, more at the higher
+    frequency, the straight rod (the filament 1e5 times stiffer) does not; above step-out there
+    is no steady state (NaN, not a crash). No tracers here
+    (their compilation alone is ~14 s; tracer_mixing has its own slow test)."""
+    out = tmp_path / "mix"
+    code, stdout, err = run(capsys, "mixing", "--frequencies", "2,6,14", "--n-segments", "16",
+                            "--bending-moduli", "1e-20", "--tracers", "0", "--grid-points", "7",
+                            "--out", out)
+    assert code == 0, err
+    groups, params = read_hdf5(out / "mixing.h5", required={"mixing": ["frequencies"]})
+    mix = groups["mixing"]
+    assert json_list(mix["attrs"]["cases"]) == ["filament", "A0", "rod"]
+    fil, rod = mix["filament"], mix["rod"]
+    assert list(fil["converged"]) == [True, True, False]  # 14 Hz is above step-out
+    q = fil["axial_flux"]
+    assert fil["units"]["axial_flux"] == "m^3/s" and np.isnan(q[2])
+    assert 0 < q[0] < q[1]
+    assert np.all(np.abs(rod["axial_flux"][:2]) < 1e-3 * q[1])
+    assert np.all(fil["peak_inflow"][:2] > 0) and fil["inflow"].shape == (3, 16)
+    assert np.all(np.isnan(fil["lifted_fraction"]))  # no tracers asked for
+    assert "max axial flux" in stdout and "steps out above 6 Hz" in stdout
+    for png in ("mixing_flux.png", "mixing_streamlines.png"):
+        assert (out / png).stat().st_size > 1000
 
 
 # ------------------------------------------------------------------ piv -> average -> fit

@@ -75,7 +75,8 @@ MODULES = list(_modules())
 def test_the_application_is_a_package_of_its_own():
     names = {m for m, _ in MODULES}
     assert APP in names
-    for stage in ("_simulate", "_images", "_piv", "_average", "_fit", "_report", "_demo"):
+    for stage in ("_simulate", "_images", "_piv", "_average", "_fit", "_mixing_stage", "_report",
+                  "_demo"):
         assert f"{APP}.{stage}" in names  # one module per stage
     for edge in ("cli", "config", "plot"):
         assert f"{APP}.{edge}" in names and f"jaxfil.{edge}" not in names
@@ -99,7 +100,8 @@ def test_no_module_imports_a_higher_layer(module, path):
 def test_stages_do_not_import_each_other():
     """Each stage module imports only _shared (and the library layers): the stages are leaves;
     the report reads the others' files with their readers, the demo and cli chain them."""
-    stages = {f"{APP}.{s}" for s in ("_simulate", "_images", "_piv", "_average", "_fit")}
+    stages = {f"{APP}.{s}" for s in ("_simulate", "_images", "_piv", "_average", "_fit",
+                                     "_mixing_stage")}
     for module, path in MODULES:
         if module in stages:
             others = {n for n in _imports(module, path) if n.rsplit(".", 1)[0] in stages

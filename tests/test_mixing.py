@@ -202,15 +202,26 @@ def test_flux_of_fit_parameters_and_its_gradient():
 def design():
     # ~3 min to compile the BFGS loop through steady_state and the flow on 2 busy cores.
     fil20 = jaxfil.Filament(L, A_RAD, BEND, MAG, n_segments=20)
-    return fil20, jaxfil.optimize_mixer(fil20, FIELD, 3.0, H, ETA, variables=("frequency",),
-                                        bounds={"frequency": (0.5, 20.0)}, **SMALL)
+    first = jaxfil.optimize_mixer(fil20, FIELD, 3.0, H, ETA, variables=("frequency",),
+                                  bounds={"frequency": (0.5, 20.0)}, **SMALL)
+    # Another start, the same shapes: the compiled programs are reused (counted, not timed).
+    before = _optimise_cache_size()
+    again = jaxfil.optimize_mixer(fil20, FIELD, 2.0, H, ETA, variables=("frequency",),
+                                  bounds={"frequency": (0.5, 20.0)}, **SMALL)
+    return fil20, first, (before, _optimise_cache_size(), again)
+
+
+def _optimise_cache_size():
+    from jaxfil import _mixer_design
+
+    return _mixer_design._optimise._cached._cache_size()
 
 
 @pytest.mark.slow
 def test_optimum_is_below_step_out_and_a_sweep_confirms_it(design):
     """Axial flux grows with frequency until the step-out bound: the optimum sits on that bound,
     the state there exists (below step-out), and a sweep below it never does better."""
-    fil20, d = design
+    fil20, d, again = design
     f_opt = float(d.optimum["frequency"])
     assert bool(d.converged) and bool(d.state.converged)
     assert d.at_bound["frequency"]
@@ -223,6 +234,9 @@ def test_optimum_is_below_step_out_and_a_sweep_confirms_it(design):
     np.testing.assert_allclose(sweep[-1], float(d.value), rtol=1e-9)
     # The sensitivities: gradient pointing out of the box, elasticity d ln Q / d ln f ~ 1.5-2.
     assert float(d.gradient["frequency"]) > 0 and 1.0 < float(d.elasticity["frequency"]) < 2.5
+    before, after, second = again
+    assert after == before  # no recompilation for a second start
+    np.testing.assert_allclose(float(second.optimum["frequency"]), f_opt, rtol=1e-3)
 
 
 # --- bad input ---------------------------------------------------------------------------------

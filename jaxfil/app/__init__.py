@@ -21,6 +21,9 @@ average                   :func:`average_stage`                    ``average_<f>
                                                                    :func:`read_average`
 fit                       :func:`fit_stage`                        ``fit.h5``, :func:`write_fit` /
                                                                    :func:`read_fit`
+mixing                    :func:`mixing_stage`                     ``mixing.h5``,
+                                                                   :func:`write_mixing` /
+                                                                   :func:`read_mixing`
 report                    :func:`report_stage`                     ``summary.md``, PNG figures
 demo                      :func:`run_demo` (all of the above)      the report folder
 ========================  =======================================  ==============================
@@ -52,6 +55,12 @@ _EXPORTS = {
     "read_images": ("_images", "read_images"),
     "synthesize": ("_images", "synthesize"),
     "write_images": ("_images", "write_images"),
+    "fitted_flux": ("_mixing_stage", "fitted_flux"),
+    "mixing_stage": ("_mixing_stage", "mixing_stage"),
+    "read_fitted_flux": ("_mixing_stage", "read_fitted_flux"),
+    "read_mixing": ("_mixing_stage", "read_mixing"),
+    "write_fitted_flux": ("_mixing_stage", "write_fitted_flux"),
+    "write_mixing": ("_mixing_stage", "write_mixing"),
     "piv_stage": ("_piv", "piv_stage"),
     "read_piv": ("_piv", "read_piv"),
     "write_piv": ("_piv", "write_piv"),

@@ -26,8 +26,17 @@ import jaxfil
 from jaxfil.io import write_hdf5
 
 from . import plot
-from ._shared import FILAMENT_0, Group, flow, group_content, model_filament, progress_bar, \
-    read_hdf5, required
+from ._shared import (
+    FILAMENT_0,
+    Group,
+    flow,
+    group_content,
+    json_list,
+    model_filament,
+    progress_bar,
+    read_hdf5,
+    required,
+)
 
 __all__ = ["SCHEMA", "mixing_stage", "read_mixing", "write_mixing", "mixing_figures",
            "fitted_flux", "write_fitted_flux", "read_fitted_flux", "RIGID_FACTOR"]
@@ -88,7 +97,9 @@ def _fill_failed(states, converged):
 def tracer_starts(length, height, n_tracers):
     """``n_tracers`` starting points (m) in the filament's plane, at radii 0.3 to 0.45 L on both
     sides of the filament (perpendicular to its mid-part)."""
-    n = max(int(n_tracers), 1)
+    n = int(n_tracers)
+    if n == 0:
+        return np.zeros((0, 3))
     r = np.linspace(0.3, 0.45, (n + 1) // 2) * length
     pts = [[rr * np.cos(p), rr * np.sin(p), height] for rr in r for p in (0.5 * np.pi, 1.5 * np.pi)]
     return np.asarray(pts[:n])
@@ -112,8 +123,9 @@ def mixing_stage(out_dir, *, params=None, height=11.6e-6, frequencies=None, n_fr
     - `radii`: circle radii (m) of the inflow; default 16 from 0.05 to 1.5 L.
     - `disk_offset`, `disk_radius`: the axial-flux disk, in units of L above the plane and of
       radius (:func:`jaxfil.mixing_measure`).
-    - `n_tracers`, `n_rotations`, `lift`: tracer cloud size, run length (rotations) and the
-      height above the filament's plane, in units of L, a tracer must pass to count as lifted.
+    - `n_tracers`, `n_rotations`, `lift`: tracer cloud size (0: no Lagrangian measures, NaN),
+      run length (rotations) and the height above the filament's plane, in units of L, a
+      tracer must pass to count as lifted.
     - `streamline_frequency`: frequency (Hz) of the meridional-flow figure; default the highest
       frequency at which every case has a steady state.
     - `grid_points`: points per side of the meridional grid.
@@ -158,9 +170,12 @@ def mixing_stage(out_dir, *, params=None, height=11.6e-6, frequencies=None, n_fr
                        "cases": [c for c, _, _ in cases]}}
     states_of = {}
     bar = progress_bar(desc="mixing", total=len(cases), enabled=progress)
+    # Arrays, not floats: one compiled sweep for every case.
+    as_arrays = lambda f: jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype=float), f)  # noqa: E731
     for name, modulus, label in cases:
-        sweep = jaxfil.frequency_sweep(fil.replace(bending_modulus=modulus), field,
-                                       jnp.asarray(freqs), height, eta)
+        sweep = jaxfil.frequency_sweep(as_arrays(fil.replace(bending_modulus=modulus)),
+                                       jnp.asarray(float(field)), jnp.asarray(freqs),
+                                       jnp.asarray(height), jnp.asarray(float(eta)))
         ok = np.asarray(sweep.converged, bool)
         nan = np.full(freqs.shape, np.nan)
         values = dict(axial_flux=nan, inflow=np.full((freqs.size, radii.size), np.nan),
@@ -171,8 +186,10 @@ def mixing_stage(out_dir, *, params=None, height=11.6e-6, frequencies=None, n_fr
             q, inflow, power = (np.asarray(v) for v in _measures(
                 states, jnp.asarray(radii), jnp.asarray(float(disk_offset)),
                 jnp.asarray(float(disk_radius))))
-            lifted, rise, stretch = (np.asarray(v) for v in _tracers(
-                states, starts, jnp.asarray(above), float(n_rotations)))
+            lifted = rise = stretch = np.full(freqs.shape, np.nan)
+            if starts.shape[0]:
+                lifted, rise, stretch = (np.asarray(v) for v in _tracers(
+                    states, starts, jnp.asarray(above), float(n_rotations)))
             mask = lambda v: np.where(ok.reshape((-1,) + (1,) * (v.ndim - 1)), v, np.nan)  # noqa: E731
             values = dict(axial_flux=mask(q), inflow=mask(inflow), lifted_fraction=mask(lifted),
                           mean_rise=mask(rise), stretching_rate=mask(stretch),
@@ -246,7 +263,7 @@ def read_mixing(path):
 def mixing_figures(out_dir, mixing):
     """``mixing_flux.png`` (axial flux, peak inflow and lifted fraction against frequency) and,
     when stored, ``mixing_streamlines.png`` (the meridional flow of the filament and the rod)."""
-    names = [c for c in mixing["attrs"]["cases"] if c in mixing]
+    names = [c for c in json_list(mixing["attrs"]["cases"]) if c in mixing]
     labels = [str(mixing[c]["attrs"]["label"]) for c in names]
     written = [plot.save_figure(plot.plot_mixing_sweep(
         mixing["frequencies"], {lab: mixing[c] for c, lab in zip(names, labels)}),

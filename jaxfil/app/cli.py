@@ -304,7 +304,7 @@ OPTIONS: dict[str, tuple[Option, ...]] = {
         Option("bending-moduli", floats, "J m", help="other bending moduli A to compare",
                more=", comma-separated", default_text="A/4, 4A"),
         Option("tracers", int, default=8, metavar="N", help="tracers of the lifted-fraction cloud",
-               more=" (in the filament's plane, 0.3 to 0.45 L from the axis)"),
+               more=" (in the filament's plane, 0.3 to 0.45 L from the axis; 0: none)"),
         Option("rotations", float, default=30.0, metavar="N",
                help="rotations the tracers are followed for"),
         Option("lift", float, default=0.25, metavar="X",
@@ -676,8 +676,8 @@ def _cmd_mixing(args):
     if args.bending_moduli is not None:
         _positive(args, "bending_moduli")
     _positive(args, "rotations", "lift", "disk_offset", "disk_radius")
-    if args.tracers < 1 or args.grid_points < 2:
-        raise UserError("--tracers must be at least 1 and --grid-points at least 2")
+    if args.tracers < 0 or args.grid_points < 2:
+        raise UserError("--tracers must be at least 0 and --grid-points at least 2")
     path, res = mixing_stage(args.out, params=params, height=args.height,
                              frequencies=args.frequencies, n_frequencies=args.n_frequencies,
                              bending_moduli=args.bending_moduli, n_segments=args.n_segments,
@@ -685,14 +685,14 @@ def _cmd_mixing(args):
                              n_tracers=args.tracers, n_rotations=args.rotations, lift=args.lift,
                              grid_points=args.grid_points, figures=not args.no_figures)
     freqs = res["frequencies"]
-    for name in res["attrs"]["cases"]:
+    for name in [c for c in res["attrs"]["cases"] if c in res]:
         case = res[name]
         ok = case["converged"]
         q = case["axial_flux"]
         best = int(np.nanargmax(q)) if ok.any() else None
         text = ("no steady state at these frequencies" if best is None else
                 f"max axial flux {q[best] * 1e18:.4g} µm^3/s at {freqs[best]:.3g} Hz, lifted "
-                f"fraction {case['lifted_fraction'][best]:.2f}")
+                f"fraction {case['lifted_fraction'][best]:.2f} there")
         steps = f"; steps out above {freqs[ok].max():.3g} Hz" if ok.any() and not ok.all() else ""
         print(f"{case['attrs']['label']}: {text}{steps}")
     print(f"wrote {path}")
