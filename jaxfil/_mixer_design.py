@@ -12,6 +12,11 @@ iterate lies inside the box. The frequency's upper bound is, in addition, a frac
 evaluated at the other variables' current values: the iterates never leave the synchronous regime
 (the flexible filament 0 steps out at about 0.92-0.96 f_c), so no solve fails inside the search.
 Should one fail anyway, the objective there is a large penalty that the line search rejects.
+
+The BFGS loop and the gradient and Hessian at the optimum are one module-level compiled program
+(:func:`_optimise`) over a pytree of every number (filament, start, box, disk, margin), with only
+the choices and shapes static (:class:`_Spec`): a second call with the same variables, measure,
+node counts and N reuses it.
 """
 
 from __future__ import annotations

@@ -310,10 +310,12 @@ def fitted_flux(result, params, frequencies, n_segments, *, true_heights=None, n
                                                params["viscosity"], n_radial=n_radial,
                                                n_angular=n_angular)
 
-    value, se = inverse.propagate(result, flux)
-    held = not np.all(np.isfinite(se))
-    if held:
-        value, se = inverse.propagate(result, flux, held="conditional")
+    # One propagation: conditional on the held components when the fit holds one the flux
+    # depends on (otherwise the two modes agree).
+    relevant = ("height", "bending_modulus", "magnetization", "length", "radius")
+    held = any(not np.all(np.asarray(ok)) for name, ok in (result.determined or {}).items()
+               if name in relevant)
+    value, se = inverse.propagate(result, flux, held="conditional" if held else "nan")
     heights = np.asarray(result.params["height"], float)
     rod = flux({"height": jnp.asarray(heights),
                 "bending_modulus": RIGID_FACTOR * float(result.params["bending_modulus"])})

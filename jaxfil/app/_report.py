@@ -216,9 +216,10 @@ def _flux_lines(pumped):
                                            pumped["stderr"])))
     held = (" SE conditional on the held parameters (the data do not determine them)."
             if bool(a.get("held", False)) else "")
+    offset, radius = float(a.get("disk_offset", 0.25)), float(a.get("disk_radius", 0.5))
     return ["## Pumping", "",
-            f"Axial flux of the fitted filament through a disk {float(a.get('disk_offset', 0.25)):g}"
-            f" L above it, radius {float(a.get('disk_radius', 0.5)):g} L (µm³/s, ± SE by the "
+            f"Axial flux of the fitted filament through a disk {offset:g} L above it, radius "
+            f"{radius:g} L (µm³/s, ± SE by the "
             f"delta method, inverse.propagate): {cases}.{held}", ""]
 
 
