@@ -1,6 +1,7 @@
-"""Inverse problem: one joint (h, A, M) fit, gradient / loss cost, vectorised vs looped frequencies.
+"""Inverse problem: one joint (h, A, M) fit, gradient / loss cost, vectorised vs looped frequencies,
+two-condition joint fits.
 
-    python benchmarks/inverse.py [--n-segments 80] [--grid 37] [--repeat 5]
+    python benchmarks/inverse.py [--n-segments 80] [--grid 37] [--repeat 5] [--only two-condition]
 
 Synthetic data from the forward model (the paper's filament 0: L = 72.4 um, a = 2.13 um,
 A = 2.7e-21 J m, M = 3.3e-8 A m, mu0 H = 3.44 mT, eta = 1e-3 Pa s) on a ``--grid`` x ``--grid``
@@ -14,7 +15,12 @@ averaged field over +-L in the filament's plane, 0.3 % Gaussian noise:
   what LM uses): warm times and ratios;
 - the three-frequency (1, 3, 5 Hz) joint fit with the model vmapped over the frequencies
   (``vectorize=True``) against the same fit with a Python loop over the frequencies inside the
-  compiled model (``vectorize=False``): compile + first call and warm times, and the ratio.
+  compiled model (``vectorize=False``): compile + first call and warm times, and the ratio;
+- two-condition joint fits (issue 15): filament 0 at 3.44 mT, 3 Hz and at 1 mT, 1 Hz
+  (``field=[...]``, A and M shared) by flow only and with the two phase lags measured to 1 degree
+  (``phase_lags=``): first call and warm call, SE(A)/A and SE(M)/M; and filament 0 with the
+  paper's filament 2 (46.9 um), once with the same ``n_segments`` (one vmapped program) and once
+  with N/2 for filament 2 (two programs): first call (compile) and warm call.
 
 Wall-clock times on this machine (named in the output), medians over ``--repeat`` calls where
 warm; no assertions. Other processes on a shared machine inflate the absolute times.
@@ -81,6 +87,8 @@ def main():
     parser.add_argument("--n-segments", type=int, default=80)
     parser.add_argument("--grid", type=int, default=37)
     parser.add_argument("--repeat", type=int, default=5)
+    parser.add_argument("--only", choices=("two-condition",), default=None,
+                        help="run only this part")
     args = parser.parse_args()
     n, grid = args.n_segments, args.grid
 
@@ -89,6 +97,8 @@ def main():
 
     print(f"machine: {machine(jax=f'{jax.__version__} on {jax.devices()[0]}')}")
     print(f"filament 0, N = {n} segments, {grid} x {grid} field over +-L, free {FREE}")
+    if args.only == "two-condition":
+        return two_conditions(n, grid, report)
     start = jaxfil.Filament(L, RADIUS, 0.7 * BENDING, 1.3 * MAGNETIZATION, n_segments=n)
 
     print("one joint fit at 3 Hz (h = 11.6 um)")
@@ -156,6 +166,66 @@ def main():
            unit="", note="step counts may differ: round-off changes the LM path")
     report("first-call ratio loop / vmapped", times["loop"][0] / times["vmapped"][0], unit="")
     report("Jacobian ratio loop / vmapped", times["loop"][2] / times["vmapped"][2], unit="")
+    two_conditions(n, grid, report)
+
+
+def condition(fil, field, frequency, height, grid, seed):
+    """A noisy averaged field (0.3 % noise, over +-L of ``fil``) and the true phase lag (rad)."""
+    state = jaxfil.steady_state(fil, field, frequency, height, VISCOSITY)
+    xs = np.linspace(-float(fil.length), float(fil.length), grid)
+    gx, gy = np.meshgrid(xs, xs)
+    pts = np.stack([gx.ravel(), gy.ravel(), np.full(gx.size, height)], -1)
+    u = np.asarray(jaxfil.velocity_field(state, jnp.asarray(pts), VISCOSITY))[:, :2]
+    sigma = 0.003 * np.abs(u).max()
+    u = u + np.random.default_rng(seed).normal(0, sigma, u.shape)
+    avg = piv.VectorField(x=gx, y=gy, u=u[:, 0].reshape(gx.shape), v=u[:, 1].reshape(gx.shape),
+                          stderr=np.full((2,) + gx.shape, sigma), unit="m")
+    return avg, float(state.phase_lag)
+
+
+def two_conditions(n, grid, report):
+    """Two-condition joint fits: two amplitudes (flow; flow + phase lags), two filaments."""
+    fil0 = jaxfil.Filament(L, RADIUS, BENDING, MAGNETIZATION, n_segments=n)
+    conds = [(3.44e-3, 3.0, 11.6e-6), (1e-3, 1.0, 8e-6)]
+    start = jaxfil.Filament(L, RADIUS, 0.7 * BENDING, 1.3 * MAGNETIZATION, n_segments=n)
+    kw = dict(field=[c[0] for c in conds], frequencies=[c[1] for c in conds],
+              viscosity=VISCOSITY, free=FREE)
+    print("two-condition joint fit: filament 0 at 3.44 mT, 3 Hz and 1 mT, 1 Hz")
+    for label, with_lag in (("flow only", False), ("flow + phase lags (1 deg)", True)):
+        runs = []
+        for seed in (10, 11):
+            data = [condition(fil0, *c, grid, seed + i) for i, c in enumerate(conds)]
+            se = np.deg2rad(1.0)
+            lags = [(lag + se * e, se) for (_, lag), e in
+                    zip(data, np.random.default_rng(seed).normal(size=2))] if with_lag else None
+            runs.append(timed(lambda d=data, g=lags: inverse.fit([x[0] for x in d], start,
+                                                                 phase_lags=g, **kw)))
+        (t0, r0), (t1, r1) = runs
+        report(f"{label}: first call (rod fits + compile + fit)", t0,
+               note=f"{r0.n_steps} LM steps, converged={r0.converged}")
+        report(f"{label}: warm call", t1, note=f"{r1.n_steps} LM steps, converged="
+               f"{r1.converged}")
+        print(f"    SE(A)/A {r1.stderr['bending_modulus'] / r1.params['bending_modulus']:.3g}, "
+              f"SE(M)/M {r1.stderr['magnetization'] / r1.params['magnetization']:.3g}, "
+              f"A {r1.params['bending_modulus']:.4g}, M {r1.params['magnetization']:.4g}")
+    print("two filaments (72.4 um at 3 Hz, 46.9 um at 2 Hz, 3.44 mT), A and M shared")
+    for n2 in (n, max(n // 2, 2)):
+        fil2 = jaxfil.Filament(46.9e-6, RADIUS, BENDING, MAGNETIZATION, n_segments=n2)
+        start2 = jaxfil.Filament(46.9e-6, RADIUS, 0.7 * BENDING, 1.3 * MAGNETIZATION,
+                                 n_segments=n2)
+        runs = []
+        for seed in (20, 21):
+            data = [condition(fil0, 3.44e-3, 3.0, 11.6e-6, grid, seed)[0],
+                    condition(fil2, 3.44e-3, 2.0, 8e-6, grid, seed + 1)[0]]
+            runs.append(timed(lambda d=data: inverse.fit(d, [start, start2], 3.44e-3, [3.0, 2.0],
+                                                         VISCOSITY, free=FREE)))
+        (t0, r0), (t1, r1) = runs
+        what = "one program" if n2 == n else "two programs"
+        report(f"N = {n} and {n2} ({what}): first call", t0,
+               note=f"{r0.n_steps} LM steps, converged={r0.converged}")
+        report(f"N = {n} and {n2} ({what}): warm call", t1,
+               note=f"{r1.n_steps} LM steps, SE(A)/A "
+               f"{r1.stderr['bending_modulus'] / r1.params['bending_modulus']:.3g}")
 
 
 if __name__ == "__main__":

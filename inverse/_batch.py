@@ -27,6 +27,7 @@ from jaxfil.distributed import BATCH_AXIS, batch_mesh, gather_to_all, place_glob
 
 from ._fit import (
     DEFAULT_FREE,
+    SHARED,
     JointProblem,
     Prepared,
     _assemble,
@@ -127,6 +128,13 @@ def _per_item(value, n, name, item_ndim=None):
     return list(value)
 
 
+def _depth(value) -> int:
+    """Nesting depth of a (possibly ragged) list of numbers: 0 for a number."""
+    if isinstance(value, (list, tuple)):
+        return 1 + max((_depth(v) for v in value), default=0)
+    return np.ndim(value)
+
+
 def fit_batch(experiments, fil, field=3.44e-3, frequencies=(1.0,), viscosity=1e-3, *,
               free=DEFAULT_FREE, initial=None, bounds=None, priors=None, components=(0, 1),
               focal_plane=None, depth_of_correlation=None, depth_order: int = 5, window=None,
@@ -134,7 +142,8 @@ def fit_batch(experiments, fil, field=3.44e-3, frequencies=(1.0,), viscosity=1e-
               loss: str = "linear", f_scale: float = 1.0,
               max_steps: int | None = None, absolute_sigma: bool = False,
               confidence: float = 0.95, height_lines=(-0.25, 0.25),
-              identifiability_threshold: float = 1.0, devices=None) -> BatchFit:
+              identifiability_threshold: float = 1.0, devices=None, share=SHARED,
+              phase_lags=None) -> BatchFit:
     """Fit N independent experiments (each K fields at K frequencies) in one sharded job.
 
     Every experiment is fitted as :func:`inverse.fit` would fit it alone, with the same result,
@@ -145,12 +154,16 @@ def fit_batch(experiments, fil, field=3.44e-3, frequencies=(1.0,), viscosity=1e-
     - `experiments`: a list of N experiments, each one :class:`piv.VectorField` or a list of K of
       them (metres, co-rotating frame), as ``avgs`` of :func:`inverse.fit`. All experiments need
       the same K.
-    - `fil`: a :class:`jaxfil.Filament`, or a list of N (same ``n_segments``): length and radius
-      fixed, bending modulus and magnetisation the initial values.
-    - `field` (T), `viscosity` (Pa s): one value, or a list of N.
+    - `fil`: a :class:`jaxfil.Filament`, or a list of N, each a filament or a list of K (one
+      per condition, as ``fil`` of :func:`inverse.fit`; the same ``n_segments`` pattern in every
+      experiment): length and radius fixed, bending modulus and magnetisation the initial values.
+    - `field` (T): one value; a list of N values (one per experiment); or a list of N lists of
+      K (one per condition of each experiment: ``[amplitudes] * N`` for the same ones).
+    - `viscosity` (Pa s): one value, or a list of N.
+    - `phase_lags`: None, or a list of N, each what ``phase_lags`` of :func:`inverse.fit` takes.
     - `frequencies`: (K,) Hz shared by all experiments, or a list of N such sequences.
     - `initial`, `bounds`: as in :func:`inverse.fit`; one dict, or a list of N dicts.
-    - `free`, `priors`, `components`, `focal_plane`, `depth_of_correlation`, `depth_order`,
+    - `free`, `priors`, `share`, `components`, `focal_plane`, `depth_of_correlation`, `depth_order`,
       `window`, `averaging_radius`, `window_order`, `method`, `loss`, `f_scale`, `max_steps`,
       `absolute_sigma`, `confidence`, `height_lines`, `identifiability_threshold`: as in
       :func:`inverse.fit`, the same for all experiments.
@@ -172,19 +185,22 @@ def fit_batch(experiments, fil, field=3.44e-3, frequencies=(1.0,), viscosity=1e-
         raise ValueError(f"confidence must be in (0, 1), got {confidence}")
     free = _parse_free(free)
     fils = _per_item(fil, n, "fil")
-    fields_ = _per_item(field, n, "field", 0)
+    # one amplitude per experiment (scalars), or per experiment one per condition (lists)
+    fields_ = _per_item(field, n, "field", 1 if _depth(field) == 2 else 0)
     viscosities = _per_item(viscosity, n, "viscosity", 0)
     freq_lists = _per_item(frequencies, n, "frequencies", 1)
     initials = _per_item(initial, n, "initial")
     bounds_ = _per_item(bounds, n, "bounds")
-    options = dict(free=free, priors=priors, components=components, focal_plane=focal_plane,
+    lags = _per_item(phase_lags, n, "phase_lags") if phase_lags is not None else [None] * n
+    options = dict(free=free, priors=priors, share=share, components=components, focal_plane=focal_plane,
                    depth_of_correlation=depth_of_correlation, depth_order=depth_order,
                    window=window, averaging_radius=averaging_radius, window_order=window_order,
                    method=method, loss=loss, f_scale=f_scale, max_steps=max_steps,
                    height_lines=height_lines)
     prepared = [
         _prepare(experiments[i], fils[i], fields_[i], freq_lists[i], viscosities[i],
-                 initial=initials[i], bounds=bounds_[i], what=f"experiments[{i}]", **options)
+                 initial=initials[i], bounds=bounds_[i], phase_lags=lags[i],
+                 what=f"experiments[{i}]", **options)
         for i in range(n)]
     model = prepared[0].model
     for i, item in enumerate(prepared):
@@ -192,7 +208,9 @@ def fit_batch(experiments, fil, field=3.44e-3, frequencies=(1.0,), viscosity=1e-
             raise ValueError(
                 f"experiments[{i}] differs in structure from experiments[0] (number of fields "
                 f"{item.model.n_fields} vs {model.n_fields}, n_segments {item.model.n_segments} "
-                f"vs {model.n_segments}): a batch needs the same K and n_segments throughout")
+                f"vs {model.n_segments}, parameter shapes {item.spec.shapes} vs "
+                f"{prepared[0].spec.shapes}): a batch needs the same K, n_segments and "
+                "parameter layout throughout")
     options = prepared[0].options
 
     mesh = batch_mesh(devices)

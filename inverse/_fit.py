@@ -57,27 +57,36 @@ PARAMETERS = ("height", "bending_modulus", "magnetization", "field", "viscosity"
 UNITS = {"height": "m", "bending_modulus": "J m", "magnetization": "A m", "field": "T",
          "viscosity": "Pa s", "angle_offset": "rad", "centre_offset": "m"}
 DEFAULT_FREE = ("height", "bending_modulus", "magnetization", "angle_offset", "centre_offset")
+# The material parameters that are one for all filaments by default (share= in fit).
+SHARED = ("bending_modulus", "magnetization")
 COVARIANCE_METHODS = ("independent", "frames")
 
 
 class JointModel(eqx.Module):
     """Static configuration of the joint model (hashable; no arrays).
 
-    - `n_segments`: discretisation of the filament.
+    - `n_segments`: (K,) discretisation of the filament of each field; fields whose filaments
+      have the same ``n_segments`` are evaluated by one vmapped program, one program per value.
     - `free_index`: positions of the free components in the full parameter vector.
     - `n_fields`: number of averaged fields K.
+    - `shapes`: shape of each parameter of :data:`PARAMETERS` in the full vector (bending
+      modulus and magnetisation ``()`` when shared, ``(F,)`` per filament; field ``()`` or
+      ``(K,)``).
+    - `filament_of`: (K,) which of the F distinct filaments each field shows.
     - `depth_order`: Gauss-Hermite order of the depth-of-correlation average (0: none).
     - `window_order`: Gauss-Legendre nodes per side of the in-plane window average (0: none,
       the model is sampled at the data points).
     - `vectorize`: vmap the model over the fields (True) or loop over them in Python (False).
     """
 
-    n_segments: int = eqx.field(static=True)
+    n_segments: tuple = eqx.field(static=True)
     free_index: tuple = eqx.field(static=True)
     n_fields: int = eqx.field(static=True)
     depth_order: int = eqx.field(static=True, default=0)
     vectorize: bool = eqx.field(static=True, default=True)
     window_order: int = eqx.field(static=True, default=0)
+    shapes: tuple = eqx.field(static=True, default=None)
+    filament_of: tuple = eqx.field(static=True, default=None)
 
 
 class SolveOptions(eqx.Module):
@@ -102,7 +111,10 @@ class JointProblem(eqx.Module):
       (m/s), standard errors (m/s) and which components are used.
     - `frequencies`: (K,) Hz. `focal_plane`: (K,) m, NaN = the filament's plane.
     - `depth_sigma`: standard deviation of the depth-of-correlation weight (m).
-    - `length`, `radius`: the filament's (m).
+    - `length`, `radius`: (K,) the filament's of each field (m).
+    - `phase_lag`, `phase_lag_sigma`, `phase_lag_mask`: (K,) measured phase lag of each field
+      (rad, the field ahead of the filament's mid-part, counter-clockwise positive seen from +z,
+      :func:`piv.phase_lag`), its standard error (1 where none) and whether it was measured.
     - `window`: (K,) side of the square over which the model is averaged in the plane (m,
       :func:`inverse._window.effective_window`); used when ``JointModel.window_order > 0``.
     - `theta_fixed`: full coordinate vector; free components are overwritten by the optimiser.
@@ -128,18 +140,33 @@ class JointProblem(eqx.Module):
     prior_mean: jax.Array
     prior_weight: jax.Array
     hold: jax.Array
+    phase_lag: jax.Array
+    phase_lag_sigma: jax.Array
+    phase_lag_mask: jax.Array
 
 
-def _layout(k: int):
-    return (PARAMETERS, ((k,), (), (), (), (), (k,), (k, 2)))
+def _layout(k: int, n_filaments: int = 1, shared=SHARED, per_field_amplitude=False):
+    """Parameter names and shapes: A and M scalars when shared, else one per filament; the field
+    amplitude a scalar, or one per field."""
+    per_filament = lambda name: () if name in shared else (n_filaments,)  # noqa: E731
+    return (PARAMETERS, ((k,), per_filament("bending_modulus"), per_filament("magnetization"),
+                         (k,) if per_field_amplitude else (), (), (k,), (k, 2)))
 
 
-def _unpack(values, k: int):
-    h = values[:k]
-    a_mod, m_mag, field, eta = values[k], values[k + 1], values[k + 2], values[k + 3]
-    angle = values[k + 4:2 * k + 4]
-    centre = values[2 * k + 4:].reshape(k, 2)
-    return h, a_mod, m_mag, field, eta, angle, centre
+def _unpack(values, model: JointModel):
+    """Per-field parameter arrays from the full value vector: heights, A, M, field amplitudes
+    (K,) each, viscosity (), angle offsets (K,) and centre offsets (K, 2)."""
+    k = model.n_fields
+    shapes = model.shapes or _layout(k)[1]
+    sizes = [int(np.prod(sh, dtype=int)) for sh in shapes]
+    offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(int)
+    part = [values[offsets[i]:offsets[i + 1]].reshape(sh) for i, sh in enumerate(shapes)]
+    h, a_mod, m_mag, field, eta, angle, centre = part
+    fil_of = np.asarray(model.filament_of if model.filament_of is not None else (0,) * k)
+    # a per-filament parameter indexed by each field's filament; a shared one broadcast
+    per_field = lambda x: x[fil_of] if x.ndim else jnp.broadcast_to(x, (k,))  # noqa: E731
+    return h, per_field(a_mod), per_field(m_mag), jnp.broadcast_to(field, (k,)), eta, angle, \
+        centre
 
 
 def _rotate(v, angle):
@@ -152,15 +179,15 @@ def _depth_rule(order: int):
     return np.sqrt(2.0) * x, w / np.sqrt(np.pi)
 
 
-def _field_velocity(h, angle, centre, frequency, points, focal, window, problem, model, a_mod,
-                    m_mag, field, eta):
-    """Model in-plane velocity (P, 2) at ``points`` for one field, and whether it exists.
+def _field_velocity(h, angle, centre, frequency, points, focal, window, length, radius, a_mod,
+                    m_mag, field, eta, problem, model, n_segments):
+    """Model in-plane velocity (P, 2) at ``points`` for one field, whether it exists, and the
+    steady state's phase lag (rad).
 
     The mean over the depth rule (Gauss-Hermite in z) and the window rule (Gauss-Legendre over a
     square of side ``window`` centred on each point, in the data's frame) of
     :func:`jaxfil.velocity_field`.
     """
-    length, radius = problem.length, problem.radius
     valid = jaxfil.drag_law_valid(length, radius, h)
     # Outside the drag law's range (never for h > a in practice): a safe stand-in, flagged not ok.
     h_safe = jnp.where(valid, h, length)
@@ -171,7 +198,7 @@ def _field_velocity(h, angle, centre, frequency, points, focal, window, problem,
     # solvable, its result discarded), so that no derivative ever meets a failed solve.
     sg = jax.lax.stop_gradient
     check = jaxfil.steady_state(
-        jaxfil.Filament(length, radius, sg(a_mod), sg(m_mag), n_segments=model.n_segments),
+        jaxfil.Filament(length, radius, sg(a_mod), sg(m_mag), n_segments=n_segments),
         sg(field), frequency, sg(h_safe), sg(eta), throw=False)
     ok = valid & check.converged
     field_fb, m_fb, eta_fb = 1e-3, 1e-8, 1e-3
@@ -180,7 +207,7 @@ def _field_velocity(h, angle, centre, frequency, points, focal, window, problem,
     f_fb = 0.01 * 12.0 * m_fb * field_fb / (2.0 * jnp.pi * zperp_fb * length**2)
     pick = lambda x, fallback: jnp.where(ok, x, fallback)  # noqa: E731
     fil = jaxfil.Filament(length, radius, pick(a_mod, a_fb), pick(m_mag, m_fb),
-                          n_segments=model.n_segments)
+                          n_segments=n_segments)
     state = jaxfil.steady_state(fil, pick(field, field_fb), pick(frequency, f_fb),
                                 pick(h_safe, length), pick(eta, eta_fb), throw=False)
     ok = ok & state.converged
@@ -202,24 +229,63 @@ def _field_velocity(h, angle, centre, frequency, points, focal, window, problem,
                             jnp.repeat(zz, n_q)[:, None]], axis=1)
     u = jaxfil.velocity_field(state, pts3, eta)[:, :2].reshape(zz.shape[0], n_pts, n_win, 2)
     u = jnp.einsum("z,w,zpwc->pc", w, jnp.asarray(w_window), u)
-    return _rotate(u, angle), ok
+    return _rotate(u, angle), ok, state.phase_lag
+
+
+def _segment_groups(model: JointModel):
+    """``((n_segments, field indices), ...)``: the fields one vmapped program evaluates."""
+    n_seg = model.n_segments if isinstance(model.n_segments, tuple) else \
+        (model.n_segments,) * model.n_fields
+    return tuple((n, tuple(i for i, m in enumerate(n_seg) if m == n))
+                 for n in dict.fromkeys(n_seg))
+
+
+def model_outputs(values, problem: JointProblem, model: JointModel):
+    """Model (u, v) at the data points of every field (K, P, 2) m/s, (K,) success flags and
+    (K,) phase lags (rad).
+
+    Fields are grouped by their filament's ``n_segments`` (a static shape): each group is one
+    vmapped evaluation (or a Python loop without ``model.vectorize``)."""
+    h, a_mod, m_mag, field, eta, angle, centre = _unpack(values, model)
+    per_field = (h, angle, centre, problem.frequencies, problem.points, problem.focal_plane,
+                 problem.window, problem.length, problem.radius, a_mod, m_mag, field)
+    outs, order = [], []
+    for n_seg, idx in _segment_groups(model):
+        def one(hk, ak, ck, fk, pk, zk, wk, lk, rk, amk, mmk, bk, n_seg=n_seg):
+            return _field_velocity(hk, ak, ck, fk, pk, zk, wk, lk, rk, amk, mmk, bk, eta,
+                                   problem, model, n_seg)
+
+        if model.vectorize:
+            sel = np.asarray(idx)
+            outs.append(jax.vmap(one)(*(x[sel] for x in per_field)))
+        else:
+            res = [one(*(x[i] for x in per_field)) for i in idx]
+            outs.append(tuple(jnp.stack([r[j] for r in res]) for j in range(3)))
+        order += list(idx)
+    back = np.argsort(np.asarray(order))
+    return tuple(jnp.concatenate([o[j] for o in outs])[back] for j in range(3))
 
 
 def model_fields(values, problem: JointProblem, model: JointModel):
     """Model (u, v) at the data points of every field, (K, P, 2) m/s, and (K,) success flags."""
-    k = model.n_fields
-    h, a_mod, m_mag, field, eta, angle, centre = _unpack(values, k)
+    u, ok, _ = model_outputs(values, problem, model)
+    return u, ok
 
-    def one(hk, ak, ck, fk, pk, zk, wk):
-        return _field_velocity(hk, ak, ck, fk, pk, zk, wk, problem, model, a_mod, m_mag, field,
-                               eta)
 
-    if model.vectorize:
-        return jax.vmap(one)(h, angle, centre, problem.frequencies, problem.points,
-                             problem.focal_plane, problem.window)
-    outs = [one(h[i], angle[i], centre[i], problem.frequencies[i], problem.points[i],
-                problem.focal_plane[i], problem.window[i]) for i in range(k)]
-    return jnp.stack([o[0] for o in outs]), jnp.stack([o[1] for o in outs])
+def _wrap_half_turn(angle):
+    """``angle`` (rad) reduced to [-pi/2, pi/2): a filament looks the same after a half turn."""
+    return angle - jnp.pi * jnp.round(angle / jnp.pi)
+
+
+def phase_lag_residuals(lags, values, problem: JointProblem, model: JointModel):
+    """(K,) normalised residuals of the measured phase lags; 0 where none was measured.
+
+    The data frame of field k is the model's rotated by ``angle_offset[k]`` (the model's mid-part
+    lies at that angle from the measured filament axis), so the lag the frame angles measure is
+    the model's plus the offset."""
+    angle = _unpack(values, model)[5]
+    d = _wrap_half_turn(lags + angle - problem.phase_lag)
+    return jnp.where(problem.phase_lag_mask, d / problem.phase_lag_sigma, 0.0)
 
 
 def full_theta(theta_free, problem: JointProblem, model: JointModel):
@@ -235,15 +301,17 @@ def prior_residuals(values, problem: JointProblem):
 
 
 def joint_residuals(theta_free, args):
-    """Normalised residuals (model - data) / sigma, flattened (K P 2,), followed by the (n,)
-    prior residuals (:func:`prior_residuals`), and
-    ``{"ok": (K,) success per field, "model": (K, P, 2) model velocities}``."""
+    """Normalised residuals (model - data) / sigma, flattened (K P 2,), then the (K,) phase-lag
+    residuals (:func:`phase_lag_residuals`), then the (n,) prior residuals
+    (:func:`prior_residuals`); and ``{"ok": (K,) success per field, "model": (K, P, 2) model
+    velocities, "phase_lag": (K,) model phase lags (rad)}``."""
     problem, model = args
     values = problem.transform.to_value(full_theta(theta_free, problem, model))
-    u, ok = model_fields(values, problem, model)
+    u, ok, lags = model_outputs(values, problem, model)
     r = jnp.where(problem.mask, (u - problem.values) / problem.sigma, 0.0)
-    return jnp.concatenate([r.reshape(-1), prior_residuals(values, problem)]), \
-        {"ok": ok, "model": u}
+    r_lag = phase_lag_residuals(lags, values, problem, model)
+    return jnp.concatenate([r.reshape(-1), r_lag, prior_residuals(values, problem)]), \
+        {"ok": ok, "model": u, "phase_lag": lags}
 
 
 def joint_loss(theta_free, problem: JointProblem, model: JointModel, loss="linear", f_scale=1.0):
@@ -268,7 +336,7 @@ def fit_core(theta0, problem: JointProblem, model: JointModel, options: SolveOpt
 
     **Returns:** an :class:`inverse._lsq.SolverOutcome`: final coordinates, status, and at the
     final point the residuals, their forward-mode Jacobian (through the implicit steady-state
-    solve) and ``aux`` = ``{"ok": (K,), "model": (K, P, 2)}``.
+    solve) and ``aux`` = ``{"ok": (K,), "model": (K, P, 2), "phase_lag": (K,)}``.
     """
     return _fit_core(theta0, problem, model, options)
 
@@ -283,34 +351,39 @@ def _as_list(avgs):
 
 
 def _physical_bounds(radius):
+    """Physical bounds of every parameter; ``radius`` a scalar or (K,), one per field."""
     return {"height": (radius, np.inf), "bending_modulus": (0.0, np.inf),
             "magnetization": (0.0, np.inf), "field": (0.0, np.inf), "viscosity": (0.0, np.inf),
             "angle_offset": (-np.inf, np.inf), "centre_offset": (-np.inf, np.inf)}
 
 
-def _transform(spec: ParameterSpec, initial: dict, bounds: dict, length: float) -> Transform:
+def _transform(spec: ParameterSpec, initial: dict, bounds: dict, lengths) -> Transform:
+    """The coordinate map; ``bounds[name]`` are scalars or arrays of the parameter's shape (the
+    height's lower bound is each field's filament radius); ``lengths`` (K,) scale the offsets."""
     kinds, lows, highs, refs, scales = [], [], [], [], []
-    for name, size in zip(spec.names, spec.sizes):
-        lo, hi = bounds[name]
-        lo_f, hi_f = np.isfinite(lo), np.isfinite(hi)
-        kind = (KIND_BOTH if lo_f and hi_f else KIND_LOWER if lo_f else KIND_UPPER if hi_f
-                else KIND_NONE)
-        scale = length if name == "centre_offset" else 1.0
-        kinds += [kind] * size
-        lows += [lo] * size
-        highs += [hi] * size
+    for name, shape, size in zip(spec.names, spec.shapes, spec.sizes):
+        lo, hi = (np.broadcast_to(np.asarray(b, dtype=float), shape).reshape(-1)
+                  for b in bounds[name])
+        for lo_c, hi_c in zip(lo, hi):
+            lo_f, hi_f = np.isfinite(lo_c), np.isfinite(hi_c)
+            kinds.append(KIND_BOTH if lo_f and hi_f else KIND_LOWER if lo_f else
+                         KIND_UPPER if hi_f else KIND_NONE)
+        scale = (np.repeat(np.asarray(lengths, dtype=float), 2) if name == "centre_offset"
+                 else np.ones(size))
+        lows += list(lo)
+        highs += list(hi)
         refs += list(np.asarray(initial[name], dtype=float).reshape(-1))
-        scales += [scale] * size
+        scales += list(scale)
     return Transform(jnp.asarray(kinds), jnp.asarray(lows, dtype=float),
                      jnp.asarray(highs, dtype=float), jnp.asarray(refs, dtype=float),
                      jnp.asarray(scales, dtype=float))
 
 
-def _initial_heights(fields, frequencies, length, radius, lines):
+def _initial_heights(fields, frequencies, lengths, radii, lines):
     from ._height import fit_height
 
     heights, notes = [], []
-    for f, freq in zip(fields, frequencies):
+    for f, freq, length, radius in zip(fields, frequencies, lengths, radii):
         try:
             res = fit_height(f, length, radius, 2 * np.pi * freq, lines=lines)
             h = res.params["height"]
@@ -399,17 +472,83 @@ def _prior_arrays(priors, spec: ParameterSpec):
     return mean, weight, used
 
 
+def _filaments(fil, k: int):
+    """One :class:`jaxfil.Filament` per field, the distinct ones (equal filaments count as one),
+    and which of them each field shows."""
+    if isinstance(fil, jaxfil.Filament):
+        fils = [fil] * k
+    elif isinstance(fil, (list, tuple)):
+        fils = list(fil)
+        if len(fils) != k:
+            raise ValueError(f"fil has {len(fils)} filaments for {k} averaged fields (avgs): "
+                             "give one jaxfil.Filament, or one per averaged field")
+        for i, f in enumerate(fils):
+            if not isinstance(f, jaxfil.Filament):
+                raise ValueError(f"fil[{i}] must be a jaxfil.Filament, got {type(f).__name__}")
+    else:
+        raise ValueError(f"fil must be a jaxfil.Filament or a list of them, got "
+                         f"{type(fil).__name__}")
+    keys = [(float(f.length), float(f.radius), float(f.bending_modulus),
+             float(f.magnetization), int(f.n_segments)) for f in fils]
+    distinct = list(dict.fromkeys(keys))
+    return fils, [fils[keys.index(key)] for key in distinct], tuple(distinct.index(key)
+                                                                    for key in keys)
+
+
+def _per_field(value, k: int, name: str, unit: str):
+    """``value`` as a scalar, or as (K,) when given one per averaged field; ValueError naming
+    ``name`` for another length."""
+    arr = np.asarray(value, dtype=float)
+    if arr.ndim == 0:
+        return float(arr)
+    arr = arr.reshape(-1)
+    if arr.shape != (k,):
+        raise ValueError(f"{name} has {arr.size} entries for {k} averaged fields (avgs): give "
+                         f"one value ({unit}) or one per averaged field")
+    return arr
+
+
+def _phase_lag_arrays(phase_lags, k: int):
+    """(K,) measured lags (rad), standard errors (1 where none) and mask from ``phase_lags``:
+    None, or one ``(value, stderr)`` (or a :class:`piv.PhaseLag`, or None) per averaged field."""
+    lag, sigma, mask = np.zeros(k), np.ones(k), np.zeros(k, dtype=bool)
+    if phase_lags is None:
+        return lag, sigma, mask
+    items = [phase_lags] if isinstance(phase_lags, piv.PhaseLag) else list(phase_lags)
+    if len(items) != k:
+        raise ValueError(f"phase_lags has {len(items)} entries for {k} averaged fields (avgs): "
+                         "give one (value, stderr) in rad, or None, per averaged field")
+    for i, item in enumerate(items):
+        if item is None:
+            continue
+        try:
+            value, se = (item.value, item.stderr) if isinstance(item, piv.PhaseLag) else item
+            value, se = float(value), float(se)
+        except (TypeError, ValueError):
+            raise ValueError(f"phase_lags[{i}] must be (value, stderr) in rad or None, got "
+                             f"{item!r}") from None
+        if not (np.isfinite(value) and abs(value) < 0.5 * np.pi):
+            raise ValueError(f"phase_lags[{i}]: the lag must be finite and within (-pi/2, pi/2) "
+                             f"rad (a steadily rotating filament), got {value}")
+        if not (np.isfinite(se) and se > 0):
+            raise ValueError(f"phase_lags[{i}]: the standard error must be positive and finite "
+                             f"(rad), got {se}")
+        lag[i], sigma[i], mask[i] = value, se, True
+    return lag, sigma, mask
+
+
 def prepare(avgs, fil, field=3.44e-3, frequencies=(1.0,), viscosity=1e-3, *, free=DEFAULT_FREE,
             initial=None, bounds=None, priors=None, focal_plane=None, depth_of_correlation=None,
             depth_order: int = 5, window=None, averaging_radius=None, window_order: int = 3,
             components=(0, 1), method: str = "lm", loss: str = "linear",
             f_scale: float = 1.0, max_steps: int | None = None, vectorize: bool = True,
-            height_lines=(-0.25, 0.25)) -> Prepared:
+            height_lines=(-0.25, 0.25), share=SHARED, phase_lags=None) -> Prepared:
     """Validate the input of :func:`fit` and build the arrays of its per-item core.
 
     Same arguments as :func:`fit` (those that define the problem). Raises ``ValueError`` for bad
-    input. Experiments prepared with the same grid shapes, number of fields, free set and
-    options share one compiled :func:`fit_core` and can be stacked and vmapped.
+    input. Experiments prepared with the same grid shapes, number of fields, filament
+    discretisations, parameter layout, free set and options share one compiled
+    :func:`fit_core` and can be stacked and vmapped.
     """
     fields = _as_list(avgs)
     for i, f in enumerate(fields):
@@ -420,18 +559,24 @@ def prepare(avgs, fil, field=3.44e-3, frequencies=(1.0,), viscosity=1e-3, *, fre
         raise ValueError(f"frequencies must have one entry per field ({k}), got {freqs.shape}")
     if not np.all(np.isfinite(freqs)) or np.any(freqs == 0):
         raise ValueError(f"frequencies must be finite and non-zero, got {freqs}")
-    if not isinstance(fil, jaxfil.Filament):
-        raise ValueError(f"fil must be a jaxfil.Filament, got {type(fil).__name__}")
+    fils, distinct, filament_of = _filaments(fil, k)
+    field = _per_field(field, k, "field", "T")
+    share = (share,) if isinstance(share, str) else tuple(share)
+    if any(n not in SHARED for n in share):
+        raise ValueError(f"share must name parameters among {SHARED}, got {share}")
     _lsq.check_method(method)
     _lsq.check_loss(loss, f_scale)
     free = _parse_free(free)
-    length, radius = float(fil.length), float(fil.radius)
+    lengths = np.asarray([float(f.length) for f in fils])
+    radii = np.asarray([float(f.radius) for f in fils])
+    names, shapes = _layout(k, len(distinct), share, np.ndim(field) == 1)
 
     datas = [field_data(f, components=components, what=f"avgs[{i}]")
              for i, f in enumerate(fields)]
     points, values, sigma, mask = stack_padded(datas)
+    lag, lag_sigma, lag_mask = _phase_lag_arrays(phase_lags, k)
 
-    phys = _physical_bounds(radius)
+    phys = _physical_bounds(radii)
     bnds = dict(phys)
     for name, (lo, hi) in (bounds or {}).items():
         if name not in PARAMETERS:
@@ -439,14 +584,17 @@ def prepare(avgs, fil, field=3.44e-3, frequencies=(1.0,), viscosity=1e-3, *, fre
         plo, phi = phys[name]
         lo = plo if lo is None else float(lo)
         hi = phi if hi is None else float(hi)
-        if lo < plo or hi > phi or not lo < hi:
+        if np.any(lo < plo) or np.any(hi > phi) or not np.all(lo < hi):
             raise ValueError(f"bounds for {name} ({lo}, {hi}) must lie within the physical "
-                             f"bounds ({plo}, {phi}) and be increasing")
+                             f"bounds ({np.max(plo)}, {phi}) and be increasing")
         bnds[name] = (lo, hi)
 
-    init = {"bending_modulus": float(fil.bending_modulus),
-            "magnetization": float(fil.magnetization), "field": field, "viscosity": viscosity,
-            "angle_offset": np.zeros(k), "centre_offset": np.zeros((k, 2))}
+    per_filament = lambda attr: np.asarray([float(getattr(f, attr)) for f in distinct])  # noqa: E731
+    init = {"bending_modulus": per_filament("bending_modulus"),
+            "magnetization": per_filament("magnetization"), "field": field,
+            "viscosity": viscosity, "angle_offset": np.zeros(k), "centre_offset": np.zeros((k, 2))}
+    for name in share:  # a shared parameter starts at the first filament's value
+        init[name] = init[name][0]
     user = dict(initial or {})
     unknown = [n for n in user if n not in PARAMETERS]
     if unknown:
@@ -456,11 +604,10 @@ def prepare(avgs, fil, field=3.44e-3, frequencies=(1.0,), viscosity=1e-3, *, fre
     if "height" in user:
         init["height"] = np.broadcast_to(np.asarray(user["height"], dtype=float), (k,)).copy()
     else:
-        init["height"], notes = _initial_heights(fields, freqs, length, radius, height_lines)
+        init["height"], notes = _initial_heights(fields, freqs, lengths, radii, height_lines)
         lo, hi = bnds["height"]  # the rod fits know nothing of user bounds: start inside them
-        init["height"] = np.clip(init["height"], lo + 0.05 * (min(hi, 2 * lo) - lo),
+        init["height"] = np.clip(init["height"], lo + 0.05 * (np.minimum(hi, 2 * lo) - lo),
                                  hi - 0.05 * (hi - lo) if np.isfinite(hi) else np.inf)
-    names, shapes = _layout(k)
     for name, shape in zip(names, shapes):
         v = np.asarray(init[name], dtype=float)
         try:
@@ -489,15 +636,17 @@ def prepare(avgs, fil, field=3.44e-3, frequencies=(1.0,), viscosity=1e-3, *, fre
     side, w_order = check_window(window, averaging_radius, window_order, k)
 
     spec = ParameterSpec(names, shapes, tuple(UNITS[n] for n in names), free)
-    transform = _transform(spec, init, bnds, length)
+    transform = _transform(spec, init, bnds, lengths)
     free_index = tuple(int(i) for i in spec.free_index)
     prior_mean, prior_weight, used_priors = _prior_arrays(priors, spec)
-    model = JointModel(fil.n_segments, free_index, k, order, bool(vectorize), w_order)
+    model = JointModel(tuple(int(f.n_segments) for f in fils), free_index, k, order,
+                       bool(vectorize), w_order, tuple(shapes), filament_of)
     problem = JointProblem(
         jnp.asarray(points), jnp.asarray(values), jnp.asarray(sigma), jnp.asarray(mask),
-        jnp.asarray(freqs), jnp.asarray(focal), jnp.asarray(depth), jnp.asarray(length),
-        jnp.asarray(radius), jnp.zeros(spec.size), transform, jnp.asarray(side),
-        jnp.asarray(prior_mean), jnp.asarray(prior_weight), jnp.zeros(spec.size, dtype=bool))
+        jnp.asarray(freqs), jnp.asarray(focal), jnp.asarray(depth), jnp.asarray(lengths),
+        jnp.asarray(radii), jnp.zeros(spec.size), transform, jnp.asarray(side),
+        jnp.asarray(prior_mean), jnp.asarray(prior_weight), jnp.zeros(spec.size, dtype=bool),
+        jnp.asarray(lag), jnp.asarray(lag_sigma), jnp.asarray(lag_mask))
     options = SolveOptions(method, loss, float(f_scale), max_steps)
     theta0 = jnp.zeros(len(free_index))
     return Prepared(theta0, problem, model, options, spec, tuple(datas), tuple(fields),
@@ -513,16 +662,36 @@ def fit(avgs, fil, field=3.44e-3, frequencies=(1.0,), viscosity=1e-3, *, free=DE
         confidence: float = 0.95, profile=None, vectorize: bool = True,
         height_lines=(-0.25, 0.25), identifiability_threshold: float = 1.0,
         undetermined: str = "hold", profile_span: float = 6.0,
-        profile_points: int = 13) -> FitResult:
-    """Fit per-frequency heights and shared bending modulus and magnetisation to averaged fields.
+        profile_points: int = 13, share=SHARED, phase_lags=None) -> FitResult:
+    """Fit per-field heights and shared bending modulus and magnetisation to averaged fields.
+
+    Each averaged field is one condition: a filament (``fil``), a field amplitude (``field``) and
+    a frequency. A and M are shared by all conditions (the same beads), heights are one per
+    condition; conditions at several amplitudes, or of several filaments, separate A from M,
+    which one flow field alone hardly does (README, "Determining A and M").
 
     **Arguments:**
-    - `avgs`: one :class:`piv.VectorField` per frequency (metres, co-rotating frame: centre of
+    - `avgs`: one :class:`piv.VectorField` per condition (metres, co-rotating frame: centre of
       rotation at the origin, filament's mid-part along +x), with ``stderr`` as weights.
-    - `fil`: the :class:`jaxfil.Filament`: its length and radius are fixed, its bending modulus
-      and magnetisation are the initial values, its ``n_segments`` the discretisation.
-    - `field`: mu0 H (T); `frequencies`: one per field (Hz, counter-clockwise positive);
-      `viscosity`: eta (Pa s). Initial values when free.
+    - `fil`: a :class:`jaxfil.Filament`, or a list of one per averaged field (lengths, radii and
+      ``n_segments`` may differ; equal filaments count as one): lengths and radii are fixed,
+      bending modulus and magnetisation are the initial values (of a shared one: the first
+      filament's), ``n_segments`` the discretisation. Fields are evaluated in one vmapped
+      program per distinct ``n_segments``.
+    - `field`: mu0 H (T), one value for all fields (then one parameter ``field``) or one per
+      averaged field (then ``field`` has shape (K,)); `frequencies`: one per field (Hz,
+      counter-clockwise positive); `viscosity`: eta (Pa s). Initial values when free.
+    - `share`: which of ``"bending_modulus"``, ``"magnetization"`` are one for all filaments
+      (default both); one left out gets one value per distinct filament (shape (F,), in the order
+      the filaments first appear in `fil`).
+    - `phase_lags`: None, or per averaged field ``(value, stderr)`` in rad (or a
+      :class:`piv.PhaseLag`, or None where not measured): the measured angle by which the field
+      leads the filament's mid-part (:func:`piv.phase_lag`, counter-clockwise positive seen from
+      +z, the convention of :attr:`jaxfil.SteadyState.phase_lag`). Each adds the residual
+      ``(model lag + angle_offset - value) / stderr`` (mod a half turn); ``angle_offset`` enters
+      because the measured lag refers to the filament axis of the frame angles the average was
+      aligned with. Its standard error is taken at face value, like a prior's (not scaled by the
+      residual variance of the flow, not in the frames' score covariance).
     - `free`: names of the parameters to fit, from ``"height"`` (one per field),
       ``"bending_modulus"``, ``"magnetization"``, ``"field"``, ``"viscosity"``,
       ``"angle_offset"`` (rad, one per field), ``"centre_offset"`` (m, (x, y) per field).
@@ -571,7 +740,7 @@ def fit(avgs, fil, field=3.44e-3, frequencies=(1.0,), viscosity=1e-3, *, free=DE
     - `confidence`: level of the intervals.
     - `profile`: a parameter component (e.g. ``"magnetization"``, ``"height[0]"``) whose profile
       likelihood to compute, or a dict of :func:`profile_likelihood` arguments with ``name``.
-    - `vectorize`: vmap the model over frequencies (True) or loop over them (False).
+    - `vectorize`: vmap the model over the fields (True) or loop over them (False).
     - `height_lines`: lines x / L used by the initial height fits.
     - `identifiability_threshold`: sd along a Fisher eigen-direction above which it is reported
       as not determined (in the dimensionless fit coordinates).
@@ -597,7 +766,8 @@ def fit(avgs, fil, field=3.44e-3, frequencies=(1.0,), viscosity=1e-3, *, free=DE
                    depth_of_correlation=depth_of_correlation, depth_order=depth_order,
                    window=window, averaging_radius=averaging_radius, window_order=window_order,
                    components=components, method=method, loss=loss, f_scale=f_scale,
-                   max_steps=max_steps, vectorize=vectorize, height_lines=height_lines)
+                   max_steps=max_steps, vectorize=vectorize, height_lines=height_lines,
+                   share=share, phase_lags=phase_lags)
     frames = _check_covariance(covariance, frames, prep, loss)
     common = dict(frames=frames, priors=prep.priors)
     args = (prep.model, prep.options, prep.spec, list(prep.datas), list(prep.fields),
@@ -770,18 +940,20 @@ def _replace(result, **changes):
 
 
 def _step_out_hint(problem, model, values, ok_fields, freqs):
-    bad = [float(f) for f, ok in zip(freqs, np.asarray(ok_fields)) if not ok]
-    if not bad:
+    """Which conditions have no steady state, each named (avgs[i], frequency, field, length)
+    with its rigid-rod step-out estimate."""
+    bad = np.flatnonzero(~np.asarray(ok_fields, dtype=bool))
+    if not bad.size:
         return ""
-    k = model.n_fields
-    h, a_mod, m_mag, field, eta, *_ = (np.asarray(x) for x in _unpack(values, k))
+    h, a_mod, m_mag, field, eta, *_ = (np.asarray(x) for x in _unpack(values, model))
+    lengths, radii = np.asarray(problem.length), np.asarray(problem.radius)
     hints = []
-    for i, f in enumerate(freqs):
-        if f in bad:
-            zpar, zperp = jaxfil.drag_coefficients(float(problem.length), float(problem.radius),
-                                                   float(h[i]), float(eta))
-            fc = 12 * m_mag * field / (2 * np.pi * float(zperp) * float(problem.length) ** 2)
-            hints.append(f"{f:g} Hz (rigid-rod step-out estimate {fc:.3g} Hz)")
+    for i in bad:
+        _, zperp = jaxfil.drag_coefficients(float(lengths[i]), float(radii[i]), float(h[i]),
+                                            float(eta))
+        fc = 12 * m_mag[i] * field[i] / (2 * np.pi * float(zperp) * float(lengths[i]) ** 2)
+        hints.append(f"avgs[{i}] ({float(freqs[i]):g} Hz, {1e3 * field[i]:.3g} mT, L = "
+                     f"{1e6 * lengths[i]:.3g} um; rigid-rod step-out estimate {fc:.3g} Hz)")
     return ("; no steady state for " + ", ".join(hints) +
             " -- the frequency is probably above step-out")
 
@@ -856,15 +1028,18 @@ def _assemble(out, problem, model, options, spec, datas, fields, freqs, absolute
     labels = coordinate_labels(comp_names, kinds, scale_labels)
     lower, upper = np.asarray(tr.lower)[free_index], np.asarray(tr.upper)[free_index]
     n_data = int(np.asarray(problem.mask).sum())
+    # The phase-lag rows (one per field) and the prior rows are measurements with their own,
+    # absolute standard errors: statistics adds their information unscaled.
+    n_prior = spec.size + model.n_fields
     st = statistics(np.asarray(jac), np.asarray(r), np.asarray(out.theta), transform_of,
                     comp_names, labels, (lower, upper), loss=options.loss,
                     f_scale=options.f_scale, n_data=n_data, absolute_sigma=absolute_sigma,
-                    confidence=confidence, threshold=threshold, n_prior=spec.size, meat=meat)
+                    confidence=confidence, threshold=threshold, n_prior=n_prior, meat=meat)
     if frame_record is not None:  # the cheap covariance too, to show what the correlation adds
         st_ind = statistics(np.asarray(jac), np.asarray(r), np.asarray(out.theta), transform_of,
                             comp_names, labels, (lower, upper), n_data=n_data,
                             absolute_sigma=absolute_sigma, confidence=confidence,
-                            threshold=threshold, n_prior=spec.size)
+                            threshold=threshold, n_prior=n_prior)
         frame_record["stderr_independent"] = st_ind.stderr
     ident = st.identifiability if identifiability is None else identifiability
     profile_ci = dict(profile_ci or {})
@@ -939,7 +1114,8 @@ def _assemble(out, problem, model, options, spec, datas, fields, freqs, absolute
     context = dict(problem=problem, model=model, options=options, spec=spec,
                    theta=np.asarray(out.theta), theta_full=theta_full,
                    absolute_sigma=absolute_sigma, covariance_theta=st.covariance_theta,
-                   objective=_objective(r, options), held=tuple(held))
+                   objective=_objective(r, options), held=tuple(held),
+                   phase_lag=np.asarray(out.aux["phase_lag"]))
     return FitResult(
         kind="joint", params=params, stderr=stderr, ci=ci, table=table, names=tuple(comp_names),
         covariance=st.covariance, correlation=st.correlation, residuals=residual_maps,

@@ -44,6 +44,9 @@ from ._centreline import orient_centrelines as orient_centrelines
 from ._average import ensemble_average as ensemble_average
 from ._integrals import line_integrals as line_integrals
 from ._mask import FilamentSegmentation as FilamentSegmentation
+from ._phase import PhaseLag as PhaseLag
+from ._phase import phase_lag as phase_lag
+from ._phase import physical_angle as physical_angle
 from ._mask import filament_mask as filament_mask
 from ._mask import segment_filament as segment_filament
 from ._shape import CorotatingShape as CorotatingShape
