@@ -192,7 +192,8 @@ def fit_batch(experiments, fil, field=3.44e-3, frequencies=(1.0,), viscosity=1e-
     initials = _per_item(initial, n, "initial")
     bounds_ = _per_item(bounds, n, "bounds")
     lags = _per_item(phase_lags, n, "phase_lags") if phase_lags is not None else [None] * n
-    options = dict(free=free, priors=priors, share=share, components=components, focal_plane=focal_plane,
+    options = dict(free=free, priors=priors, share=share, components=components,
+                   focal_plane=focal_plane,
                    depth_of_correlation=depth_of_correlation, depth_order=depth_order,
                    window=window, averaging_radius=averaging_radius, window_order=window_order,
                    method=method, loss=loss, f_scale=f_scale, max_steps=max_steps,

@@ -639,6 +639,8 @@ def prepare(avgs, fil, field=3.44e-3, frequencies=(1.0,), viscosity=1e-3, *, fre
     transform = _transform(spec, init, bnds, lengths)
     free_index = tuple(int(i) for i in spec.free_index)
     prior_mean, prior_weight, used_priors = _prior_arrays(priors, spec)
+    if set(share) == set(SHARED):  # nothing per filament: one compiled program for any list
+        filament_of = (0,) * k
     model = JointModel(tuple(int(f.n_segments) for f in fils), free_index, k, order,
                        bool(vectorize), w_order, tuple(shapes), filament_of)
     problem = JointProblem(
@@ -942,11 +944,21 @@ def _replace(result, **changes):
 def _step_out_hint(problem, model, values, ok_fields, freqs):
     """Which conditions have no steady state, each named (avgs[i], frequency, field, length)
     with its rigid-rod step-out estimate."""
-    bad = np.flatnonzero(~np.asarray(ok_fields, dtype=bool))
-    if not bad.size:
+    if np.all(np.asarray(ok_fields)):
         return ""
     h, a_mod, m_mag, field, eta, *_ = (np.asarray(x) for x in _unpack(values, model))
     lengths, radii = np.asarray(problem.length), np.asarray(problem.radius)
+    # One failed field fails the whole evaluation (inverse._lsq), so ask each field on its own.
+    bad = []
+    for i in range(model.n_fields):
+        fil = jaxfil.Filament(lengths[i], radii[i], a_mod[i], m_mag[i],
+                              n_segments=model.n_segments[i])
+        valid = bool(jaxfil.drag_law_valid(lengths[i], radii[i], h[i]))
+        if not (valid and bool(jaxfil.steady_state(fil, field[i], float(freqs[i]), h[i], eta,
+                                                   throw=False).converged)):
+            bad.append(i)
+    if not bad:
+        return ""
     hints = []
     for i in bad:
         _, zperp = jaxfil.drag_coefficients(float(lengths[i]), float(radii[i]), float(h[i]),

@@ -114,8 +114,8 @@ def phase_lag(angles, field_phase=None, *, start_phase=None, frequency=None, tim
     start_phase : float, optional
         Field direction at t = 0, radians, physical frame.
     frequency : float, optional
-        Field frequency, Hz, counter-clockwise seen from +z positive (as in :func:`jaxfil.steady_state`
-        and :func:`inverse.fit`).
+        Field frequency, Hz, counter-clockwise seen from +z positive (as in
+        :func:`jaxfil.steady_state` and :func:`inverse.fit`).
     times : array (n,), optional
         Start of each frame's exposure, seconds.
     exposure : float

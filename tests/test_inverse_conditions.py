@@ -9,7 +9,6 @@ of many frames), ``stderr`` that sd.
 """
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -105,7 +104,8 @@ def test_two_filaments_share_A_and_M():
 
 
 def test_phase_lag_determines_A_where_flow_alone_does_not():
-    flow, lags = _fit(FIL2_TWO_FREQUENCIES, seed=20)
+    # flow only: A is not determined (undetermined="report": only its SE, no profile scan)
+    flow, lags = _fit(FIL2_TWO_FREQUENCIES, seed=20, undetermined="report")
     se = np.deg2rad(1.0)  # the lag measured to 1 degree, as in the issue's Fisher table
     noise = se * np.random.default_rng(21).normal(size=2)
     measured = [(lag + e, se) for lag, e in zip(lags, noise)]
@@ -124,30 +124,69 @@ def test_phase_lag_determines_A_where_flow_alone_does_not():
     assert np.all(np.abs(both.context["phase_lag"] - [m[0] for m in measured]) < 3 * se)
 
 
-def test_multi_condition_loss_gradient_equals_finite_differences():
+def test_multi_condition_jacobian_and_gradient_equal_finite_differences():
+    # two filaments, a phase lag on the first field: the forward-mode Jacobian LM uses (through
+    # the implicit steady-state solves) against central differences of the residuals, both from
+    # the module's one compiled fit program (a point is evaluated by holding every component)
     conditions = TWO_FILAMENTS
-    avgs, lags = zip(*[_average(f, b, fr, h, i) for i, (f, b, fr, h) in enumerate(conditions)])
+    avgs, lags = zip(*[_average(f, b, fr, h, 30 + i)
+                       for i, (f, b, fr, h) in enumerate(conditions)])
     prep = inverse.prepare(list(avgs), [_start(c[0]) for c in conditions],
                            field=[c[1] for c in conditions],
                            frequencies=[c[2] for c in conditions], viscosity=ETA, free=FREE,
                            initial={"height": [1.1 * c[3] for c in conditions]},
                            phase_lags=[(lags[0] + 0.02, 0.01), None])
-    value_and_grad = eqx.filter_jit(jax.value_and_grad(fitmod.joint_loss))
-    theta = jnp.asarray([0.05, -0.08, 0.1, -0.05])  # away from the optimum: a real gradient
-    _, grad = value_and_grad(theta, prep.problem, prep.model)
+    free_index = np.asarray(prep.model.free_index)
+    fit_at = lambda theta, problem: inverse.fit_core(  # noqa: E731
+        jnp.asarray(theta), problem, prep.model, prep.options)
+    best = fit_at(prep.theta0, prep.problem)
+    assert bool(best.success)
+    hold = jnp.zeros_like(prep.problem.hold).at[free_index].set(True)
+
+    def residuals_at(theta):
+        full = jnp.asarray(prep.problem.theta_fixed).at[free_index].set(jnp.asarray(theta))
+        held = eqx.tree_at(lambda p: (p.theta_fixed, p.hold), prep.problem, (full, hold))
+        return np.asarray(fit_at(theta, held).residuals)
+
+    theta_hat = np.asarray(best.theta)
+    assert np.allclose(residuals_at(theta_hat), np.asarray(best.residuals), rtol=0, atol=1e-9)
     step = 1e-5
-    fd = np.zeros(theta.size)
-    for j in range(theta.size):
-        e = jnp.zeros(theta.size).at[j].set(step)
-        fd[j] = (float(value_and_grad(theta + e, prep.problem, prep.model)[0])
-                 - float(value_and_grad(theta - e, prep.problem, prep.model)[0])) / (2 * step)
-    rel = np.abs(np.asarray(grad) - fd) / np.abs(fd)
-    print(f"\ngradient {np.asarray(grad)}, relative error vs central differences {rel}")
+    fd = np.stack([(residuals_at(theta_hat + step * e) - residuals_at(theta_hat - step * e))
+                   / (2 * step) for e in np.eye(theta_hat.size)], axis=1)
+    jac = np.asarray(best.jacobian)
+    rel = np.linalg.norm(jac - fd, axis=0) / np.linalg.norm(fd, axis=0)
+    n_flow = int(np.prod(prep.problem.mask.shape))  # (K, P, 2) flow rows first
+    lag_row = n_flow  # the first field's phase-lag residual
+    print(f"\nJacobian vs central differences, relative error per column {rel}; phase-lag "
+          f"row {jac[lag_row]} vs {fd[lag_row]}")
     assert np.all(rel < 1e-6)
+    assert np.all(np.abs(jac[lag_row] - fd[lag_row]) <= 1e-6 * np.abs(fd[lag_row]).max())
+    assert np.abs(fd[lag_row]).max() > 0 and np.all(fd[lag_row + 1] == 0)
+    # the gradient of the loss 0.5 |r|^2 (what the optax path uses) where it is not zero: the
+    # same point for other data (other noise, another measured lag): J does not depend on the
+    # data values, so the gradient is J^T r with the new residuals
+    other = [_average(f, b, fr, h, 40 + i)[0] for i, (f, b, fr, h) in enumerate(conditions)]
+    values = np.stack([np.column_stack([np.ravel(a.u), np.ravel(a.v)]) for a in other])
+    problem_q = eqx.tree_at(lambda p: (p.values, p.phase_lag), prep.problem,
+                            (jnp.asarray(values), prep.problem.phase_lag + 0.03))
+
+    def residuals_q(theta):
+        full = jnp.asarray(problem_q.theta_fixed).at[free_index].set(jnp.asarray(theta))
+        held = eqx.tree_at(lambda p: (p.theta_fixed, p.hold), problem_q, (full, hold))
+        return np.asarray(fit_at(theta, held).residuals)
+
+    grad = jac.T @ residuals_q(theta_hat)
+    loss = lambda t: 0.5 * np.sum(residuals_q(t) ** 2)  # noqa: E731
+    fd_grad = np.array([(loss(theta_hat + step * e) - loss(theta_hat - step * e)) / (2 * step)
+                        for e in np.eye(theta_hat.size)])
+    rel_g = np.abs(grad - fd_grad) / np.abs(fd_grad)
+    print(f"gradient {grad}, relative error vs central differences {rel_g}")
+    assert np.all(rel_g < 1e-6)
 
 
 def test_fields_are_grouped_by_n_segments_and_keep_their_order():
-    # three fields, the middle one of a filament with another discretisation: two programs
+    # three fields, the middle one of a filament with another discretisation: two groups. Run
+    # eagerly (the steady states are compiled per filament already): no new fit program.
     fil12 = jaxfil.Filament(L2, RADIUS, A_TRUE, M_TRUE, n_segments=12)
     conditions = [(FIL0, 3.44e-3, 3.0, 11.6e-6), (fil12, 2e-3, 1.5, 8e-6),
                   (FIL2, 1e-3, 1.0, 6e-6)]
@@ -162,7 +201,7 @@ def test_fields_are_grouped_by_n_segments_and_keep_their_order():
                                vectorize=vectorize)
         assert prep.model.n_segments == (16, 12, 16)
         values = prep.problem.transform.to_value(prep.problem.theta_fixed)
-        u, ok, lag = eqx.filter_jit(fitmod.model_outputs)(values, prep.problem, prep.model)
+        u, ok, lag = fitmod.model_outputs(values, prep.problem, prep.model)
         assert np.all(np.asarray(ok))
         for i, (u_i, *_, lag_i) in enumerate(clean):
             scale = np.abs(u_i).max()
@@ -170,8 +209,16 @@ def test_fields_are_grouped_by_n_segments_and_keep_their_order():
             assert float(lag[i]) == pytest.approx(lag_i, abs=1e-9)
 
 
+def _flat_field(length, value=1e-6):
+    """A uniform averaged field on the 11 x 11 grid over +-0.75 length (for input checks)."""
+    xs = np.linspace(-0.75 * length, 0.75 * length, 11)
+    gx, gy = np.meshgrid(xs, xs)
+    return piv.VectorField(x=gx, y=gy, u=np.full(gx.shape, value), v=np.zeros(gx.shape),
+                           stderr=np.full((2,) + gx.shape, 0.1 * value), unit="m")
+
+
 def test_per_filament_parameters_map_to_their_fields():
-    avgs = [_average(*c, seed=0)[0] for c in TWO_FILAMENTS + TWO_AMPLITUDES[1:]]
+    avgs = [_flat_field(L0), _flat_field(L2), _flat_field(L0)]
     fil2 = jaxfil.Filament(L2, RADIUS, 2.0e-21, 4.0e-8, n_segments=N_SEG)
     prep = inverse.prepare(avgs, [FIL0, fil2, FIL0], field=3.44e-3, frequencies=[3, 2, 1],
                            viscosity=ETA, free=FREE, initial={"height": [1e-5, 8e-6, 8e-6]},
@@ -188,7 +235,7 @@ def test_per_filament_parameters_map_to_their_fields():
 
 
 def test_bad_conditions_are_named():
-    avgs = [_average(*c, seed=0)[0] for c in TWO_AMPLITUDES]
+    avgs = [_average(*c, seed=0)[0] for c in TWO_AMPLITUDES]  # the fit below needs real data
     kw = dict(frequencies=[3.0, 1.0], viscosity=ETA, free=FREE)
     with pytest.raises(ValueError, match="fil has 3 filaments for 2"):
         inverse.prepare(avgs, [FIL0] * 3, field=3.44e-3, **kw)
