@@ -184,29 +184,37 @@ def test_multi_condition_jacobian_and_gradient_equal_finite_differences():
     assert np.all(rel_g < 1e-6)
 
 
-def test_fields_are_grouped_by_n_segments_and_keep_their_order():
-    # three fields, the middle one of a filament with another discretisation: two groups. Run
-    # eagerly (the steady states are compiled per filament already): no new fit program.
+def test_fields_of_different_n_segments_form_groups():
+    avgs = [_flat_field(L0), _flat_field(L2), _flat_field(L2)]
+    fil12 = jaxfil.Filament(L2, RADIUS, A_TRUE, M_TRUE, n_segments=12)
+    prep = inverse.prepare(avgs, [FIL0, fil12, FIL2], field=3.44e-3, frequencies=[3, 2, 1],
+                           viscosity=ETA, free=FREE, initial={"height": [1e-5, 8e-6, 8e-6]})
+    assert prep.model.n_segments == (16, 12, 16)
+    assert fitmod._segment_groups(prep.model) == ((16, (0, 2)), (12, (1,)))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("vectorize", [False, True])
+def test_fields_are_grouped_by_n_segments_and_keep_their_order(vectorize):
+    # three fields, the middle one of a filament with another discretisation: two groups, run
+    # eagerly against the forward model field by field (~2 min each on 2 loaded cores).
     fil12 = jaxfil.Filament(L2, RADIUS, A_TRUE, M_TRUE, n_segments=12)
     conditions = [(FIL0, 3.44e-3, 3.0, 11.6e-6), (fil12, 2e-3, 1.5, 8e-6),
                   (FIL2, 1e-3, 1.0, 6e-6)]
     clean = [_clean(*c) for c in conditions]
     avgs = [piv.VectorField(x=gx, y=gy, u=u[..., 0], v=u[..., 1], unit="m")
             for u, gx, gy, _ in clean]
-    for vectorize in (True, False):
-        prep = inverse.prepare(avgs, [c[0] for c in conditions],
-                               field=[c[1] for c in conditions],
-                               frequencies=[c[2] for c in conditions], viscosity=ETA, free=FREE,
-                               initial={"height": [c[3] for c in conditions]},
-                               vectorize=vectorize)
-        assert prep.model.n_segments == (16, 12, 16)
-        values = prep.problem.transform.to_value(prep.problem.theta_fixed)
-        u, ok, lag = fitmod.model_outputs(values, prep.problem, prep.model)
-        assert np.all(np.asarray(ok))
-        for i, (u_i, *_, lag_i) in enumerate(clean):
-            scale = np.abs(u_i).max()
-            assert np.max(np.abs(np.asarray(u[i]) - u_i.reshape(-1, 2))) < 1e-9 * scale, i
-            assert float(lag[i]) == pytest.approx(lag_i, abs=1e-9)
+    prep = inverse.prepare(avgs, [c[0] for c in conditions], field=[c[1] for c in conditions],
+                           frequencies=[c[2] for c in conditions], viscosity=ETA, free=FREE,
+                           initial={"height": [c[3] for c in conditions]}, vectorize=vectorize)
+    assert prep.model.n_segments == (16, 12, 16)
+    values = prep.problem.transform.to_value(prep.problem.theta_fixed)
+    u, ok, lag = fitmod.model_outputs(values, prep.problem, prep.model)
+    assert np.all(np.asarray(ok))
+    for i, (u_i, *_, lag_i) in enumerate(clean):
+        scale = np.abs(u_i).max()
+        assert np.max(np.abs(np.asarray(u[i]) - u_i.reshape(-1, 2))) < 1e-9 * scale, i
+        assert float(lag[i]) == pytest.approx(lag_i, abs=1e-9)
 
 
 def _flat_field(length, value=1e-6):
