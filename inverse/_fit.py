@@ -513,7 +513,7 @@ def fit(avgs, fil, field=3.44e-3, frequencies=(1.0,), viscosity=1e-3, *, free=DE
         confidence: float = 0.95, profile=None, vectorize: bool = True,
         height_lines=(-0.25, 0.25), identifiability_threshold: float = 1.0,
         undetermined: str = "hold", profile_span: float = 6.0,
-        profile_points: int = 13) -> FitResult:
+        profile_step: float = 1.5) -> FitResult:
     """Fit per-frequency heights and shared bending modulus and magnetisation to averaged fields.
 
     **Arguments:**
@@ -577,12 +577,14 @@ def fit(avgs, fil, field=3.44e-3, frequencies=(1.0,), viscosity=1e-3, *, free=DE
       as not determined (in the dimensionless fit coordinates).
     - `undetermined`: ``"hold"``: a component that dominates a direction without information
       (``result.determined[name]`` False) is held while the others are re-fitted, at the point
-      of its profile likelihood (`profile_points` values over +-`profile_span` in its fit
-      coordinate, e.g. ln A, around the initial value) with the smallest chi-square; its
-      standard error is then inf and ``result.profile_ci`` gives its (possibly one-sided)
-      profile-likelihood interval. The covariance of the others adds the spread of their
-      re-fitted values over that interval (they are not known better than the held one
-      allows). ``"report"``: only say so (the earlier behaviour).
+      of its profile likelihood with the smallest chi-square; its standard error is then inf
+      and ``result.profile_ci`` gives its (possibly one-sided) profile-likelihood interval. The
+      profile is walked from where the unconstrained fit ended in steps of `profile_step` in
+      the fit coordinate (e.g. ln A), at most `profile_span` from the initial value, each side
+      stopping one step past the interval's end, which one more fit then refines (typically
+      5-9 fits). The others' intervals and standard errors are marginal over the held one's
+      interval (the union of their conditional intervals along it), not conditional on the
+      held value. ``"report"``: only say so (the earlier behaviour).
 
     **Returns:** a :class:`FitResult`. A failed inner solve never aborts the fit: the trial step
     is rejected; if the model cannot be evaluated at the initial values the result says so
@@ -608,12 +610,13 @@ def fit(avgs, fil, field=3.44e-3, frequencies=(1.0,), viscosity=1e-3, *, free=DE
     weak = weak_components(result.identifiability) if int(out.code) != 3 else []
     scale = _profile_scale(result, weak)
     if undetermined == "hold" and weak:
-        problem, out, profile_ci, profiles, spread = _hold_weak(
-            out, prep, weak, float(profile_span), int(profile_points), confidence,
+        problem, out, profile_ci, profiles, ridge, n_fits = _hold_weak(
+            out, prep, weak, float(profile_span), float(profile_step), confidence,
             absolute_sigma, scale)
         result = _assemble(out, problem, *args, identifiability=result.identifiability,
-                           held=weak, profile_ci=profile_ci, spread=spread, **common)
+                           held=weak, profile_ci=profile_ci, ridge=ridge, **common)
         result = _replace(result, profiles=profiles)
+        result.context["profile_fits"] = n_fits
     result.context["profile_scale"] = scale
     if profile is not None:
         kwargs = {"name": profile} if isinstance(profile, str) else dict(profile)
@@ -663,28 +666,113 @@ def _objective(residuals, options) -> float:
     return float(np.sum(np.asarray(_lsq.rho(r**2, options.loss, options.f_scale))))
 
 
+def _held_fit(problem, model, options, full_j, t, starts):
+    """Fit with full component ``full_j`` held at ``t`` (fit coordinate).
+
+    Tries ``starts`` (free coordinates) in turn while the model cannot be evaluated at the start
+    (code 3: e.g. a start past step-out once the held value changed), so one bad warm start does
+    not lose the point.
+
+    **Returns:** ``(outcome, problem with the component held, fits run)``.
+    """
+    fixed = jnp.asarray(problem.theta_fixed).at[full_j].set(t)
+    hold = jnp.asarray(problem.hold).at[full_j].set(True)
+    prob = eqx.tree_at(lambda p: (p.theta_fixed, p.hold), problem, (fixed, hold))
+    out, tried = None, []
+    for start in starts:
+        start = np.asarray(start, dtype=float)
+        if any(np.array_equal(start, s) for s in tried):
+            continue
+        tried.append(start)
+        out = fit_core(jnp.asarray(start), prob, model, options)
+        if int(out.code) != 3:
+            break
+    return out, prob, len(tried)
+
+
 def _scan(problem, model, options, theta_start, full_j, thetas, centre):
     """Fits with component ``full_j`` held at each of ``thetas`` (fit coordinates), walking
-    outward from ``centre`` on each side, each warm-started from the previous converged one.
+    outward from ``centre`` on each side, each warm-started from the previous converged one
+    (``theta_start`` where there is none or the model fails there).
 
     **Returns:** ``(outs, objective (n,), converged (n,))``."""
     thetas = np.asarray(thetas, dtype=float)
     outs = [None] * len(thetas)
     chi2 = np.full(len(thetas), np.nan)
     conv = np.zeros(len(thetas), dtype=bool)
-    hold = jnp.asarray(problem.hold).at[full_j].set(True)
     for side in (thetas >= centre, thetas < centre):
         start = np.asarray(theta_start)
         for idx in np.flatnonzero(side)[np.argsort(np.abs(thetas[side] - centre))]:
-            fixed = jnp.asarray(problem.theta_fixed).at[full_j].set(thetas[idx])
-            prob = eqx.tree_at(lambda p: (p.theta_fixed, p.hold), problem, (fixed, hold))
-            out = fit_core(jnp.asarray(start), prob, model, options)
+            out, prob, _ = _held_fit(problem, model, options, full_j, thetas[idx],
+                                     [start, theta_start])
             outs[idx] = (out, prob)
-            chi2[idx] = _objective(out.residuals, options)
+            chi2[idx] = _objective(out.residuals, options) if int(out.code) != 3 else np.nan
             conv[idx] = bool(out.success)
             if conv[idx]:
                 start = np.asarray(out.theta)
     return outs, chi2, conv
+
+
+def _walk_profile(problem, model, options, theta_start, full_j, start, limits, step, chi2_stop,
+                  slope, fallback):
+    """Profile of full component ``full_j`` by held fits walking outward from ``start`` (fit
+    coordinate, where the unconstrained fit ended) in steps of ``step`` on each side, until the
+    objective exceeds its running minimum by ``chi2_stop`` (that point is kept: it brackets the
+    crossing) or the side reaches ``limits``.
+
+    The others move along the ridge of the weak direction, and left behind they can put the
+    model past step-out. So each fit starts from the ridge's prediction: the linear
+    extrapolation of the two previous fits on its side, else ``slope`` (the others' shift per
+    unit of the held coordinate, from the unconstrained fit's Jacobian) from the previous one;
+    then the previous one itself, ``theta_start`` and ``fallback``. Where the model cannot be
+    evaluated from any of them the step is halved (down to ``step / 8``) before the side ends.
+
+    **Returns:** ``(points, n_fits)``; points ``{t: (outcome, problem, objective)}``, objective
+    NaN where the model could not be evaluated.
+    """
+    points, n_fits = {}, 0
+
+    def add(t, starts):
+        nonlocal n_fits
+        out, prob, n = _held_fit(problem, model, options, full_j, t, starts)
+        n_fits += n
+        chi2 = _objective(out.residuals, options) if int(out.code) != 3 else np.nan
+        points[float(t)] = (out, prob, chi2)
+        return out, chi2
+
+    add(start, [theta_start, fallback])
+    for sign, limit in ((1.0, limits[1]), (-1.0, limits[0])):
+        path = [(start, np.asarray(points[float(start)][0].theta))]
+        t, h = start, step
+        while sign * (limit - t) > 1e-9 * step:
+            t_next = limit if sign * (limit - t) < 1.5 * h else t + sign * h
+            (t1, x1) = path[-1]
+            if len(path) >= 2:
+                t0, x0 = path[-2]
+                predicted = x1 + (x1 - x0) * (t_next - t1) / (t1 - t0)
+            else:
+                predicted = x1 + slope * (t_next - t1)
+            out, chi2 = add(t_next, [predicted, x1, theta_start, fallback])
+            if not np.isfinite(chi2):
+                if h > step / 8:
+                    del points[float(t_next)]
+                    h /= 2
+                    continue
+                break  # the model does not exist there (e.g. past step-out): the side ends
+            if bool(out.success):
+                path.append((t_next, np.asarray(out.theta)))
+            chi2_min = np.nanmin([p[2] for p in points.values()])
+            if chi2 - chi2_min > chi2_stop:
+                break
+            t = t_next
+    return points, n_fits
+
+
+def _signed_root_cross(delta_in, delta_out, q):
+    """Fraction of the way from an inside point to an outside one where the profile crosses
+    ``q``: linear in sqrt(delta), exact for a quadratic profile."""
+    r_in, r_out = np.sqrt(max(delta_in, 0.0)), np.sqrt(max(delta_out, 0.0))
+    return float(np.clip((np.sqrt(q) - r_in) / (r_out - r_in), 0.0, 1.0))
 
 
 def _profile_scale(result, weak) -> float:
@@ -702,12 +790,19 @@ def _profile_scale(result, weak) -> float:
     return float(np.median((se_ind[keep] / se[keep]) ** 2)) if keep.any() else 1.0
 
 
-def _hold_weak(out, prep: Prepared, weak, span, n_points, confidence, absolute_sigma, scale):
+def _hold_weak(out, prep: Prepared, weak, span, step, confidence, absolute_sigma, scale):
     """Hold the undetermined components, each at the best point of its profile likelihood.
 
-    **Returns:** ``(problem, outcome, profile_ci, profiles)``: the problem with them held, the
-    fit of the others there, per held component ``(lower, upper)`` (SI, None on an open side)
-    and its :class:`ProfileLikelihood`.
+    Each profile is walked (:func:`_walk_profile`) from where the unconstrained fit ended,
+    within +-`span` of the initial value (fit coordinates, e.g. ln A), in steps of `step`,
+    stopping a side one point past the confidence threshold; the crossing on each closed side
+    is then refined by one more fit at its signed-root interpolate.
+
+    **Returns:** ``(problem, outcome, profile_ci, profiles, ridge, n_fits)``: the problem with
+    them held, the fit of the others there, per held component ``(lower, upper)`` (SI, None on
+    an open side) and its :class:`ProfileLikelihood`, the ridge ``(delta (n,), values (n, p))``:
+    the re-fitted free values (SI) at the profile points inside the interval and at its ends,
+    for the others' marginal uncertainty (:func:`_marginal`), and the number of fits run.
     """
     problem, model, options = prep.problem, prep.model, prep.options
     free_index = np.asarray(model.free_index, dtype=int)
@@ -715,54 +810,108 @@ def _hold_weak(out, prep: Prepared, weak, span, n_points, confidence, absolute_s
     tr = problem.transform
     n_data = int(np.asarray(problem.mask).sum())
     q = float(sps.chi2.ppf(confidence, 1))
+    dof = max(n_data - (len(free_index) - len(weak)), 1)
+
+    def residual_variance(outcome):
+        if absolute_sigma:
+            return 1.0
+        r_all = np.asarray(outcome.residuals)
+        z = r_all[:len(r_all) - prep.spec.size] ** 2
+        return max(float(np.sum(np.asarray(_lsq.rho_prime(z, options.loss, options.f_scale))
+                                * z)) / dof, 1e-300)
+
+    def free_values(outcome, prob):
+        return np.asarray(tr.to_value(full_theta(outcome.theta, prob, model)))[free_index]
+
+    # The walk starts where the unconstrained fit ended (on the weak direction's ridge: holding
+    # the weak component anywhere else with the others left there can put the start past
+    # step-out), within +-span of the initial values.
     theta = np.asarray(out.theta).copy()
-    theta[weak] = 0.0
+    initial = np.asarray(problem.theta_fixed)[free_index]
+    limits = {j: (initial[j] - span, initial[j] + span) for j in weak}
+    starts = {j: float(np.clip(theta[j], *limits[j])) for j in weak}
+    fixed = jnp.asarray(problem.theta_fixed).at[free_index[weak]].set(
+        jnp.asarray([starts[j] for j in weak]))
     hold = jnp.asarray(problem.hold).at[free_index[weak]].set(True)
-    problem = eqx.tree_at(lambda p: p.hold, problem, hold)
-    grid = np.linspace(-span, span, max(int(n_points), 3))
-    grid = np.unique(np.concatenate([grid, [0.0]]))
+    problem = eqx.tree_at(lambda p: (p.theta_fixed, p.hold), problem, (fixed, hold))
+    chi2_stop = q * residual_variance(out) / scale
+    jac = np.asarray(out.jacobian)
     best, profile_ci, profiles = None, {}, {}
-    spread = np.zeros((len(free_index), len(free_index)))
+    ridge_delta, ridge_values, n_fits = [], [], 0
     for j in weak:
         full_j = int(free_index[j])
-        centre = float(np.asarray(problem.theta_fixed)[full_j])
-        outs, chi2, conv = _scan(problem, model, options, theta, full_j, centre + grid, centre)
-        ok = conv & np.isfinite(chi2)
-        if not ok.any():
-            ok = np.isfinite(chi2)
-        k_best = int(np.flatnonzero(ok)[np.argmin(chi2[ok])]) if ok.any() else 0
-        best, problem = outs[k_best]
+        # the others' shift along the ridge per unit of the held coordinate (regression of
+        # their columns on its column of the unconstrained fit's Jacobian)
+        others = [k for k in range(len(free_index)) if k not in weak]
+        slope = np.zeros(len(free_index))
+        if others:
+            slope[others] = -np.linalg.lstsq(jac[:, others], jac[:, j], rcond=None)[0]
+        points, n = _walk_profile(problem, model, options, theta, full_j, starts[j], limits[j],
+                                  step, chi2_stop, slope, np.asarray(prep.theta0))
+        n_fits += n
+
+        def table():
+            ts = np.asarray(sorted(points))
+            chi2 = np.asarray([points[t][2] for t in ts])
+            conv = np.asarray([bool(points[t][0].success) for t in ts])
+            ok = conv & np.isfinite(chi2)
+            if not ok.any():
+                ok = np.isfinite(chi2)
+            k_best = int(np.flatnonzero(ok)[np.argmin(chi2[ok])]) if ok.any() else 0
+            s2 = residual_variance(points[ts[k_best]][0])
+            delta = np.where(ok, scale * (chi2 - np.nanmin(np.where(ok, chi2, np.nan))) / s2,
+                             np.nan)
+            return ts, chi2, conv, ok, k_best, delta
+
+        def brackets(ts, ok, k_best, delta):
+            """(inside, outside) index pairs where the profile first crosses q on each side."""
+            pairs = []
+            for order in (np.arange(k_best, len(ts)), np.arange(k_best, -1, -1)):
+                order = [k for k in order if ok[k]]
+                for k_in, k_out in zip(order[:-1], order[1:]):
+                    if delta[k_in] <= q < delta[k_out]:
+                        pairs.append((k_in, k_out))
+                        break
+            return pairs
+
+        ts, chi2, conv, ok, k_best, delta = table()
+        for k_in, k_out in brackets(ts, ok, k_best, delta):  # refine each crossing: one fit
+            t_c = ts[k_in] + _signed_root_cross(delta[k_in], delta[k_out], q) * (
+                ts[k_out] - ts[k_in])
+            if min(abs(t_c - ts[k_in]), abs(t_c - ts[k_out])) > 0.05 * step:
+                o, prob, n = _held_fit(problem, model, options, full_j, t_c,
+                                       [points[ts[k_in]][0].theta, theta])
+                n_fits += n
+                points[float(t_c)] = (o, prob, _objective(o.residuals, options)
+                                      if int(o.code) != 3 else np.nan)
+        ts, chi2, conv, ok, k_best, delta = table()
+        best, problem = points[ts[k_best]][:2]
         theta = np.asarray(best.theta)
-        r_all = np.asarray(best.residuals)
-        z = r_all[:len(r_all) - prep.spec.size] ** 2
-        dof = max(n_data - (len(free_index) - len(weak)), 1)
-        s2 = 1.0 if absolute_sigma else max(
-            float(np.sum(np.asarray(_lsq.rho_prime(z, options.loss, options.f_scale)) * z)) / dof,
-            1e-300)
-        delta = np.where(ok, scale * (chi2 - np.nanmin(chi2[ok])) / s2, np.nan)
-        ends = crossings(centre + grid, delta, q, centre + grid[k_best])
+        ends = crossings(ts, delta, q, ts[k_best])
         ends = [float(tr.to_value(jnp.asarray(problem.theta_fixed).at[full_j].set(t))[full_j])
                 if np.isfinite(t) else None for t in ends]
         if tr.kind[full_j] == KIND_UPPER:  # a decreasing map: the ends swap
             ends = ends[::-1]
         profile_ci[names[j]] = tuple(ends)
         # Where the held component may lie (inside its profile interval) the others take other
-        # values: that spread is part of their uncertainty, not only the conditional covariance.
-        inside = [k for k in np.flatnonzero(ok & (delta <= q))]
-        if len(inside) >= 2:
-            est = np.stack([np.asarray(tr.to_value(full_theta(outs[k][0].theta, outs[k][1],
-                                                              model)))[free_index]
-                            for k in inside])
-            spread += np.cov(est.T, ddof=0)
-        values = np.asarray([float(tr.to_value(jnp.asarray(problem.theta_fixed).at[full_j].set(t))
-                                   [full_j]) for t in centre + grid])
+        # values: the re-fitted ones there, and at the interval's ends (interpolated), bound
+        # their marginal uncertainty.
+        values = {k: free_values(*points[ts[k]][:2]) for k in np.flatnonzero(ok)}
+        for k in np.flatnonzero(ok & (delta <= q)):
+            ridge_delta.append(float(delta[k]))
+            ridge_values.append(values[k])
+        for k_in, k_out in brackets(ts, ok, k_best, delta):
+            f = _signed_root_cross(delta[k_in], delta[k_out], q)
+            ridge_delta.append(q)
+            ridge_values.append(values[k_in] + f * (values[k_out] - values[k_in]))
+        held_values = np.asarray([float(tr.to_value(jnp.asarray(problem.theta_fixed)
+                                                     .at[full_j].set(t))[full_j]) for t in ts])
         profiles[names[j]] = ProfileLikelihood(
-            names[j], values, chi2, delta, conv, q,
+            names[j], held_values, chi2, delta, conv, q,
             tuple(-np.inf if e is None and i == 0 else np.inf if e is None else e
                   for i, e in enumerate(ends)), confidence)
-    spread[np.asarray(weak)] = 0.0
-    spread[:, np.asarray(weak)] = 0.0
-    return problem, best, profile_ci, profiles, spread
+    ridge = (np.asarray(ridge_delta), np.asarray(ridge_values))
+    return problem, best, profile_ci, profiles, ridge, n_fits
 
 
 def _replace(result, **changes):
@@ -801,19 +950,46 @@ def _frames_meat(jac, n_fields, datas, frames):
     return meat, record
 
 
-def _with_spread(st, spread, bounds, confidence):
-    """Statistics whose covariance includes the spread of the estimates over the held
-    components' profile intervals (SI); symmetric intervals for the components it widens."""
-    cov = np.where(np.isfinite(st.covariance), st.covariance, 0.0) + spread
+def _marginal(st, ridge, held, bounds, confidence):
+    """Statistics of the others when components are held: their marginal uncertainty over the
+    held ones' profile intervals, not the one conditional on the held values.
+
+    Each other component's interval is the union over the ridge points (the profile points
+    inside the interval and its ends) of its conditional interval shrunk to the profile's
+    budget, ``value_k -+ sqrt(q - delta_k) se``: for a profile quadratic in that component
+    given the held ones this is its own profile-likelihood interval. Its standard error is the
+    larger half-width over ``sqrt(q)`` (so that ``estimate +- 2 SE`` contains the interval),
+    and the covariance adds the ridge's spread scaled to those standard errors (it keeps the
+    spread's correlations: the others move together along the ridge).
+    """
+    deltas, values = ridge
+    q = float(sps.chi2.ppf(confidence, 1))
+    se_c = np.asarray(st.stderr, dtype=float)
+    free = np.ones(len(se_c), dtype=bool)
+    free[list(held)] = False
+    free &= np.isfinite(se_c)
+    if len(deltas) < 2 or not free.any():
+        return st
+    half = np.sqrt(np.clip(q - deltas, 0.0, None))[:, None] * np.where(free, se_c, 0.0)[None]
+    est = np.asarray(st.estimate, dtype=float)
+    lo = np.minimum(np.min(values - half, axis=0), est - np.sqrt(q) * se_c)
+    hi = np.maximum(np.max(values + half, axis=0), est + np.sqrt(q) * se_c)
+    se = np.where(free, np.maximum(hi - est, est - lo) / np.sqrt(q), se_c)
+    widened = free & (se > se_c * (1 + 1e-9))
+    spread = np.cov(values.T, ddof=0).reshape(len(se), len(se))
+    cov_c = np.where(np.isfinite(st.covariance), st.covariance, 0.0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        gain = np.where(widened & (np.diag(spread) > 0),
+                        np.sqrt(np.clip(se**2 - np.diag(cov_c), 0.0, None) / np.diag(spread)),
+                        0.0)
+    cov = cov_c + gain[:, None] * spread * gain[None]
     cov = np.where(np.isfinite(st.covariance), cov, st.covariance)
-    se = np.sqrt(np.abs(np.diag(cov)))
-    widened = np.diag(spread) > 0
-    q = sps.t.ppf(0.5 + confidence / 2.0, st.dof) if st.dof > 0 else np.inf
-    lo = np.where(widened, np.maximum(st.estimate - q * se, bounds[0]), st.ci_lower)
-    hi = np.where(widened, np.minimum(st.estimate + q * se, bounds[1]), st.ci_upper)
+    se = np.where(free, np.sqrt(np.abs(np.diag(cov))), se_c)
+    lo = np.where(widened, np.maximum(lo, bounds[0]), st.ci_lower)
+    hi = np.where(widened, np.minimum(hi, bounds[1]), st.ci_upper)
     with np.errstate(divide="ignore", invalid="ignore"):
         corr = cov / np.sqrt(np.outer(np.diag(cov), np.diag(cov)))
-        t = st.estimate / se
+        t = est / se
     pval = 2.0 * sps.t.sf(np.abs(t), st.dof) if st.dof > 0 else np.full(len(se), np.nan)
     return dataclasses.replace(st, stderr=se, covariance=cov, correlation=corr, t_value=t,
                                p_value=pval, ci_lower=lo, ci_upper=hi)
@@ -834,7 +1010,7 @@ def _determined(spec, weak):
 
 def _assemble(out, problem, model, options, spec, datas, fields, freqs, absolute_sigma,
               confidence, threshold, notes, *, frames=None, priors=None, identifiability=None,
-              held=(), profile_ci=None, spread=None):
+              held=(), profile_ci=None, ridge=None):
     r, jac = out.residuals, out.jacobian
     meat, frame_record = (None, None) if frames is None else _frames_meat(
         jac, model.n_fields, datas, frames)
@@ -869,8 +1045,8 @@ def _assemble(out, problem, model, options, spec, datas, fields, freqs, absolute
     ident = st.identifiability if identifiability is None else identifiability
     profile_ci = dict(profile_ci or {})
     ci_lower, ci_upper = np.array(st.ci_lower), np.array(st.ci_upper)
-    if spread is not None and np.any(spread):
-        st = _with_spread(st, spread, (lower, upper), confidence)
+    if ridge is not None and held:
+        st = _marginal(st, ridge, held, (lower, upper), confidence)
         ci_lower, ci_upper = np.array(st.ci_lower), np.array(st.ci_upper)
     for j in held:  # a held component: its interval is that of its profile likelihood
         lo_j, hi_j = profile_ci.get(comp_names[j], (None, None))

@@ -203,21 +203,27 @@ def statistics(jacobian, residuals, theta, transform_of, names, labels, bounds, 
 def crossings(x, delta, q, x_hat):
     """Where a profile ``delta(x)`` first rises above ``q`` on each side of ``x_hat``.
 
-    Linear interpolation between the bracketing grid points; -inf / +inf when the profile stays
+    Linear interpolation of the signed root ``sqrt(delta)`` between the bracketing grid points
+    (exact for a quadratic profile, so a coarse grid serves); -inf / +inf when the profile stays
     below ``q`` to the end of the grid on that side.
     """
     x, delta = np.asarray(x, dtype=float), np.asarray(delta, dtype=float)
     order = np.argsort(x)
     x, delta = x[order], delta[order]
     ok = np.isfinite(delta) & np.isfinite(x)
-    x, delta = x[ok], delta[ok]
+    x, root = x[ok], np.sqrt(np.clip(delta[ok], 0.0, None))
+    r_q = np.sqrt(q)
+
+    def between(i_in, i_out):
+        return x[i_in] + (r_q - root[i_in]) * (x[i_out] - x[i_in]) / (root[i_out] - root[i_in])
+
     lo, hi = -np.inf, np.inf
     for i in np.flatnonzero(x <= x_hat)[::-1]:
-        if i > 0 and delta[i] <= q < delta[i - 1]:
-            lo = x[i - 1] + (q - delta[i - 1]) * (x[i] - x[i - 1]) / (delta[i] - delta[i - 1])
+        if i > 0 and root[i] <= r_q < root[i - 1]:
+            lo = between(i, i - 1)
             break
     for i in np.flatnonzero(x >= x_hat):
-        if i + 1 < len(x) and delta[i] <= q < delta[i + 1]:
-            hi = x[i] + (q - delta[i]) * (x[i + 1] - x[i]) / (delta[i + 1] - delta[i])
+        if i + 1 < len(x) and root[i] <= r_q < root[i + 1]:
+            hi = between(i, i + 1)
             break
     return (float(lo), float(hi))

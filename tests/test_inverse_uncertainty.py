@@ -157,24 +157,38 @@ def _noisy(seed):
     return _frames(3.0, 500 + seed, 0.05)
 
 
-@pytest.mark.xfail(strict=False, reason=(
-    "known defect, issue 14 open: with A held, h and M keep standard errors conditional on A, "
-    "and the profile interval of A can exclude the truth (seed 0: A < 6e-24 J m against a true "
-    "2.7e-21, M +8.6 % with an SE of 2 %); seed 1 holds it (A < 1.6e-20)"))
+def _within_2se(res):
+    """Whether h and M lie within 2 (marginal) SE of the truth."""
+    return [abs(np.ravel(res.params[n])[0] - t) <= 2 * np.ravel(res.stderr[n])[0]
+            for n, t in (("height", HEIGHTS[3.0]), ("magnetization", M_TRUE))]
+
+
 def test_undetermined_bending_modulus_is_held_and_bounded():
-    n_seeds, inside = 1, []  # 20 seeds in test_undetermined_profile_interval_over_seeds (slow)
-    for seed in range(n_seeds):
-        avg, frames = _noisy(seed)
-        res = _fit(avg, 3.0, frames=[frames])
-        assert res.determined["bending_modulus"] is False
-        assert bool(res.determined["height"][0]) and res.determined["magnetization"]
-        assert res.converged, res.message
-        assert "not determined" in res.message
-        assert np.isinf(res.stderr["bending_modulus"])
-        lo, hi = res.profile_ci["bending_modulus"]
-        inside.append((lo is None or lo <= A_TRUE) and (hi is None or A_TRUE <= hi))
-        assert "profile likelihood" in str(res)
-    assert all(inside)
+    """Seed 0: the fit ends on the ridge of A and M (A 6.5x, M 0.39x the truth, next to where
+    the steady state stops existing); the profile walked from there along the ridge brackets
+    the true A on both sides, and M's marginal interval over it reaches the truth."""
+    avg, frames = _noisy(0)
+    res = _fit(avg, 3.0, frames=[frames])
+    assert res.determined["bending_modulus"] is False
+    assert bool(res.determined["height"][0]) and res.determined["magnetization"]
+    assert res.converged, res.message
+    assert "not determined" in res.message
+    assert np.isinf(res.stderr["bending_modulus"])
+    lo, hi = res.profile_ci["bending_modulus"]
+    assert (lo is None or lo <= A_TRUE) and (hi is None or A_TRUE <= hi)
+    pr = res.profiles["bending_modulus"]
+    assert np.all(pr.converged)  # every profile fit reached its optimum (none stuck)
+    assert np.nanmin(pr.delta) == 0.0 and np.nanmax(pr.delta) > pr.threshold
+    # cheap: the walk stops a side one step past the threshold (the fixed grid took 13 fits)
+    assert res.context["profile_fits"] <= 10
+    assert all(_within_2se(res))
+    # M's marginal SE covers its travel along the ridge, far beyond the conditional one
+    k = res.names.index("magnetization")
+    se_m = res.stderr["magnetization"]
+    assert se_m > 5 * res.frame_correlation["stderr_independent"][k]
+    lo_m, hi_m = res.ci["magnetization"]
+    assert lo_m <= res.params["magnetization"] <= hi_m and lo_m <= M_TRUE <= hi_m
+    assert "profile likelihood" in str(res)
 
 
 def test_prior_on_the_bending_modulus():
@@ -284,9 +298,8 @@ def test_point_level_calibration_many_seeds():
 
 @pytest.mark.slow
 def test_undetermined_profile_interval_over_seeds():
-    """The true A lies in the profile interval in >= 90 % of 20 seeds, and h and M within 2 SE
-    (NOT yet passing when last run: with A held, M came out 8.6 % high with an SE of 2 %, i.e.
-    the spread over A's profile interval did not widen M's SE as intended; see the README)."""
+    """The true A lies in the profile interval in >= 90 % of 20 seeds, and h and M within 2
+    (marginal) SE in >= 85 % of the seeds where A is held."""
     inside, h_m_ok = [], []
     for seed in range(20):
         avg, frames = _noisy(100 + seed)
@@ -295,13 +308,16 @@ def test_undetermined_profile_interval_over_seeds():
         if res.determined["bending_modulus"]:
             est, se = res.params["bending_modulus"], res.stderr["bending_modulus"]
             inside.append(abs(est - A_TRUE) <= 2 * se)
+            print(f"\nseed {seed}: A determined, z {(est - A_TRUE) / se:+.2f}")
             continue
         lo, hi = res.profile_ci["bending_modulus"]
         inside.append((lo is None or lo <= A_TRUE) and (hi is None or A_TRUE <= hi))
-        for name, truth in (("height", HEIGHTS[3.0]), ("magnetization", M_TRUE)):
-            est, se = np.ravel(res.params[name])[0], np.ravel(res.stderr[name])[0]
-            h_m_ok.append(abs(est - truth) <= 2 * se)
+        h_m_ok.extend(_within_2se(res))
+        z = [(np.ravel(res.params[n])[0] - t) / np.ravel(res.stderr[n])[0]
+             for n, t in (("height", HEIGHTS[3.0]), ("magnetization", M_TRUE))]
+        print(f"\nseed {seed}: A in [{lo}, {hi}] ({'in' if inside[-1] else 'OUT'}), z h "
+              f"{z[0]:+.2f}, z M {z[1]:+.2f}, {res.context['profile_fits']} profile fits")
     print(f"\ntrue A inside the interval in {np.mean(inside):.2f} of {len(inside)} seeds; "
-          f"h, M within 2 SE in {np.mean(h_m_ok):.2f}")
+          f"h, M within 2 SE in {np.mean(h_m_ok):.2f} of {len(h_m_ok)}")
     assert np.mean(inside) >= 0.9
     assert np.mean(h_m_ok) >= 0.85
