@@ -725,7 +725,10 @@ def _walk_profile(problem, model, options, theta_start, full_j, start, limits, s
     extrapolation of the two previous fits on its side, else ``slope`` (the others' shift per
     unit of the held coordinate, from the unconstrained fit's Jacobian) from the previous one;
     then the previous one itself, ``theta_start`` and ``fallback``. Where the model cannot be
-    evaluated from any of them the step is halved (down to ``step / 8``) before the side ends.
+    evaluated from any of them the step is halved (down to ``step / 8``) before the side ends;
+    where the objective rose by less than a quarter of ``chi2_stop`` over a step (a flat, open
+    side) the next step is doubled (up to ``2 step``): a crossing it overshoots is still
+    bracketed, and refined by the caller.
 
     **Returns:** ``(points, n_fits)``; points ``{t: (outcome, problem, objective)}``, objective
     NaN where the model could not be evaluated.
@@ -759,11 +762,14 @@ def _walk_profile(problem, model, options, theta_start, full_j, start, limits, s
                     h /= 2
                     continue
                 break  # the model does not exist there (e.g. past step-out): the side ends
+            chi2_prev = points[float(t)][2]
             if bool(out.success):
                 path.append((t_next, np.asarray(out.theta)))
             chi2_min = np.nanmin([p[2] for p in points.values()])
             if chi2 - chi2_min > chi2_stop:
                 break
+            if chi2 - chi2_prev < chi2_stop / 4:  # a flat stretch (an open side): longer steps
+                h = min(2 * h, 2 * step)
             t = t_next
     return points, n_fits
 
