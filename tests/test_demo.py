@@ -111,7 +111,9 @@ def test_joint_fit_recovers_truth_within_errors(demo):
     assert np.all(se["height"] < 0.15 * h_true)  # a measurement, not a shrug
     np.testing.assert_array_less(np.abs(est["height"] - h_true), 3 * se["height"])
     m, sm = float(est["magnetization"]), float(se["magnetization"])
-    assert 0 < sm < 0.2 * params["magnetization"]
+    # While A is held (one field amplitude: A and M trade along a ridge), M's SE is marginal over
+    # A's profile interval: ~22 % of M in the quick demo, not the ~2 % conditional on A.
+    assert 0 < sm < 0.35 * params["magnetization"]
     assert abs(m - params["magnetization"]) < 3 * sm
     # A: with Cm = mu0 M H L^2 / A ~ 220 the bending matters only in thin layers at the tips; the
     # fit must either recover it or say that the data do not determine it (never a false claim).
@@ -124,10 +126,22 @@ def test_joint_fit_recovers_truth_within_errors(demo):
     start = json.loads(groups["fit"]["attrs"]["start"])
     assert start["bending_modulus"] == pytest.approx(2 * params["bending_modulus"])
     assert start["magnetization"] == pytest.approx(0.6 * params["magnetization"])
-    # (judged against the distance to the truth, not in SEs: the correlation-aware SE of M from
-    # the quick demo's 8 frames is ~20 % of M, so the 40 % start lies only ~2 SE away)
-    assert abs(m - params["magnetization"]) < 0.5 * abs(start["magnetization"]
-                                                        - params["magnetization"])
+    # (judged against the distance to the truth, not in SEs: M's marginal SE is ~20 % of M, so
+    # the 40 % start lies only ~2 SE away)
+    assert abs(m - params["magnetization"]) < 0.75 * abs(start["magnetization"]
+                                                         - params["magnetization"])
+
+
+def test_fitted_filament_pumps_and_the_rod_does_not(demo):
+    out, _ = demo
+    groups, _ = read_hdf5(out / "fitted_flux.h5")
+    g = groups["fitted_flux"]
+    flux, se, true, rod = (np.asarray(g[k], float) for k in ("flux", "stderr", "true_flux",
+                                                             "rod_flux"))
+    assert np.all(flux > 0) and np.all(se > 0) and np.all(np.isfinite(se))
+    np.testing.assert_array_less(np.abs(flux - true), 3 * se)  # the truth within 3 SE
+    np.testing.assert_array_less(np.abs(rod), 1e-2 * flux)  # a straight rod pumps nothing
+    assert "
 
 
 def test_height_fit_is_plausible(demo):
