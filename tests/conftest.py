@@ -12,6 +12,20 @@ jax.config.update("jax_enable_x64", True)
 import pytest  # noqa: E402
 
 
+# The files that take longest (their tests' sum, measured with --durations), longest first. The
+# suite runs on two pytest-xdist workers, a whole file each (pyproject.toml); starting the long
+# files first lets the two finish together instead of one waiting on a long file left to the end.
+LONGEST_FIRST = ("test_inverse_fit.py", "test_notebooks.py", "test_demo.py", "test_flow.py",
+                 "test_inverse_window.py", "test_batch_fit.py", "test_inverse_conditions.py",
+                 "test_inverse_uncertainty.py", "test_cli.py", "test_mixing.py",
+                 "test_sharding.py", "test_dynamics.py")
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: k for k, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: order kept within
+
+
 @pytest.fixture(autouse=True, scope="module")
 def _free_compiled_code():
     """Drop JAX's compiled executables after each test module.

@@ -141,7 +141,7 @@ def test_fitted_filament_pumps_and_the_rod_does_not(demo):
     assert np.all(flux > 0) and np.all(se > 0) and np.all(np.isfinite(se))
     np.testing.assert_array_less(np.abs(flux - true), 3 * se)  # the truth within 3 SE
     np.testing.assert_array_less(np.abs(rod), 1e-2 * flux)  # a straight rod pumps nothing
-    assert "
+    assert "## Pumping" in (out / "summary.md").read_text()
 
 
 def test_height_fit_is_plausible(demo):

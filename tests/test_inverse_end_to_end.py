@@ -13,6 +13,7 @@ must recover the truth within two standard errors.
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 import inverse
 import jaxfil
@@ -43,6 +44,9 @@ def _chunked(state):
     return velocity
 
 
+# ~2 min (rendering, multi-pass PIV of 12 pairs, a joint fit): under `slow` for the suite's time;
+# tests/test_demo.py checks the same chain, images -> PIV -> average -> fit, against the truth.
+@pytest.mark.slow
 def test_images_to_parameters():
     fil = jaxfil.Filament(L, RADIUS, A_TRUE, M_TRUE, n_segments=20)
     state = jaxfil.steady_state(fil, FIELD, FREQUENCY, H_TRUE, ETA)
