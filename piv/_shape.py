@@ -23,15 +23,23 @@ class CorotatingShape:
         Mean (x, y) of the centre lines at K equally spaced fractions of their arc length, from
         the tip at -x to the tip at +x; px (co-rotating image axes) or m (physical frame).
     stderr : ndarray (K, 2)
-        Standard error of each coordinate (sample std / sqrt(count)), same unit.
+        Standard error of each coordinate, same unit: the square root of the diagonal of
+        ``covariance`` (the frame-to-frame scatter and the errors all frames share).
     length, length_stderr : float
-        Mean tip-to-tip length and its standard error, same unit.
+        Mean tip-to-tip length and its standard error (frame-to-frame scatter and ``line_sd``),
+        same unit.
     count : int
         Number of centre lines averaged.
     used : bool ndarray (n,)
         Which of the given centre lines were used (``ok`` ones).
     unit : str
         ``"px"`` or ``"m"``.
+    covariance : ndarray (2K, 2K)
+        Covariance of the points flattened as ``(x0, y0, x1, y1, ...)``, unit squared: the
+        scatter (diagonal), the shared angle error (a rigid turn: fully correlated), the shared
+        centre error (a common shift) and the centre-line error (diagonal).
+    scatter_stderr : ndarray (K, 2)
+        The frame-to-frame part of ``stderr`` alone (sample std / sqrt(count)).
     """
 
     points: np.ndarray
@@ -41,6 +49,33 @@ class CorotatingShape:
     count: int
     used: np.ndarray
     unit: str
+    covariance: np.ndarray | None = None
+    scatter_stderr: np.ndarray | None = None
+
+
+# Errors shared by all frames, measured on synthetic bead chains with known truth
+# (tests/test_piv_beads.py: S-shaped chains of 12 beads of 8 px, 100 px long, 0.03 ppp tracers,
+# 8 stuck to the chain, 2 % noise, 6 frames at 6 orientations; seeds 0-23): rms of the absolute
+# angle offset of piv.rotation_angles (stuck tracers turn with the filament and bias it: 0.17
+# deg rms, 0.33 max), rms of the centre-line error with the true angles and centres (0.05 px),
+# rms of the rotation_centre error (0.008 px; 0.015 taken).
+ANGLE_SD_DEG = 0.17
+LINE_SD_PX = 0.05
+CENTRE_SD_PX = 0.015
+
+
+def _shared_covariance(points, angle_sd, centre_sd, line_sd):
+    """Covariance (2K, 2K) px^2 of the errors shared by all frames, at co-rotating points.
+
+    An angle error ``da`` (rad) turns every point: ``d(x, y) = da (-y, x)``; a centre error moves
+    them all by the same ``(dx, dy)``; the centre-line error is independent per coordinate.
+    """
+    turn = np.column_stack([-points[:, 1], points[:, 0]]).ravel()
+    shift_x = np.tile([1.0, 0.0], len(points))
+    shift_y = np.tile([0.0, 1.0], len(points))
+    return (np.deg2rad(angle_sd) ** 2 * np.outer(turn, turn)
+            + centre_sd**2 * (np.outer(shift_x, shift_x) + np.outer(shift_y, shift_y))
+            + line_sd**2 * np.eye(turn.size))
 
 
 def points_to_physical(points, pixel_size, view="below", origin=(0.0, 0.0)):
@@ -63,15 +98,21 @@ def points_to_physical(points, pixel_size, view="below", origin=(0.0, 0.0)):
 
 
 def corotating_shape(centrelines, angles, centres, *, n_points=None, out_unit=None,
-                     pixel_size=None, view="below") -> CorotatingShape:
+                     pixel_size=None, view="below", angle_sd=ANGLE_SD_DEG,
+                     centre_sd=CENTRE_SD_PX, line_sd=LINE_SD_PX) -> CorotatingShape:
     """Average centre lines in the frame co-rotating with the filament.
 
     Each usable centre line (``ok``) is moved so that its frame's centre of rotation is the origin
     and turned by ``-angle`` (the convention of :func:`piv.corotating_average`: the filament's
     mid-part along +x), run from -x to +x, and resampled at ``n_points`` equally spaced fractions
-    of its own arc length; the points at the same fraction are averaged over the frames, with
-    standard errors from their scatter. Frames are independent, so these standard errors are
-    honest for the frame-to-frame noise, not for a bias shared by all frames.
+    of its own arc length; the points at the same fraction are averaged over the frames.
+
+    The standard errors add to the frame-to-frame scatter the errors that all frames share and
+    that no averaging removes: the absolute angle (one offset for the sequence: a rigid turn of
+    the mean line, ``angle_sd``), the centre of rotation (``centre_sd``) and the centre line's
+    own error at each point (``line_sd``). Their defaults were measured on synthetic bead chains
+    with known truth (see ``ANGLE_SD_DEG`` in this module and the README); set them for other
+    images. ``covariance`` keeps the correlations (the angle term is fully correlated).
 
     Parameters
     ----------
@@ -90,6 +131,13 @@ def corotating_shape(centrelines, angles, centres, *, n_points=None, out_unit=No
         Metres per pixel, for ``out_unit="m"``.
     view : {"below", "above"}
         As in :func:`piv.to_physical`.
+    angle_sd : float
+        Standard deviation of the angle error common to all frames, degrees.
+    centre_sd : float
+        Standard deviation of the centre error common to all frames, px (each coordinate).
+    line_sd : float
+        Standard deviation of a centre line's own error at each point, px (each coordinate;
+        not averaged down over frames: it is the same bias in every frame).
 
     Returns
     -------
@@ -101,6 +149,9 @@ def corotating_shape(centrelines, angles, centres, *, n_points=None, out_unit=No
         For mismatched shapes, non-finite angles or centres, or fewer than two usable centre
         lines (no standard error).
     """
+    for name, val in dict(angle_sd=angle_sd, centre_sd=centre_sd, line_sd=line_sd).items():
+        if not (np.isfinite(val) and val >= 0):
+            raise ValueError(f"{name} must be a finite number >= 0, got {val!r}")
     lines = list(centrelines)
     n = len(lines)
     a, c = checked_angles_and_centres(angles, centres, n, "centre lines")
@@ -130,14 +181,20 @@ def corotating_shape(centrelines, angles, centres, *, n_points=None, out_unit=No
         lengths.append(lines[k].length)
     stack, lengths = np.stack(stack), np.asarray(lengths)
     m = len(stack)
-    mean, se = stack.mean(axis=0), stack.std(axis=0, ddof=1) / np.sqrt(m)
-    length, length_se = float(lengths.mean()), float(lengths.std(ddof=1) / np.sqrt(m))
+    mean, scatter = stack.mean(axis=0), stack.std(axis=0, ddof=1) / np.sqrt(m)
+    cov = _shared_covariance(mean, angle_sd, centre_sd, line_sd) + np.diag(scatter.ravel() ** 2)
+    se = np.sqrt(np.diag(cov)).reshape(mean.shape)
+    length = float(lengths.mean())
+    # the tips' errors are the centre line's: two independent line_sd along the line
+    length_se = float(np.hypot(lengths.std(ddof=1) / np.sqrt(m), np.sqrt(2.0) * line_sd))
     if out_unit in (None, "px"):
-        return CorotatingShape(mean, se, length, length_se, m, used, "px")
+        return CorotatingShape(mean, se, length, length_se, m, used, "px", cov, scatter)
     if out_unit != "m":
         raise ValueError(f"out_unit must be None, 'px' or 'm', got {out_unit!r}")
     if pixel_size is None:
         raise ValueError("out_unit='m' needs pixel_size (metres per pixel)")
-    s = _check_mapping(pixel_size, 1.0, view, (0.0, 0.0))[0]
+    s, _, sign, _ = _check_mapping(pixel_size, 1.0, view, (0.0, 0.0))
+    flip = np.tile([1.0, sign], len(mean))  # the physical y is +-(image y)
     return CorotatingShape(points_to_physical(mean, pixel_size, view), se * s, length * s,
-                           length_se * s, m, used, "m")
+                           length_se * s, m, used, "m", cov * s**2 * np.outer(flip, flip),
+                           scatter * s)

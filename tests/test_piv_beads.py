@@ -178,14 +178,60 @@ def test_corotating_shape_matches_the_model(shapes):
         piv.corotating_shape(res.centrelines[:1], res.angles[:1], centres[:1])
 
 
-@pytest.mark.xfail(strict=True, reason="issue 13: the standard errors (frame-to-frame scatter, "
-                   "~0.01 px) miss the errors shared by all frames (absolute angle offset up to "
-                   "0.28 deg, centre-line bias ~0.1 px at the bends and tips)")
+def _within_two_se(shape):
+    return np.mean(np.abs(_shape_error(shape)) <= 2.0 * shape.stderr)
+
+
 def test_corotating_shape_within_two_standard_errors(shapes):
-    within = [np.mean(np.abs(_shape_error(shape)) <= 2.0 * shape.stderr)
-              for *_, shape in shapes.values()]
+    """The SEs hold the errors all frames share (angle offset, centre, centre line), not only
+    the frame-to-frame scatter (~0.01 px), which alone had 5-68 % of the coordinates within 2 SE.
+    """
+    within = [_within_two_se(shape) for *_, shape in shapes.values()]
     print(f"\nfraction of coordinates within 2 SE, per seed: {np.round(within, 2)}")
-    assert min(within) >= 0.5  # "at most points"; measured 0.05-0.68
+    assert min(within) >= 0.5  # "at most points"; measured 0.71, 1.0, 1.0
+    for *_, shape in shapes.values():  # an honest SE, not an inflated one: below 0.2 px
+        assert np.all(shape.stderr >= shape.scatter_stderr) and np.median(shape.stderr) < 0.2
+
+
+@pytest.mark.slow
+def test_corotating_shape_standard_errors_are_calibrated():
+    """20 seeds the defaults of the shared errors were not measured on (those: seeds 0-23)."""
+    within, z = [], []
+    for seed in range(100, 120):
+        seq, _ = _sequence("touching", seed=seed, n_frames=6, frequency=0.5)
+        res = piv.rotation_angles(seq.frames[:, 0], full_output=True)
+        _, centres = piv.rotation_centre(seq.frames[:, 0], res.angles)
+        shape = piv.corotating_shape(res.centrelines, res.angles, centres)
+        within.append(_within_two_se(shape))
+        z.append(_shape_error(shape) / shape.stderr)
+    z = np.array(z)
+    print(f"\nwithin 2 SE per seed: {np.round(within, 2)}; pooled "
+          f"{np.mean(np.abs(z) <= 2):.3f}; rms z {np.sqrt(np.mean(z**2)):.3f}")
+    assert np.mean(np.abs(z) <= 2) >= 0.9  # nominal 0.95
+    assert 0.5 <= np.sqrt(np.mean(z**2)) <= 1.3  # neither missing errors nor inflated
+    assert min(within) >= 0.5
+
+
+def test_corotating_shape_covariance_of_the_shared_errors():
+    """Identical straight lines (no scatter): the SEs are the shared errors alone, analytic."""
+    line = np.column_stack([np.linspace(-40.0, 40.0, 9), np.zeros(9)])
+    shape = piv.corotating_shape([line, line], [0.0, 0.0], [[0.0, 0.0]] * 2, angle_sd=0.5,
+                                 centre_sd=0.1, line_sd=0.2)
+    np.testing.assert_allclose(shape.scatter_stderr, 0.0, atol=1e-12)
+    turn = np.deg2rad(0.5) * line[:, 0]  # a turn moves the points across the line only
+    np.testing.assert_allclose(shape.stderr[:, 0], np.hypot(0.1, 0.2), rtol=1e-9)
+    np.testing.assert_allclose(shape.stderr[:, 1], np.sqrt(turn**2 + 0.1**2 + 0.2**2), rtol=1e-9)
+    cov_y = shape.covariance[1::2, 1::2]  # the tips' y errors: anti-correlated by the turn
+    assert cov_y[0, -1] == pytest.approx(-turn[-1] ** 2 + 0.1**2, rel=1e-9)
+    args = [line, line], [0.0, 0.0], [[0.0, 0.0]] * 2
+    px = piv.corotating_shape(*args, angle_sd=0.5)
+    metres = piv.corotating_shape(*args, angle_sd=0.5, out_unit="m", pixel_size=1e-6,
+                                  view="above")  # the physical y is minus the image y
+    flip = np.tile([1.0, -1.0], 9)
+    np.testing.assert_allclose(metres.covariance, px.covariance * 1e-12 * np.outer(flip, flip))
+    np.testing.assert_allclose(metres.stderr, px.stderr * 1e-6)
+    with pytest.raises(ValueError, match="angle_sd"):
+        piv.corotating_shape([line, line], [0.0, 0.0], [[0.0, 0.0]] * 2, angle_sd=-1.0)
 
 
 # -------------------------------------------------------------------------------- bad frames
