@@ -26,7 +26,7 @@ class CorotatingShape:
         Standard error of each coordinate, same unit: the square root of the diagonal of
         ``covariance`` (the frame-to-frame scatter and the errors all frames share).
     length, length_stderr : float
-        Mean tip-to-tip length and its standard error (frame-to-frame scatter and ``line_sd``),
+        Mean tip-to-tip length and its standard error (frame-to-frame scatter and ``scale_sd``),
         same unit.
     count : int
         Number of centre lines averaged.
@@ -37,7 +37,7 @@ class CorotatingShape:
     covariance : ndarray (2K, 2K)
         Covariance of the points flattened as ``(x0, y0, x1, y1, ...)``, unit squared: the
         scatter (diagonal), the shared angle error (a rigid turn: fully correlated), the shared
-        centre error (a common shift) and the centre-line error (diagonal).
+        length error (a stretch), the shared shift and the centre-line error (diagonal).
     scatter_stderr : ndarray (K, 2)
         The frame-to-frame part of ``stderr`` alone (sample std / sqrt(count)).
     """
@@ -55,25 +55,31 @@ class CorotatingShape:
 
 # Errors shared by all frames, measured on synthetic bead chains with known truth
 # (tests/test_piv_beads.py: S-shaped chains of 12 beads of 8 px, 100 px long, 0.03 ppp tracers,
-# 8 stuck to the chain, 2 % noise, 6 frames at 6 orientations; seeds 0-23): rms of the absolute
-# angle offset of piv.rotation_angles (stuck tracers turn with the filament and bias it: 0.17
-# deg rms, 0.33 max), rms of the centre-line error with the true angles and centres (0.05 px),
-# rms of the rotation_centre error (0.008 px; 0.015 taken).
-ANGLE_SD_DEG = 0.17
-LINE_SD_PX = 0.05
-CENTRE_SD_PX = 0.015
+# 8 stuck to the chain, 2 % noise, 6 frames at 6 orientations; seeds 0-23): the error of each
+# seed's mean line decomposed by least squares into a rigid turn (rms 0.073 deg, max 0.18: the
+# absolute angle of piv.rotation_angles, rms 0.097 deg, partly shared by the centre lines), a
+# stretch (rms 0.08 %), a shift (rms 0.04 px along the line, 0.01 across: the tips, and the
+# rotation_centre error of 0.008 px rms) and what is left per coordinate (rms 0.029 px; up to
+# 0.1 px at the tips' first points).
+ANGLE_SD_DEG = 0.08
+SCALE_SD = 0.001
+CENTRE_SD_PX = 0.03
+LINE_SD_PX = 0.03
 
 
-def _shared_covariance(points, angle_sd, centre_sd, line_sd):
+def _shared_covariance(points, angle_sd, centre_sd, line_sd, scale_sd=0.0):
     """Covariance (2K, 2K) px^2 of the errors shared by all frames, at co-rotating points.
 
-    An angle error ``da`` (rad) turns every point: ``d(x, y) = da (-y, x)``; a centre error moves
-    them all by the same ``(dx, dy)``; the centre-line error is independent per coordinate.
+    An angle error ``da`` (rad) turns every point: ``d(x, y) = da (-y, x)``; a relative length
+    error ``e`` stretches the line: ``d(x, y) = e (x, y)``; a centre error moves every point by
+    the same ``(dx, dy)``; the centre-line error is independent per coordinate.
     """
     turn = np.column_stack([-points[:, 1], points[:, 0]]).ravel()
+    stretch = points.ravel()
     shift_x = np.tile([1.0, 0.0], len(points))
     shift_y = np.tile([0.0, 1.0], len(points))
     return (np.deg2rad(angle_sd) ** 2 * np.outer(turn, turn)
+            + scale_sd**2 * np.outer(stretch, stretch)
             + centre_sd**2 * (np.outer(shift_x, shift_x) + np.outer(shift_y, shift_y))
             + line_sd**2 * np.eye(turn.size))
 
@@ -99,7 +105,8 @@ def points_to_physical(points, pixel_size, view="below", origin=(0.0, 0.0)):
 
 def corotating_shape(centrelines, angles, centres, *, n_points=None, out_unit=None,
                      pixel_size=None, view="below", angle_sd=ANGLE_SD_DEG,
-                     centre_sd=CENTRE_SD_PX, line_sd=LINE_SD_PX) -> CorotatingShape:
+                     scale_sd=SCALE_SD, centre_sd=CENTRE_SD_PX,
+                     line_sd=LINE_SD_PX) -> CorotatingShape:
     """Average centre lines in the frame co-rotating with the filament.
 
     Each usable centre line (``ok``) is moved so that its frame's centre of rotation is the origin
@@ -109,8 +116,8 @@ def corotating_shape(centrelines, angles, centres, *, n_points=None, out_unit=No
 
     The standard errors add to the frame-to-frame scatter the errors that all frames share and
     that no averaging removes: the absolute angle (one offset for the sequence: a rigid turn of
-    the mean line, ``angle_sd``), the centre of rotation (``centre_sd``) and the centre line's
-    own error at each point (``line_sd``). Their defaults were measured on synthetic bead chains
+    the mean line, ``angle_sd``), the length (a stretch, ``scale_sd``), the centre (a shift,
+    ``centre_sd``) and the centre line's own error at each point (``line_sd``). Their defaults were measured on synthetic bead chains
     with known truth (see ``ANGLE_SD_DEG`` in this module and the README); set them for other
     images. ``covariance`` keeps the correlations (the angle term is fully correlated).
 
@@ -133,8 +140,10 @@ def corotating_shape(centrelines, angles, centres, *, n_points=None, out_unit=No
         As in :func:`piv.to_physical`.
     angle_sd : float
         Standard deviation of the angle error common to all frames, degrees.
+    scale_sd : float
+        Standard deviation of the relative length error common to all frames.
     centre_sd : float
-        Standard deviation of the centre error common to all frames, px (each coordinate).
+        Standard deviation of the shift common to all frames, px (each coordinate).
     line_sd : float
         Standard deviation of a centre line's own error at each point, px (each coordinate;
         not averaged down over frames: it is the same bias in every frame).
@@ -149,7 +158,8 @@ def corotating_shape(centrelines, angles, centres, *, n_points=None, out_unit=No
         For mismatched shapes, non-finite angles or centres, or fewer than two usable centre
         lines (no standard error).
     """
-    for name, val in dict(angle_sd=angle_sd, centre_sd=centre_sd, line_sd=line_sd).items():
+    for name, val in dict(angle_sd=angle_sd, scale_sd=scale_sd, centre_sd=centre_sd,
+                          line_sd=line_sd).items():
         if not (np.isfinite(val) and val >= 0):
             raise ValueError(f"{name} must be a finite number >= 0, got {val!r}")
     lines = list(centrelines)
@@ -182,11 +192,11 @@ def corotating_shape(centrelines, angles, centres, *, n_points=None, out_unit=No
     stack, lengths = np.stack(stack), np.asarray(lengths)
     m = len(stack)
     mean, scatter = stack.mean(axis=0), stack.std(axis=0, ddof=1) / np.sqrt(m)
-    cov = _shared_covariance(mean, angle_sd, centre_sd, line_sd) + np.diag(scatter.ravel() ** 2)
+    cov = (_shared_covariance(mean, angle_sd, centre_sd, line_sd, scale_sd)
+           + np.diag(scatter.ravel() ** 2))
     se = np.sqrt(np.diag(cov)).reshape(mean.shape)
     length = float(lengths.mean())
-    # the tips' errors are the centre line's: two independent line_sd along the line
-    length_se = float(np.hypot(lengths.std(ddof=1) / np.sqrt(m), np.sqrt(2.0) * line_sd))
+    length_se = float(np.hypot(lengths.std(ddof=1) / np.sqrt(m), scale_sd * length))
     if out_unit in (None, "px"):
         return CorotatingShape(mean, se, length, length_se, m, used, "px", cov, scatter)
     if out_unit != "m":

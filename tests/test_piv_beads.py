@@ -216,13 +216,16 @@ def test_corotating_shape_covariance_of_the_shared_errors():
     """Identical straight lines (no scatter): the SEs are the shared errors alone, analytic."""
     line = np.column_stack([np.linspace(-40.0, 40.0, 9), np.zeros(9)])
     shape = piv.corotating_shape([line, line], [0.0, 0.0], [[0.0, 0.0]] * 2, angle_sd=0.5,
-                                 centre_sd=0.1, line_sd=0.2)
+                                 scale_sd=0.01, centre_sd=0.1, line_sd=0.2)
     np.testing.assert_allclose(shape.scatter_stderr, 0.0, atol=1e-12)
     turn = np.deg2rad(0.5) * line[:, 0]  # a turn moves the points across the line only
-    np.testing.assert_allclose(shape.stderr[:, 0], np.hypot(0.1, 0.2), rtol=1e-9)
+    stretch = 0.01 * line[:, 0]  # a stretch along it
+    np.testing.assert_allclose(shape.stderr[:, 0], np.sqrt(stretch**2 + 0.1**2 + 0.2**2),
+                               rtol=1e-9)
     np.testing.assert_allclose(shape.stderr[:, 1], np.sqrt(turn**2 + 0.1**2 + 0.2**2), rtol=1e-9)
     cov_y = shape.covariance[1::2, 1::2]  # the tips' y errors: anti-correlated by the turn
     assert cov_y[0, -1] == pytest.approx(-turn[-1] ** 2 + 0.1**2, rel=1e-9)
+    assert shape.length_stderr == pytest.approx(0.01 * 80.0, rel=1e-9)
     args = [line, line], [0.0, 0.0], [[0.0, 0.0]] * 2
     px = piv.corotating_shape(*args, angle_sd=0.5)
     metres = piv.corotating_shape(*args, angle_sd=0.5, out_unit="m", pixel_size=1e-6,
