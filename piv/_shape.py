@@ -117,9 +117,10 @@ def corotating_shape(centrelines, angles, centres, *, n_points=None, out_unit=No
     The standard errors add to the frame-to-frame scatter the errors that all frames share and
     that no averaging removes: the absolute angle (one offset for the sequence: a rigid turn of
     the mean line, ``angle_sd``), the length (a stretch, ``scale_sd``), the centre (a shift,
-    ``centre_sd``) and the centre line's own error at each point (``line_sd``). Their defaults were measured on synthetic bead chains
-    with known truth (see ``ANGLE_SD_DEG`` in this module and the README); set them for other
-    images. ``covariance`` keeps the correlations (the angle term is fully correlated).
+    ``centre_sd``) and the centre line's own error at each point (``line_sd``). Their defaults
+    were measured on synthetic bead chains with known truth (see ``ANGLE_SD_DEG`` in this module
+    and the README); set them for other images. ``covariance`` keeps the correlations (the turn
+    and the stretch are fully correlated).
 
     Parameters
     ----------
