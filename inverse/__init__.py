@@ -29,3 +29,6 @@ from ._result import FitResult as FitResult  # noqa: E402
 from ._result import ParameterTable as ParameterTable  # noqa: E402
 from ._result import ProfileLikelihood as ProfileLikelihood  # noqa: E402
 from ._stats import Identifiability as Identifiability  # noqa: E402
+from ._design import Candidate as Candidate  # noqa: E402
+from ._design import DesignResult as DesignResult  # noqa: E402
+from ._design import design as design  # noqa: E402
