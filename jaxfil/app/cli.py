@@ -1,5 +1,5 @@
 """The ``jaxfil`` command line: ``demo``, ``simulate``, ``piv``, ``average``, ``fit``, ``mixing``,
-``report``.
+``design``, ``report``.
 
 Every subcommand is a thin layer over one stage function of :mod:`jaxfil.app` (the same ones the
 demo chains): it parses its options, checks them, calls the stage and writes the stage's file.
@@ -317,6 +317,49 @@ OPTIONS: dict[str, tuple[Option, ...]] = {
         Option("no-figures", FLAG, help="HDF5 only, no PNG"),
         _out("jaxfil-mixing", ": mixing.h5, mixing_flux.png, mixing_streamlines.png"),
     ),
+    "design": (
+        Option("fields", floats, "T", [3.44e-3, 1e-3], "candidate field amplitudes mu0 H",
+               ", comma-separated"),
+        Option("frequencies", floats, "Hz", [3.0, 1.0], "candidate field frequencies f",
+               ", comma-separated"),
+        Option("lengths", floats, "m", [_TABLE1["length"]], "candidate filament lengths L",
+               ", comma-separated (the same beads)"),
+        Option("heights", floats, "m", [11.6e-6, 8e-6], "height guesses h",
+               ", one for all or one per frequency"),
+        Option("radius", unit="m", default=_TABLE1["radius"], help="filament (bead) radius a"),
+        Option("bending-modulus", unit="J m", default=_TABLE1["bending_modulus"],
+               help="guess of the bending modulus A"),
+        Option("magnetization", unit="A m", default=_TABLE1["magnetization"],
+               help="guess of the magnetisation per length M"),
+        Option("viscosity", unit="Pa s", default=_TABLE1["viscosity"], help="fluid viscosity eta"),
+        Option("n-segments", int, default=80, metavar="N",
+               help="segments of the model centre line"),
+        Option("frames", int, default=100, metavar="N", help="frames averaged per condition"),
+        Option("frame-noise", unit="m/s", help="standard error of one vector of one frame",
+               default_text="--relative-noise times the tip speed"),
+        Option("relative-noise", float, default=0.3, metavar="X",
+               help="one frame's vector noise as a fraction of the tip speed 2 pi f L/2"),
+        Option("phase-se", unit="rad", help="every candidate with its phase lag measured to this",
+               default_text="no phase data"),
+        Option("shape-se", unit="m", help="every candidate with its centre line measured to this",
+               more=" per point", default_text="no shape data"),
+        Option("extent", unit="m", help="half-width of the flow grid", default_text="0.9 L"),
+        Option("grid-points", int, default=25, metavar="N", help="flow grid nodes per side"),
+        Option("piv-window", unit="m", help="PIV interrogation window",
+               more=", for the correlation of overlapping windows",
+               default_text="independent vectors"),
+        Option("base-field", floats, "T", help="conditions already measured: their amplitudes",
+               more=" (with --base-frequency, --base-height; same length as them)"),
+        Option("base-frequency", floats, "Hz", help="frequencies of the measured conditions"),
+        Option("base-height", floats, "m", help="height guesses of the measured conditions"),
+        Option("base-length", floats, "m", help="filament lengths of the measured conditions",
+               default_text="the first of --lengths"),
+        Option("criterion", str, default="bending_modulus",
+               choices=("bending_modulus", "magnetization", "D"),
+               help="minimise var(ln A), var(ln M) or log det of their covariance (D)"),
+        Option("k", int, default=1, metavar="N", help="conditions to choose"),
+        _out("design.h5"),
+    ),
     "report": (
         Option("folder", str, nargs="?", positional=True, metavar="DIR",
                help="where the result files are"),
@@ -357,6 +400,13 @@ DESCRIPTIONS = {
                "circles in its plane (peak over r), and the fraction of a tracer cloud lifted "
                "above a height after some rotations. Writes /mixing and figures of them against "
                "frequency and of the streamlines in a vertical plane through the axis."),
+    "design": ("expected SEs of candidate measurements, greedy choice of the next (HDF5)",
+               "For every combination of the candidate field amplitudes, frequencies and "
+               "filament lengths: the standard errors of ln h, ln A and ln M that its averaged "
+               "flow field (and the phase lag and centre line, when measured) would give, from "
+               "the Fisher information at the guessed parameters; then the k conditions that, "
+               "added to those already measured (--base-*), minimise the criterion. Prints the "
+               "table; writes /design. Candidates above step-out are marked infeasible."),
     "report": ("figures and summary.md from result files",
                "Reads average_*.h5, fit.h5 and (when present) simulation.h5 and truth.h5 in a "
                "folder and writes PNG figures and summary.md."),
@@ -699,6 +749,63 @@ def _cmd_mixing(args):
     return 0
 
 
+def _cmd_design(args):
+    from ._design_stage import candidates_from, design_stage, write_design
+
+    _positive(args, "fields", "frequencies", "lengths", "heights", "radius", "bending_modulus",
+              "magnetization", "viscosity", "relative_noise")
+    for name in ("frame_noise", "phase_se", "shape_se", "extent", "piv_window"):
+        if getattr(args, name) is not None:
+            _positive(args, name)
+    for name in ("frames", "grid_points"):
+        if getattr(args, name) < (1 if name == "frames" else 2):
+            raise UserError(f"--{name.replace('_', '-')} must be at least "
+                            f"{1 if name == 'frames' else 2}, got {getattr(args, name)}")
+    if args.k < 1:
+        raise UserError(f"--k must be at least 1, got {args.k}")
+    if args.n_segments < 2:
+        raise UserError(f"--n-segments must be at least 2, got {args.n_segments}")
+    if args.radius * 2 >= min(args.lengths):
+        raise UserError(f"--radius ({args.radius:g} m) must be much smaller than --lengths")
+    _check_heights(args.heights, len(args.frequencies), args.radius)
+    fil = jaxfil.Filament(args.lengths[0], args.radius, args.bending_modulus,
+                          args.magnetization, n_segments=args.n_segments)
+
+    def common(length):
+        extent = 0.9 * length if args.extent is None else args.extent
+        return dict(frames=args.frames, frame_noise=args.frame_noise,
+                    relative_noise=args.relative_noise, phase_se=args.phase_se,
+                    shape_se=args.shape_se, extent=extent,
+                    spacing=2 * extent / (args.grid_points - 1), piv_window=args.piv_window)
+
+    cands = [c for length in args.lengths for c in candidates_from(
+        args.fields, args.frequencies, [length], args.heights, fil=fil, **common(length))]
+    base = []
+    given = [args.base_field, args.base_frequency, args.base_height]
+    if any(g is not None for g in given):
+        if any(g is None for g in given) or len({len(g) for g in given}) != 1:
+            raise UserError("--base-field, --base-frequency and --base-height must be given "
+                            "together, one entry per measured condition")
+        lengths = args.base_length or [args.lengths[0]] * len(args.base_field)
+        if len(lengths) not in (1, len(args.base_field)):
+            raise UserError("--base-length: give one length or one per measured condition")
+        lengths = lengths * len(args.base_field) if len(lengths) == 1 else lengths
+        _check_heights(args.base_height, len(args.base_height), args.radius)
+        for b, f, h, length in zip(args.base_field, args.base_frequency, args.base_height,
+                                   lengths):
+            base += candidates_from([b], [f], [length], [h], fil=fil, **common(length))
+    res, group = design_stage(cands, base, fil=fil, viscosity=args.viscosity,
+                              criterion=args.criterion, k=args.k)
+    print(res.table())
+    path = write_design(args.out, group, {
+        "radius": args.radius, "bending_modulus": args.bending_modulus,
+        "magnetization": args.magnetization, "viscosity": args.viscosity,
+        "n_segments": args.n_segments, "frames": args.frames, "criterion": args.criterion,
+        "k": args.k})
+    print(f"wrote {path}")
+    return 0
+
+
 def _cmd_report(args):
     from ._report import report_stage
 
@@ -711,7 +818,7 @@ def _cmd_report(args):
 
 _COMMANDS = {"demo": _cmd_demo, "simulate": _cmd_simulate, "piv": _cmd_piv,
              "average": _cmd_average, "fit": _cmd_fit, "mixing": _cmd_mixing,
-             "report": _cmd_report}
+             "design": _cmd_design, "report": _cmd_report}
 
 
 def _user_errors():
