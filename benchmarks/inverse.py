@@ -20,7 +20,10 @@ averaged field over +-L in the filament's plane, 0.3 % Gaussian noise:
   (``field=[...]``, A and M shared) by flow only and with the two phase lags measured to 1 degree
   (``phase_lags=``): first call and warm call, SE(A)/A and SE(M)/M; and filament 0 with the
   paper's filament 2 (46.9 um), once with the same ``n_segments`` (one vmapped program) and once
-  with N/2 for filament 2 (two programs): first call (compile) and warm call.
+  with N/2 for filament 2 (two programs): first call (compile) and warm call;
+- experiment design (issue 15): ``inverse.design`` over 20 candidates (filament 0 at 1, 2, 3.44
+  and 5 mT and 1 to 5 Hz, flow only, those above step-out marked infeasible), base filament 0 at
+  3.44 mT, 3 Hz, k = 2: first call (compile) and warm call.
 
 Wall-clock times on this machine (named in the output), medians over ``--repeat`` calls where
 warm; no assertions. Other processes on a shared machine inflate the absolute times.
@@ -87,7 +90,7 @@ def main():
     parser.add_argument("--n-segments", type=int, default=80)
     parser.add_argument("--grid", type=int, default=37)
     parser.add_argument("--repeat", type=int, default=5)
-    parser.add_argument("--only", choices=("two-condition",), default=None,
+    parser.add_argument("--only", choices=("two-condition", "design"), default=None,
                         help="run only this part")
     args = parser.parse_args()
     n, grid = args.n_segments, args.grid
@@ -99,6 +102,8 @@ def main():
     print(f"filament 0, N = {n} segments, {grid} x {grid} field over +-L, free {FREE}")
     if args.only == "two-condition":
         return two_conditions(n, grid, report)
+    if args.only == "design":
+        return design_candidates(n, grid, report)
     start = jaxfil.Filament(L, RADIUS, 0.7 * BENDING, 1.3 * MAGNETIZATION, n_segments=n)
 
     print("one joint fit at 3 Hz (h = 11.6 um)")
@@ -167,6 +172,7 @@ def main():
     report("first-call ratio loop / vmapped", times["loop"][0] / times["vmapped"][0], unit="")
     report("Jacobian ratio loop / vmapped", times["loop"][2] / times["vmapped"][2], unit="")
     two_conditions(n, grid, report)
+    design_candidates(n, grid, report)
 
 
 def condition(fil, field, frequency, height, grid, seed):
@@ -226,6 +232,22 @@ def two_conditions(n, grid, report):
         report(f"N = {n} and {n2} ({what}): warm call", t1,
                note=f"{r1.n_steps} LM steps, SE(A)/A "
                f"{r1.stderr['bending_modulus'] / r1.params['bending_modulus']:.3g}")
+
+
+def design_candidates(n, grid, report):
+    """``inverse.design`` over 20 candidates of filament 0 (4 amplitudes x 5 frequencies)."""
+    fil0 = jaxfil.Filament(L, RADIUS, BENDING, MAGNETIZATION, n_segments=n)
+    spacing = 1.8 * L / (grid - 1)
+    heights = {1.0: 2.95e-6, 2.0: 8e-6, 3.0: 11.6e-6, 4.0: 13e-6, 5.0: 15e-6}
+    cands = [inverse.Candidate(b, f, h, fil=fil0, spacing=spacing)
+             for b in (1e-3, 2e-3, 3.44e-3, 5e-3) for f, h in heights.items()]
+    base = [inverse.Candidate(3.44e-3, 3.0, 11.6e-6, fil=fil0, spacing=spacing)]
+    print(f"experiment design: {len(cands)} candidates, {grid} x {grid} grid over +-0.9 L, k = 2")
+    for label in ("first call (compile + design)", "warm call"):
+        t, res = timed(lambda: inverse.design(fil0, cands, base=base, k=2, step_out="mark"))
+        report(label, t, note=f"{sum(r.feasible for r in res.rows)} feasible, chose "
+               f"{res.chosen}")
+    print("    " + str(res).replace("\n", "\n    "))
 
 
 if __name__ == "__main__":

@@ -281,3 +281,26 @@ def test_command_line_design(tmp_path, capsys, monkeypatch, designed):
         print("feasible", group["feasible"][()])
     # the 1 mT, 1 Hz candidate is the module's second amplitude: the same numbers
     assert se_a == pytest.approx(designed.rows[2].added["bending_modulus"], rel=1e-6)
+
+
+@pytest.mark.slow
+def test_expected_stderr_agree_with_the_spread_over_seeds(designed):
+    # 50 noise realisations of the recommended pair (base + second amplitude): the standard
+    # deviation of the fitted logs against the design's SEs (sampling error of an sd over 50
+    # seeds: 10 %)
+    n_seeds = 50
+    fitted = []
+    for seed in range(n_seeds):
+        res = _fit([BASE, SECOND_AMPLITUDE], seed=1000 + 2 * seed)
+        assert res.converged, res.message
+        fitted.append(np.concatenate([np.log(np.atleast_1d(res.params[n])) for n in FREE]))
+    fitted = np.asarray(fitted)
+    truth = np.log([BASE.height, SECOND_AMPLITUDE.height, A_TRUE, M_TRUE])
+    want = designed.stderr_of([2])
+    expected = np.concatenate([want["height"], [want["bending_modulus"], want["magnetization"]]])
+    spread = fitted.std(axis=0, ddof=1)
+    bias = (fitted.mean(axis=0) - truth) / (expected / np.sqrt(n_seeds))
+    print(f"\nspread over {n_seeds} seeds {spread}\ndesign {expected}\nratio "
+          f"{spread / expected}\nbias in SEs of the mean {bias}")
+    np.testing.assert_allclose(spread, expected, rtol=0.25)
+    assert np.all(np.abs(bias) < 4)
