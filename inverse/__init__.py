@@ -11,6 +11,9 @@ _jax.config.update("jax_enable_x64", True)
 
 from ._batch import BatchFit as BatchFit  # noqa: E402
 from ._batch import fit_batch as fit_batch  # noqa: E402
+from ._design import Candidate as Candidate  # noqa: E402
+from ._design import DesignResult as DesignResult  # noqa: E402
+from ._design import design as design  # noqa: E402
 from ._fit import COVARIANCE_METHODS as COVARIANCE_METHODS  # noqa: E402
 from ._fit import DEFAULT_FREE as DEFAULT_FREE  # noqa: E402
 from ._fit import PARAMETERS as PARAMETERS  # noqa: E402
@@ -29,6 +32,3 @@ from ._result import FitResult as FitResult  # noqa: E402
 from ._result import ParameterTable as ParameterTable  # noqa: E402
 from ._result import ProfileLikelihood as ProfileLikelihood  # noqa: E402
 from ._stats import Identifiability as Identifiability  # noqa: E402
-from ._design import Candidate as Candidate  # noqa: E402
-from ._design import DesignResult as DesignResult  # noqa: E402
-from ._design import design as design  # noqa: E402

@@ -69,8 +69,9 @@ class Candidate:
     - `extent`: half-width of the square flow grid (m), default 0.9 L; `spacing`: its node
       spacing (m), default ``2 extent / 24`` (25 x 25 nodes), rounded to fit the extent.
     - `piv_window`: side of the PIV interrogation window (m), for the correlation of
-      neighbouring vectors; `correlation`: instead, a measured ``(lags, rho)`` profile (lags in grid spacings,
-      :func:`inverse._covariance.correlation_profile`). None for both: independent vectors.
+      neighbouring vectors; `correlation`: instead, a measured ``(lags, rho)`` profile (lags in
+      grid spacings, :func:`inverse._covariance.correlation_profile`). None for both:
+      independent vectors.
     - `exclude`: nodes closer than this to the model centre line carry no vector (m; default the
       radius a, where the model is the filament itself).
     - `label`: name in the table; default from the condition.
@@ -173,7 +174,7 @@ class ConditionInformation:
         """Information on the shared components with the own ones eliminated, and the pieces
         the own components' covariance needs: ``(S, F_oo^+, F_oo^+ F_os)``."""
         f, s, o = self.fisher, list(self.shared), list(self.own)
-        f_oo_inv = _pinv(f[np.ix_(o, o)])
+        f_oo_inv = _pinv(f[np.ix_(o, o)])[0]
         b = f_oo_inv @ f[np.ix_(o, s)]
         return f[np.ix_(s, s)] - f[np.ix_(s, o)] @ b, f_oo_inv, b
 
@@ -256,28 +257,23 @@ def _num(x) -> str:
 # --------------------------------------------------------------------------------- linear algebra
 def _pinv(f):
     """Pseudo-inverse of a symmetric information matrix, the directions without information
-    (scaled eigenvalue below :data:`_RCOND`) left out."""
-    f = 0.5 * (f + f.T)
+    (eigenvalue of the diagonally scaled matrix below :data:`_RCOND` times the largest) left
+    out; and which components such a direction touches."""
+    f = 0.5 * (np.asarray(f, dtype=float) + np.asarray(f, dtype=float).T)
     if f.size == 0:
-        return np.zeros_like(f)
+        return np.zeros_like(f), np.zeros(len(f), dtype=bool)
     d = np.sqrt(np.clip(np.diag(f), 1e-300, None))
     evals, evecs = np.linalg.eigh(f / np.outer(d, d))
     good = evals > _RCOND * max(evals.max(), 1e-300)
-    inv = (evecs[:, good] / evals[good]) @ evecs[:, good].T
-    return inv / np.outer(d, d)
+    inv = ((evecs[:, good] / evals[good]) @ evecs[:, good].T) / np.outer(d, d)
+    blind = np.any(np.abs(evecs[:, ~good]) > 1e-6, axis=1) | (np.diag(f) <= 0)
+    return inv, blind
 
 
 def covariance(fisher):
     """Covariance from an information matrix: its inverse, with an infinite variance (and NaN
     covariances) for every component touched by a direction without information."""
-    f = 0.5 * (np.asarray(fisher, dtype=float) + np.asarray(fisher, dtype=float).T)
-    if f.size == 0:
-        return np.zeros_like(f)
-    d = np.sqrt(np.clip(np.diag(f), 1e-300, None))
-    evals, evecs = np.linalg.eigh(f / np.outer(d, d))
-    good = evals > _RCOND * max(evals.max(), 1e-300)
-    cov = ((evecs[:, good] / evals[good]) @ evecs[:, good].T) / np.outer(d, d)
-    blind = np.any(np.abs(evecs[:, ~good]) > 1e-6, axis=1) | (np.diag(f) <= 0)
+    cov, blind = _pinv(fisher)
     cov[blind, :] = np.nan
     cov[:, blind] = np.nan
     cov[blind, blind] = np.inf
@@ -397,8 +393,8 @@ def _arclength_samples(n_segments: int, n_points: int):
     return index, s - index
 
 
-def _check_candidate(c, i: int, fil):
-    what = f"candidates[{i}]"
+def _check_candidate(c, what: str, fil):
+    """ValueError naming ``what`` (``candidates[i]``) for a bad candidate; its filament."""
     if not isinstance(c, Candidate):
         raise ValueError(f"{what} must be an inverse.Candidate or a dict of its fields, got "
                          f"{type(c).__name__}")
@@ -531,6 +527,20 @@ def condition_informations(cands, fils, params: dict, *, free=DEFAULT_DESIGN_FRE
     return out
 
 
+def _log_coordinates(prep):
+    """The free components of a prepared fit, their values at the initial point (SI) and the
+    factors ``d theta / d ln p`` (``p / (dp/dtheta)`` for positive parameters, ``1 /
+    (dp/dtheta)`` for offsets, which stay in rad and m) that turn Jacobian columns in the fit's
+    coordinates into log ones."""
+    free_index = np.asarray(prep.model.free_index)
+    tr = prep.problem.transform
+    values = np.asarray(tr.to_value(prep.problem.theta_fixed))[free_index]
+    dvalue = np.asarray(tr.derivative(prep.problem.theta_fixed))[free_index]
+    names = tuple(prep.spec.component_names(free_only=True))
+    positive = np.array([_owner(n) in ("height",) + SHARED for n in names])
+    return names, values, np.where(positive, values, 1.0) / dvalue
+
+
 def _chunk_informations(cands, fils, fields, eta, free, model_options):
     """The informations of the candidates of one joint problem (see
     :func:`condition_informations`); None for one whose model fails."""
@@ -541,18 +551,12 @@ def _chunk_informations(cands, fils, fields, eta, free, model_options):
                         initial={"height": [c.height for c in cands]},
                         phase_lags=lags if any(g is not None for g in lags) else None,
                         **(model_options or {}))
-    problem, model = prep.problem, prep.model
+    problem = prep.problem
     jac, ok, lag = _noise_free_jacobian(prep)
     if jac is None:
         return [None] * k
-    free_index = np.asarray(model.free_index)
-    tr = problem.transform
-    values = np.asarray(tr.to_value(problem.theta_fixed))[free_index]
-    dvalue = np.asarray(tr.derivative(problem.theta_fixed))[free_index]
-    names = tuple(prep.spec.component_names(free_only=True))
-    positive = np.array([_owner(n) in ("height",) + SHARED for n in names])
-    # d theta / d ln p = p / (dp/dtheta) for positive parameters, 1 / (dp/dtheta) for offsets
-    jac = jac * (np.where(positive, values, 1.0) / dvalue)
+    names, values, to_log = _log_coordinates(prep)
+    jac = jac * to_log
     n_rows = int(np.prod(problem.mask.shape[1:]))  # flow rows of one field
     n_flow = k * n_rows
     shared_cols = [j for j, n in enumerate(names) if n in SHARED]
@@ -596,13 +600,8 @@ def _shape_information(c: Candidate, fil, eta, free, names):
     index, weight = _arclength_samples(fil.n_segments, n_pts)
     line, dline = _shape_jacobian(prep.theta0, problem, model, jnp.asarray(index),
                                   jnp.asarray(weight), fil.n_segments)
-    free_index = np.asarray(model.free_index)
-    tr = problem.transform
-    values = np.asarray(tr.to_value(problem.theta_fixed))[free_index]
-    dvalue = np.asarray(tr.derivative(problem.theta_fixed))[free_index]
-    own_names = tuple(prep.spec.component_names(free_only=True))
-    positive = np.array([_owner(n) in ("height",) + SHARED for n in own_names])
-    dline = np.asarray(dline) * (np.where(positive, values, 1.0) / dvalue)
+    own_names, _, to_log = _log_coordinates(prep)
+    dline = np.asarray(dline) * to_log
     line = np.asarray(line)
     # normals of the line at the guess, from the tangent by differences of its points
     tangent = np.gradient(line, axis=0)
@@ -702,8 +701,8 @@ def design(fil, candidates, params=None, *, criterion: str = "bending_modulus", 
         if not (math.isfinite(float(value)) and float(value) > 0):
             raise ValueError(f"params[{name!r}] must be positive and finite (SI), got {value!r}")
         guess[name] = float(value)
-    fils = [_check_candidate(c, i, fil) for i, c in enumerate(cands)]
-    base_fils = [_check_candidate(c, i, fil) for i, c in enumerate(base_c)]
+    fils = [_check_candidate(c, f"candidates[{i}]", fil) for i, c in enumerate(cands)]
+    base_fils = [_check_candidate(c, f"base[{i}]", fil) for i, c in enumerate(base_c)]
 
     base_infos = condition_informations(base_c, base_fils, guess, free=free,
                                         model_options=model_options)
