@@ -335,11 +335,13 @@ OPTIONS: dict[str, tuple[Option, ...]] = {
         Option("n-segments", int, default=80, metavar="N",
                help="segments of the model centre line"),
         Option("frames", int, default=100, metavar="N", help="frames averaged per condition"),
-        Option("frame-noise", unit="m/s", help="standard error of one vector of one frame",
+        Option("frame-noise", unit="m/s", metavar="MPS",
+               help="standard error of one vector of one frame",
                default_text="--relative-noise times the tip speed"),
         Option("relative-noise", float, default=0.3, metavar="X",
                help="one frame's vector noise as a fraction of the tip speed 2 pi f L/2"),
-        Option("phase-se", unit="rad", help="every candidate with its phase lag measured to this",
+        Option("phase-se", unit="rad", metavar="RAD",
+               help="every candidate with its phase lag measured to this",
                default_text="no phase data"),
         Option("shape-se", unit="m", help="every candidate with its centre line measured to this",
                more=" per point", default_text="no shape data"),
@@ -752,8 +754,11 @@ def _cmd_mixing(args):
 def _cmd_design(args):
     from ._design_stage import candidates_from, design_stage, write_design
 
-    _positive(args, "fields", "frequencies", "lengths", "heights", "radius", "bending_modulus",
+    _positive(args, "fields", "lengths", "heights", "radius", "bending_modulus",
               "magnetization", "viscosity", "relative_noise")
+    for f in list(args.frequencies) + list(args.base_frequency or []):
+        if not (math.isfinite(f) and f != 0):
+            raise UserError(f"frequencies must be finite and non-zero (Hz), got {f:g}")
     for name in ("frame_noise", "phase_se", "shape_se", "extent", "piv_window"):
         if getattr(args, name) is not None:
             _positive(args, name)
