@@ -1,6 +1,9 @@
-"""Test configuration: one BLAS thread and float64, both before jax is first imported."""
+"""Test configuration: one BLAS thread and float64, both before jax is first imported; one
+persistent compilation cache shared by every process of a test session."""
 
 import os
+import shutil
+import tempfile
 
 # With 2 cores OpenBLAS threading fights JAX's thread pool (a diffrax solve ran ~46x slower).
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
@@ -10,6 +13,38 @@ import jax  # noqa: E402
 jax.config.update("jax_enable_x64", True)
 
 import pytest  # noqa: E402
+
+# The session's compilation cache: set by the process that starts the session (the xdist
+# controller, or the only process), inherited by the workers, notebook kernels and CLI
+# subprocesses. It is empty at the start of every session (as in a clean CI clone) and removed
+# at the end.
+SESSION_CACHE = "JAXFIL_TEST_SESSION_CACHE"
+_OWN_CACHE = pytest.StashKey[str]()  # the folder this process created (and removes)
+
+
+def pytest_configure(config):
+    """Point every process of the session at one fresh compilation cache folder.
+
+    Most of the suite's time is XLA compilation, and the two workers, the notebook kernels and
+    the CLI subprocesses compile many of the same programs (the eager primitives, the steady
+    state's Newton solve, the flow), as does a module after ``jax.clear_caches()``. With the
+    folder shared they compile each once per session and load it elsewhere. ``JAXFIL_CACHE_DIR``
+    points at it, so ``jaxfil.enable_compilation_cache()`` (CLI, demo, notebooks) uses it, never
+    the user's own cache; ``JAXFIL_NO_CACHE=1`` turns it off for the whole session.
+    """
+    import jaxfil
+
+    if not hasattr(config, "workerinput"):  # the controller, before any worker starts
+        folder = tempfile.mkdtemp(prefix="jaxfil-test-cache-")
+        os.environ[SESSION_CACHE] = os.environ["JAXFIL_CACHE_DIR"] = folder
+        config.stash[_OWN_CACHE] = folder
+    jaxfil.enable_compilation_cache(os.environ[SESSION_CACHE])
+
+
+def pytest_unconfigure(config):
+    folder = config.stash.get(_OWN_CACHE, None)
+    if folder is not None:
+        shutil.rmtree(folder, ignore_errors=True)
 
 
 # The files that take longest (their tests' sum, measured with --durations), longest first. The

@@ -343,23 +343,29 @@ def test_gradient_of_field_loss_matches_finite_differences(fil):
 
 
 def test_jit_vmap_grad_compose(bent):
+    # vmap and grad run under jit: one compiled program each instead of one per primitive
+    # (eagerly they compiled ~500 small programs, 4 min on 2 busy cores); the transformations
+    # and what they must equal are the same.
     pts = jnp.asarray(plane_grid(4, L, H))
     u = jaxfil.velocity_field(bent, pts)
     np.testing.assert_allclose(jax.jit(jaxfil.velocity_field)(bent, pts), u, rtol=1e-11,
                                atol=1e-12 * float(jnp.abs(u).max()))
-    per_point = jax.vmap(lambda p: jaxfil.velocity_field(bent, p[None])[0])(pts)
+    per_point = jax.jit(jax.vmap(lambda p: jaxfil.velocity_field(bent, p[None])[0]))(pts)
     np.testing.assert_allclose(per_point, u, rtol=1e-12, atol=1e-20)
+
+    def rod(h):
+        return jaxfil.rod_velocity(pts.at[:, 2].set(h), h, 3.0, A_RAD, L)
+
     heights = jnp.array([5e-6, 10e-6, 20e-6])
-    rods = jax.vmap(lambda h: jaxfil.rod_velocity(pts.at[:, 2].set(h), h, 3.0, A_RAD, L))(heights)
+    rods = jax.jit(jax.vmap(rod))(heights)
     assert rods.shape == (3, pts.shape[0], 3) and bool(jnp.all(jnp.isfinite(rods)))
-    g = jax.grad(lambda h: jaxfil.rod_velocity(pts.at[:, 2].set(h), h, 3.0, A_RAD, L)[3, 1])(H)
+    np.testing.assert_allclose(rods[1], rod(10e-6), rtol=1e-12, atol=1e-20)
+    g = jax.jit(jax.grad(lambda h: rod(h)[3, 1]))(H)
     step = 1e-9
-    fd = (jaxfil.rod_velocity(pts.at[:, 2].set(H + step), H + step, 3.0, A_RAD, L)[3, 1]
-          - jaxfil.rod_velocity(pts.at[:, 2].set(H - step), H - step, 3.0, A_RAD, L)[3, 1]) / (
-        2 * step)
+    fd = (rod(H + step)[3, 1] - rod(H - step)[3, 1]) / (2 * step)
     np.testing.assert_allclose(g, fd, rtol=1e-5)
     # Gradients through points inside the filament stay finite.
-    gi = jax.grad(lambda x: jnp.sum(jaxfil.velocity_field(bent, x)))(bent.nodes[:3] + 1e-7)
+    gi = jax.jit(jax.grad(lambda x: jnp.sum(jaxfil.velocity_field(bent, x))))(bent.nodes[:3] + 1e-7)
     assert bool(jnp.all(jnp.isfinite(gi)))
 
 

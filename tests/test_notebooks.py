@@ -29,7 +29,8 @@ def test_notebook_executes(path, tmp_path, monkeypatch):
     monkeypatch.setenv("JAXFIL_NOTEBOOK_QUICK", "1")
     monkeypatch.setenv("OPENBLAS_NUM_THREADS", "1")
     monkeypatch.setenv("MPLBACKEND", "Agg")
-    monkeypatch.setenv("JAXFIL_NO_CACHE", "1")  # the notebooks' cache call: leave the user's alone
+    # The notebooks call jaxfil.enable_compilation_cache(): conftest points JAXFIL_CACHE_DIR at
+    # the session's cache, so the kernels share its compiled programs and leave the user's alone.
     book = nbformat.read(path, as_version=4)
     client = NotebookClient(book, timeout=600, kernel_name="python3",
                             resources={"metadata": {"path": str(tmp_path)}})
