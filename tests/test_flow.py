@@ -236,7 +236,7 @@ def test_skipped_near_tiles_change_nothing(bent):
     other = jaxfil.steady_state(jaxfil.Filament(L, A_RAD, BEND, MAG, n_segments=40), FIELD, 1.0,
                                 H, ETA)
     both = jax.tree.map(lambda a, b: jnp.stack([a, b]), bent, other)
-    batched = jax.vmap(jaxfil.velocity_field, (0, None))(both, pts)
+    batched = jax.jit(jax.vmap(jaxfil.velocity_field, (0, None)))(both, pts)
     for state, u_batched in zip((bent, other), batched):
         u = jaxfil.velocity_field(state, pts)
         np.testing.assert_allclose(u_batched, u, rtol=0, atol=1e-13 * float(jnp.abs(u).max()))

@@ -181,7 +181,7 @@ def test_flux_of_fit_parameters_and_its_gradient():
 
     q = np.asarray(fn(params))
     assert q.shape == (2,) and np.all(q > 0) and q[1] > q[0]
-    jac = jax.jacfwd(fn)(params)
+    jac = jax.jit(jax.jacfwd(fn))(params)  # one program, not one per primitive
     for name, index in [("height", 1), ("magnetization", None)]:
         rel = 1e-4
         up, dn = dict(params), dict(params)

@@ -6,6 +6,8 @@ import nbformat
 import pytest
 from nbclient import NotebookClient
 
+from jaxfil import _cache as jaxfil_cache
+
 NOTEBOOKS = sorted((pathlib.Path(__file__).parent.parent / "notebooks").glob("*.ipynb"))
 
 
@@ -29,8 +31,13 @@ def test_notebook_executes(path, tmp_path, monkeypatch):
     monkeypatch.setenv("JAXFIL_NOTEBOOK_QUICK", "1")
     monkeypatch.setenv("OPENBLAS_NUM_THREADS", "1")
     monkeypatch.setenv("MPLBACKEND", "Agg")
-    # The notebooks call jaxfil.enable_compilation_cache(): conftest points JAXFIL_CACHE_DIR at
-    # the session's cache, so the kernels share its compiled programs and leave the user's alone.
+    # The session's compilation cache (conftest), also for a notebook that does not call
+    # jaxfil.enable_compilation_cache() (those that do find it through JAXFIL_CACHE_DIR): the
+    # kernels load what the other kernels and the test processes compiled.
+    if not jaxfil_cache.cache_disabled():  # the folder is $JAXFIL_CACHE_DIR, set by conftest
+        monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", jaxfil_cache.default_cache_dir())
+        monkeypatch.setenv("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+        monkeypatch.setenv("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "-1")
     book = nbformat.read(path, as_version=4)
     client = NotebookClient(book, timeout=600, kernel_name="python3",
                             resources={"metadata": {"path": str(tmp_path)}})
