@@ -174,8 +174,8 @@ def test_vmap_over_frequency_with_status():
     fil = filament()
     freqs = jnp.array([2.0, 3.0, 4.0])
     t1 = 0.2  # s
-    batch = jax.jit(jax.vmap(lambda f: jaxfil.simulate(fil, FIELD, f, HEIGHT, ETA, t1=t1,
-                                                       n_save=5, throw=False)))(freqs)
+    batch = jax.vmap(lambda f: jaxfil.simulate(fil, FIELD, f, HEIGHT, ETA, t1=t1, n_save=5,
+                                               throw=False))(freqs)
     assert np.all(np.asarray(batch.result == diffrax.RESULTS.successful))
     assert batch.nodes.shape == (3, 5, N + 1, 3)
     for i, f in enumerate([2.0, 3.0, 4.0]):

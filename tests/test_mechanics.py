@@ -263,8 +263,7 @@ def test_vmap_over_frequency_with_status():
     fil = filament(20)
     f_c = rigid_step_out()
     freqs = jnp.array([1.0, 3.0, 5.0, 3 * f_c])  # the last one is far above step-out
-    batch = jax.jit(jax.vmap(lambda f: jaxfil.steady_state(fil, FIELD, f, HEIGHT, ETA,
-                                                           throw=False)))(freqs)
+    batch = jax.vmap(lambda f: jaxfil.steady_state(fil, FIELD, f, HEIGHT, ETA, throw=False))(freqs)
     np.testing.assert_array_equal(np.asarray(batch.converged), [True, True, True, False])
     for i, f in enumerate(freqs[:3]):
         one = jaxfil.steady_state(fil, FIELD, float(f), HEIGHT, ETA)

@@ -105,8 +105,7 @@ def test_accelerator_batching_gives_the_same_states(monkeypatch):
 def test_vmap_over_fields_with_scalar_inputs():
     fil, (_, _, _, viscosity) = sweep_case()
     fields = jnp.array([3.44e-3, 5e-3])
-    sweeps = jax.jit(jax.vmap(lambda b: jaxfil.frequency_sweep(fil, b, 3.0, 11.6e-6,
-                                                               viscosity)))(fields)
+    sweeps = jax.vmap(lambda b: jaxfil.frequency_sweep(fil, b, 3.0, 11.6e-6, viscosity))(fields)
     assert sweeps.phase_lag.shape == (2,)
     assert sweeps.states.nodes.shape == (2, fil.n_segments + 1, 3)
     for j, b in enumerate(fields):
