@@ -14,7 +14,7 @@ NOTEBOOKS = sorted((pathlib.Path(__file__).parent.parent / "notebooks").glob("*.
 def test_the_notebooks_exist():
     assert [p.name for p in NOTEBOOKS] == ["01_forward_model.ipynb", "02_piv_pipeline.ipynb",
                                            "03_inference.ipynb", "04_frequency_sweep.ipynb",
-                                           "05_mixing.ipynb"]
+                                           "05_mixing.ipynb", "06_design.ipynb"]
 
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
