@@ -94,6 +94,21 @@ def _pad_points(problem: JointProblem, n_points: int) -> JointProblem:
          pad(problem.sigma, 1.0), pad(problem.mask, False)))
 
 
+def _pad_shape(problem: JointProblem, n_points: int) -> JointProblem:
+    """Pad the shape-point axis to ``n_points`` with unused points (mask False)."""
+    extra = n_points - problem.shape_mask.shape[1]
+    if extra == 0:
+        return problem
+
+    def pad(a, fill):
+        block = jnp.full((a.shape[0], extra) + a.shape[2:], fill, dtype=a.dtype)
+        return jnp.concatenate([a, block], axis=1)
+
+    return eqx.tree_at(lambda p: (p.shape_points, p.shape_sigma, p.shape_mask), problem,
+                       (pad(problem.shape_points, 0.0), pad(problem.shape_sigma, 1.0),
+                        pad(problem.shape_mask, False)))
+
+
 @functools.lru_cache(maxsize=16)
 def _batched_fit_core(mesh, model, options):
     """``jit(vmap(fit_core))`` with the experiment axis sharded over ``mesh`` (cached)."""
@@ -143,7 +158,7 @@ def fit_batch(experiments, fil, field=3.44e-3, frequencies=(1.0,), viscosity=1e-
               max_steps: int | None = None, absolute_sigma: bool = False,
               confidence: float = 0.95, height_lines=(-0.25, 0.25),
               identifiability_threshold: float = 1.0, devices=None, share=SHARED,
-              phase_lags=None) -> BatchFit:
+              phase_lags=None, shapes=None) -> BatchFit:
     """Fit N independent experiments (each K fields at K frequencies) in one sharded job.
 
     Every experiment is fitted as :func:`inverse.fit` would fit it alone, with the same result,
@@ -161,6 +176,8 @@ def fit_batch(experiments, fil, field=3.44e-3, frequencies=(1.0,), viscosity=1e-
       K (one per condition of each experiment: ``[amplitudes] * N`` for the same ones).
     - `viscosity` (Pa s): one value, or a list of N.
     - `phase_lags`: None, or a list of N, each what ``phase_lags`` of :func:`inverse.fit` takes.
+    - `shapes`: None, or a list of N, each what ``shapes`` of :func:`inverse.fit` takes (the
+      numbers of points may differ: they are padded).
     - `frequencies`: (K,) Hz shared by all experiments, or a list of N such sequences.
     - `initial`, `bounds`: as in :func:`inverse.fit`; one dict, or a list of N dicts.
     - `free`, `priors`, `share`, `components`, `focal_plane`, `depth_of_correlation`, `depth_order`,
@@ -192,6 +209,7 @@ def fit_batch(experiments, fil, field=3.44e-3, frequencies=(1.0,), viscosity=1e-
     initials = _per_item(initial, n, "initial")
     bounds_ = _per_item(bounds, n, "bounds")
     lags = _per_item(phase_lags, n, "phase_lags") if phase_lags is not None else [None] * n
+    shapes_ = _per_item(shapes, n, "shapes") if shapes is not None else [None] * n
     options = dict(free=free, priors=priors, share=share, components=components,
                    focal_plane=focal_plane,
                    depth_of_correlation=depth_of_correlation, depth_order=depth_order,
@@ -200,7 +218,7 @@ def fit_batch(experiments, fil, field=3.44e-3, frequencies=(1.0,), viscosity=1e-
                    height_lines=height_lines)
     prepared = [
         _prepare(experiments[i], fils[i], fields_[i], freq_lists[i], viscosities[i],
-                 initial=initials[i], bounds=bounds_[i], phase_lags=lags[i],
+                 initial=initials[i], bounds=bounds_[i], phase_lags=lags[i], shapes=shapes_[i],
                  what=f"experiments[{i}]", **options)
         for i in range(n)]
     model = prepared[0].model
@@ -217,7 +235,8 @@ def fit_batch(experiments, fil, field=3.44e-3, frequencies=(1.0,), viscosity=1e-
     mesh = batch_mesh(devices)
     padded = -(-n // mesh.size) * mesh.size
     n_points = max(item.problem.points.shape[1] for item in prepared)
-    problems = [_pad_points(item.problem, n_points) for item in prepared]
+    n_shape = max(item.problem.shape_mask.shape[1] for item in prepared)
+    problems = [_pad_shape(_pad_points(item.problem, n_points), n_shape) for item in prepared]
     # Pad the batch with copies of the last experiment (a valid fit; results dropped).
     problems += [problems[-1]] * (padded - n)
     stacked = jax.tree_util.tree_map(lambda *xs: np.stack([np.asarray(x) for x in xs]),

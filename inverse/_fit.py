@@ -49,6 +49,7 @@ from ._params import (
     embed,
 )
 from ._result import FitResult, ParameterTable, ProfileLikelihood
+from ._shape_data import shape_arrays, shape_residuals
 from ._stats import coordinate_labels, crossings, statistics
 from ._window import check_window, window_points
 
@@ -123,6 +124,9 @@ class JointProblem(eqx.Module):
       ``prior_weight (ln p - prior_mean)`` per component, 0 where ``prior_weight`` is 0.
     - `hold`: (n,) free components held at ``theta_fixed`` (undetermined directions, profile
       likelihoods) without a new compiled program; their Jacobian columns are zero.
+    - `shape_points`, `shape_sigma`, `shape_mask`: (K, M, 2), (K, M, 2), (K, M) measured
+      co-rotating centre-line points of each field (m), the standard errors of their x and y
+      (m) and which are used (:mod:`inverse._shape_data`; M = 1 and all False without shapes).
     """
 
     points: jax.Array
@@ -143,6 +147,9 @@ class JointProblem(eqx.Module):
     phase_lag: jax.Array
     phase_lag_sigma: jax.Array
     phase_lag_mask: jax.Array
+    shape_points: jax.Array
+    shape_sigma: jax.Array
+    shape_mask: jax.Array
 
 
 def _layout(k: int, n_filaments: int = 1, shared=SHARED, per_field_amplitude=False):
@@ -180,9 +187,11 @@ def _depth_rule(order: int):
 
 
 def _field_velocity(h, angle, centre, frequency, points, focal, window, length, radius, a_mod,
-                    m_mag, field, eta, problem, model, n_segments):
-    """Model in-plane velocity (P, 2) at ``points`` for one field, whether it exists, and the
-    steady state's phase lag (rad).
+                    m_mag, field, eta, problem, model, n_segments, shape=None):
+    """Model in-plane velocity (P, 2) at ``points`` for one field, whether it exists, the
+    steady state's phase lag (rad), and with ``shape = (points (M, 2), sigma (M, 2), mask (M,))``
+    the (M,) normalised shape residuals and signed distances (m) of the measured centre-line
+    points to the model's centre line in the data's frame (:mod:`inverse._shape_data`).
 
     The mean over the depth rule (Gauss-Hermite in z) and the window rule (Gauss-Legendre over a
     square of side ``window`` centred on each point, in the data's frame) of
@@ -229,7 +238,13 @@ def _field_velocity(h, angle, centre, frequency, points, focal, window, length, 
                             jnp.repeat(zz, n_q)[:, None]], axis=1)
     u = jaxfil.velocity_field(state, pts3, eta)[:, :2].reshape(zz.shape[0], n_pts, n_win, 2)
     u = jnp.einsum("z,w,zpwc->pc", w, jnp.asarray(w_window), u)
-    return _rotate(u, angle), ok, state.phase_lag
+    if shape is None:
+        return _rotate(u, angle), ok, state.phase_lag
+    # The data frame is the model's turned by `angle` and shifted by `centre` (as for the flow:
+    # the shape was aligned with the same frame angles and centres).
+    line = _rotate(state.nodes[:, :2], angle) + centre
+    r_shape, distance = shape_residuals(*shape, line)
+    return _rotate(u, angle), ok, state.phase_lag, r_shape, distance
 
 
 def _segment_groups(model: JointModel):
@@ -246,24 +261,31 @@ def model_outputs(values, problem: JointProblem, model: JointModel):
 
     Fields are grouped by their filament's ``n_segments`` (a static shape): each group is one
     vmapped evaluation (or a Python loop without ``model.vectorize``)."""
+    return _model_evaluate(values, problem, model)[:3]
+
+
+def _model_evaluate(values, problem: JointProblem, model: JointModel):
+    """:func:`model_outputs` and the (K, M) normalised shape residuals and signed distances
+    (m) of the measured centre-line points (0 where none)."""
     h, a_mod, m_mag, field, eta, angle, centre = _unpack(values, model)
     per_field = (h, angle, centre, problem.frequencies, problem.points, problem.focal_plane,
-                 problem.window, problem.length, problem.radius, a_mod, m_mag, field)
+                 problem.window, problem.length, problem.radius, a_mod, m_mag, field,
+                 problem.shape_points, problem.shape_sigma, problem.shape_mask)
     outs, order = [], []
     for n_seg, idx in _segment_groups(model):
-        def one(hk, ak, ck, fk, pk, zk, wk, lk, rk, amk, mmk, bk, n_seg=n_seg):
+        def one(hk, ak, ck, fk, pk, zk, wk, lk, rk, amk, mmk, bk, spk, ssk, smk, n_seg=n_seg):
             return _field_velocity(hk, ak, ck, fk, pk, zk, wk, lk, rk, amk, mmk, bk, eta,
-                                   problem, model, n_seg)
+                                   problem, model, n_seg, shape=(spk, ssk, smk))
 
         if model.vectorize:
             sel = np.asarray(idx)
             outs.append(jax.vmap(one)(*(x[sel] for x in per_field)))
         else:
             res = [one(*(x[i] for x in per_field)) for i in idx]
-            outs.append(tuple(jnp.stack([r[j] for r in res]) for j in range(3)))
+            outs.append(tuple(jnp.stack([r[j] for r in res]) for j in range(len(res[0]))))
         order += list(idx)
     back = np.argsort(np.asarray(order))
-    return tuple(jnp.concatenate([o[j] for o in outs])[back] for j in range(3))
+    return tuple(jnp.concatenate([o[j] for o in outs])[back] for j in range(len(outs[0])))
 
 
 def model_fields(values, problem: JointProblem, model: JointModel):
@@ -301,17 +323,21 @@ def prior_residuals(values, problem: JointProblem):
 
 
 def joint_residuals(theta_free, args):
-    """Normalised residuals (model - data) / sigma, flattened (K P 2,), then the (K,) phase-lag
+    """Normalised residuals (model - data) / sigma, flattened (K P 2,), then the (K M,) shape
+    residuals (signed distance of each measured centre-line point to the model's centre line
+    over its standard error, :mod:`inverse._shape_data`; 0 where none), then the (K,) phase-lag
     residuals (:func:`phase_lag_residuals`), then the (n,) prior residuals
     (:func:`prior_residuals`); and ``{"ok": (K,) success per field, "model": (K, P, 2) model
-    velocities, "phase_lag": (K,) model phase lags (rad)}``."""
+    velocities, "phase_lag": (K,) model phase lags (rad), "shape_distance": (K, M) signed
+    distances (m)}``."""
     problem, model = args
     values = problem.transform.to_value(full_theta(theta_free, problem, model))
-    u, ok, lags = model_outputs(values, problem, model)
+    u, ok, lags, r_shape, distance = _model_evaluate(values, problem, model)
     r = jnp.where(problem.mask, (u - problem.values) / problem.sigma, 0.0)
     r_lag = phase_lag_residuals(lags, values, problem, model)
-    return jnp.concatenate([r.reshape(-1), r_lag, prior_residuals(values, problem)]), \
-        {"ok": ok, "model": u, "phase_lag": lags}
+    return jnp.concatenate([r.reshape(-1), r_shape.reshape(-1), r_lag,
+                            prior_residuals(values, problem)]), \
+        {"ok": ok, "model": u, "phase_lag": lags, "shape_distance": distance}
 
 
 def joint_loss(theta_free, problem: JointProblem, model: JointModel, loss="linear", f_scale=1.0):
@@ -336,7 +362,8 @@ def fit_core(theta0, problem: JointProblem, model: JointModel, options: SolveOpt
 
     **Returns:** an :class:`inverse._lsq.SolverOutcome`: final coordinates, status, and at the
     final point the residuals, their forward-mode Jacobian (through the implicit steady-state
-    solve) and ``aux`` = ``{"ok": (K,), "model": (K, P, 2), "phase_lag": (K,)}``.
+    solve) and ``aux`` = ``{"ok": (K,), "model": (K, P, 2), "phase_lag": (K,),
+    "shape_distance": (K, M)}``.
     """
     return _fit_core(theta0, problem, model, options)
 
@@ -542,7 +569,8 @@ def prepare(avgs, fil, field=3.44e-3, frequencies=(1.0,), viscosity=1e-3, *, fre
             depth_order: int = 5, window=None, averaging_radius=None, window_order: int = 3,
             components=(0, 1), method: str = "lm", loss: str = "linear",
             f_scale: float = 1.0, max_steps: int | None = None, vectorize: bool = True,
-            height_lines=(-0.25, 0.25), share=SHARED, phase_lags=None) -> Prepared:
+            height_lines=(-0.25, 0.25), share=SHARED, phase_lags=None,
+            shapes=None) -> Prepared:
     """Validate the input of :func:`fit` and build the arrays of its per-item core.
 
     Same arguments as :func:`fit` (those that define the problem). Raises ``ValueError`` for bad
@@ -561,6 +589,8 @@ def prepare(avgs, fil, field=3.44e-3, frequencies=(1.0,), viscosity=1e-3, *, fre
         raise ValueError(f"frequencies must be finite and non-zero, got {freqs}")
     fils, distinct, filament_of = _filaments(fil, k)
     field = _per_field(field, k, "field", "T")
+    # (`shapes` is reused below for the parameter layout)
+    shape_points, shape_sigma, shape_mask, _ = shape_arrays(shapes, k)
     share = (share,) if isinstance(share, str) else tuple(share)
     if any(n not in SHARED for n in share):
         raise ValueError(f"share must name parameters among {SHARED}, got {share}")
@@ -648,7 +678,8 @@ def prepare(avgs, fil, field=3.44e-3, frequencies=(1.0,), viscosity=1e-3, *, fre
         jnp.asarray(freqs), jnp.asarray(focal), jnp.asarray(depth), jnp.asarray(lengths),
         jnp.asarray(radii), jnp.zeros(spec.size), transform, jnp.asarray(side),
         jnp.asarray(prior_mean), jnp.asarray(prior_weight), jnp.zeros(spec.size, dtype=bool),
-        jnp.asarray(lag), jnp.asarray(lag_sigma), jnp.asarray(lag_mask))
+        jnp.asarray(lag), jnp.asarray(lag_sigma), jnp.asarray(lag_mask),
+        jnp.asarray(shape_points), jnp.asarray(shape_sigma), jnp.asarray(shape_mask))
     options = SolveOptions(method, loss, float(f_scale), max_steps)
     theta0 = jnp.zeros(len(free_index))
     return Prepared(theta0, problem, model, options, spec, tuple(datas), tuple(fields),
@@ -664,7 +695,7 @@ def fit(avgs, fil, field=3.44e-3, frequencies=(1.0,), viscosity=1e-3, *, free=DE
         confidence: float = 0.95, profile=None, vectorize: bool = True,
         height_lines=(-0.25, 0.25), identifiability_threshold: float = 1.0,
         undetermined: str = "hold", profile_span: float = 6.0,
-        profile_step: float = 1.5, share=SHARED, phase_lags=None) -> FitResult:
+        profile_step: float = 1.5, share=SHARED, phase_lags=None, shapes=None) -> FitResult:
     """Fit per-field heights and shared bending modulus and magnetisation to averaged fields.
 
     Each averaged field is one condition: a filament (``fil``), a field amplitude (``field``) and
@@ -694,6 +725,21 @@ def fit(avgs, fil, field=3.44e-3, frequencies=(1.0,), viscosity=1e-3, *, free=DE
       because the measured lag refers to the filament axis of the frame angles the average was
       aligned with. Its standard error is taken at face value, like a prior's (not scaled by the
       residual variance of the flow, not in the frames' score covariance).
+    - `shapes`: None, or per averaged field the measured co-rotating centre line: a
+      :class:`piv.CorotatingShape` in metres (``piv.corotating_shape(..., out_unit="m")``, the
+      average stage's ``shape``), a pair ``(points (M, 2) m, stderr (M,) or (M, 2) m)`` in the
+      co-rotating frame, or None. Each point adds the residual (signed distance to the model's
+      centre line, the steady state's nodes turned by ``angle_offset`` and shifted by
+      ``centre_offset`` like the flow) / (its standard error along the line's normal),
+      :mod:`inverse._shape_data`. The shape does not depend on A and M only through
+      ``zeta_perp omega L^2 / (mu0 M H)`` (the flow's near-degeneracy): its ends bend over the
+      elastic length ``sqrt(A / (mu0 M H))``, so it separates A from M. Its standard errors are
+      taken at face value like the phase lag's (not scaled by the flow's residual variance; in
+      ``covariance="frames"`` added to the frames' flow score covariance as independent
+      measurements); the points are treated as independent, so give points no closer than the
+      centre line's correlation length (a bead diameter for ``piv.centreline``'s spline), or
+      the information is overstated. ``result.context["shape"]`` holds the residuals and their
+      chi-square; the message says shape data were used.
     - `free`: names of the parameters to fit, from ``"height"`` (one per field),
       ``"bending_modulus"``, ``"magnetization"``, ``"field"``, ``"viscosity"``,
       ``"angle_offset"`` (rad, one per field), ``"centre_offset"`` (m, (x, y) per field).
@@ -771,7 +817,7 @@ def fit(avgs, fil, field=3.44e-3, frequencies=(1.0,), viscosity=1e-3, *, free=DE
                    window=window, averaging_radius=averaging_radius, window_order=window_order,
                    components=components, method=method, loss=loss, f_scale=f_scale,
                    max_steps=max_steps, vectorize=vectorize, height_lines=height_lines,
-                   share=share, phase_lags=phase_lags)
+                   share=share, phase_lags=phase_lags, shapes=shapes)
     frames = _check_covariance(covariance, frames, prep, loss)
     common = dict(frames=frames, priors=prep.priors)
     args = (prep.model, prep.options, prep.spec, list(prep.datas), list(prep.fields),
@@ -994,7 +1040,7 @@ def _hold_weak(out, prep: Prepared, weak, span, step, confidence, absolute_sigma
         if absolute_sigma:
             return 1.0
         r_all = np.asarray(outcome.residuals)
-        z = r_all[:len(r_all) - prep.spec.size - model.n_fields] ** 2  # flow rows only
+        z = r_all[:problem.mask.size] ** 2  # flow rows only (not shape, phase-lag, prior)
         return max(float(np.sum(np.asarray(_lsq.rho_prime(z, options.loss, options.f_scale))
                                 * z)) / dof, 1e-300)
 
@@ -1185,6 +1231,21 @@ def _marginal(st, ridge, held, bounds, confidence):
                                p_value=pval, ci_lower=lo, ci_upper=hi)
 
 
+def _shape_summary(residuals, problem, aux):
+    """The shape rows at the optimum: ``{"n_points": (K,), "chi2": sum of squares,
+    "residuals": (K, M) normalised, "distance": (K, M) m, "mask": (K, M)}``; None without
+    shapes. Their standard errors are absolute (not scaled by the flow's residual variance),
+    so chi2 / n_points near 1 says they are honest."""
+    mask = np.asarray(problem.shape_mask)
+    if not mask.any():
+        return None
+    n_flow = int(np.asarray(problem.mask).size)
+    rows = np.asarray(residuals)[n_flow:n_flow + mask.size].reshape(mask.shape)
+    return {"n_points": mask.sum(axis=1), "chi2": float(np.sum(rows[mask] ** 2)),
+            "residuals": np.where(mask, rows, np.nan),
+            "distance": np.where(mask, np.asarray(aux["shape_distance"]), np.nan), "mask": mask}
+
+
 def _determined(spec, weak):
     """``{name: bool}`` (an array of bools for per-field parameters) over the free parameters."""
     flags = np.ones(len(spec.free_index), dtype=bool)
@@ -1222,9 +1283,9 @@ def _assemble(out, problem, model, options, spec, datas, fields, freqs, absolute
     labels = coordinate_labels(comp_names, kinds, scale_labels)
     lower, upper = np.asarray(tr.lower)[free_index], np.asarray(tr.upper)[free_index]
     n_data = int(np.asarray(problem.mask).sum())
-    # The phase-lag rows (one per field) and the prior rows are measurements with their own,
-    # absolute standard errors: statistics adds their information unscaled.
-    n_prior = spec.size + model.n_fields
+    # The shape rows (K M), the phase-lag rows (K) and the prior rows are measurements with
+    # their own, absolute standard errors: statistics adds their information unscaled.
+    n_prior = spec.size + model.n_fields + problem.shape_mask.size
     st = statistics(np.asarray(jac), np.asarray(r), np.asarray(out.theta), transform_of,
                     comp_names, labels, (lower, upper), loss=options.loss,
                     f_scale=options.f_scale, n_data=n_data, absolute_sigma=absolute_sigma,
@@ -1305,11 +1366,15 @@ def _assemble(out, problem, model, options, spec, datas, fields, freqs, absolute
                 "interval: " + "; ".join(bounds_txt))
     if notes:
         msg += "; initial heights: " + "; ".join(notes)
+    shape = _shape_summary(r, problem, out.aux)
+    if shape is not None:
+        msg += (f"; shape data: {int(np.sum(shape['n_points'] > 0))} centre line(s), "
+                f"{int(shape['n_points'].sum())} points, chi2 = {shape['chi2']:.4g}")
     context = dict(problem=problem, model=model, options=options, spec=spec,
                    theta=np.asarray(out.theta), theta_full=theta_full,
                    absolute_sigma=absolute_sigma, covariance_theta=st.covariance_theta,
                    objective=_objective(r, options), held=tuple(held),
-                   phase_lag=np.asarray(out.aux["phase_lag"]))
+                   phase_lag=np.asarray(out.aux["phase_lag"]), shape=shape)
     return FitResult(
         kind="joint", params=params, stderr=stderr, ci=ci, table=table, names=tuple(comp_names),
         covariance=st.covariance, correlation=st.correlation, residuals=residual_maps,
