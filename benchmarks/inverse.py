@@ -1,7 +1,8 @@
 """Inverse problem: one joint (h, A, M) fit, gradient / loss cost, vectorised vs looped frequencies,
-two-condition joint fits.
+two-condition joint fits, a fit with phase-lag and shape data.
 
-    python benchmarks/inverse.py [--n-segments 80] [--grid 37] [--repeat 5] [--only two-condition]
+    python benchmarks/inverse.py [--n-segments 80] [--grid 37] [--repeat 5]
+                                 [--only two-condition|phase-shape]
 
 Synthetic data from the forward model (the paper's filament 0: L = 72.4 um, a = 2.13 um,
 A = 2.7e-21 J m, M = 3.3e-8 A m, mu0 H = 3.44 mT, eta = 1e-3 Pa s) on a ``--grid`` x ``--grid``
@@ -20,7 +21,10 @@ averaged field over +-L in the filament's plane, 0.3 % Gaussian noise:
   (``field=[...]``, A and M shared) by flow only and with the two phase lags measured to 1 degree
   (``phase_lags=``): first call and warm call, SE(A)/A and SE(M)/M; and filament 0 with the
   paper's filament 2 (46.9 um), once with the same ``n_segments`` (one vmapped program) and once
-  with N/2 for filament 2 (two programs): first call (compile) and warm call.
+  with N/2 for filament 2 (two programs): first call (compile) and warm call;
+- one condition (filament 0, 3.44 mT, 3 Hz) with its phase lag measured to 1 degree and its
+  co-rotating centre line (25 points, 50 nm noise per coordinate) as data (``phase_lags=``,
+  ``shapes=``): first call and warm call, SE(A)/A and SE(M)/M.
 
 Wall-clock times on this machine (named in the output), medians over ``--repeat`` calls where
 warm; no assertions. Other processes on a shared machine inflate the absolute times.
@@ -87,7 +91,7 @@ def main():
     parser.add_argument("--n-segments", type=int, default=80)
     parser.add_argument("--grid", type=int, default=37)
     parser.add_argument("--repeat", type=int, default=5)
-    parser.add_argument("--only", choices=("two-condition",), default=None,
+    parser.add_argument("--only", choices=("two-condition", "phase-shape"), default=None,
                         help="run only this part")
     args = parser.parse_args()
     n, grid = args.n_segments, args.grid
@@ -99,6 +103,8 @@ def main():
     print(f"filament 0, N = {n} segments, {grid} x {grid} field over +-L, free {FREE}")
     if args.only == "two-condition":
         return two_conditions(n, grid, report)
+    if args.only == "phase-shape":
+        return phase_and_shape(n, grid, report)
     start = jaxfil.Filament(L, RADIUS, 0.7 * BENDING, 1.3 * MAGNETIZATION, n_segments=n)
 
     print("one joint fit at 3 Hz (h = 11.6 um)")
@@ -167,6 +173,7 @@ def main():
     report("first-call ratio loop / vmapped", times["loop"][0] / times["vmapped"][0], unit="")
     report("Jacobian ratio loop / vmapped", times["loop"][2] / times["vmapped"][2], unit="")
     two_conditions(n, grid, report)
+    phase_and_shape(n, grid, report)
 
 
 def condition(fil, field, frequency, height, grid, seed):
@@ -226,6 +233,36 @@ def two_conditions(n, grid, report):
         report(f"N = {n} and {n2} ({what}): warm call", t1,
                note=f"{r1.n_steps} LM steps, SE(A)/A "
                f"{r1.stderr['bending_modulus'] / r1.params['bending_modulus']:.3g}")
+
+
+def phase_and_shape(n, grid, report, n_points=25, shape_se=50e-9):
+    """One condition with its phase lag (1 degree) and centre line (``n_points``, ``shape_se``
+    m per coordinate) as data next to the flow: first and warm call."""
+    fil0 = jaxfil.Filament(L, RADIUS, BENDING, MAGNETIZATION, n_segments=n)
+    start = jaxfil.Filament(L, RADIUS, 0.7 * BENDING, 1.3 * MAGNETIZATION, n_segments=n)
+    line = np.asarray(jaxfil.steady_state(fil0, FIELD, 3.0, 11.6e-6, VISCOSITY).nodes)[:, :2]
+    arc = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(line, axis=0).T))])
+    at = np.linspace(0.0, arc[-1], n_points)
+    points = np.column_stack([np.interp(at, arc, line[:, 0]), np.interp(at, arc, line[:, 1])])
+    print(f"phase lag (1 deg) + centre line ({n_points} points, {1e9 * shape_se:g} nm) + flow: "
+          "filament 0 at 3.44 mT, 3 Hz")
+    runs = []
+    for seed in (30, 31):
+        avg, lag = condition(fil0, FIELD, 3.0, 11.6e-6, grid, seed)
+        rng = np.random.default_rng(seed)
+        se = np.deg2rad(1.0)
+        shape = (points + shape_se * rng.normal(size=points.shape), np.full(n_points, shape_se))
+        runs.append(timed(lambda a=avg, g=[(lag + se * rng.normal(), se)], s=[shape]:
+                          inverse.fit([a], start, FIELD, [3.0], VISCOSITY, free=FREE,
+                                      phase_lags=g, shapes=s)))
+    (t0, r0), (t1, r1) = runs
+    report("phase + shape: first call (rod fit + compile + fit)", t0,
+           note=f"{r0.n_steps} LM steps, converged={r0.converged}")
+    report("phase + shape: warm call", t1, note=f"{r1.n_steps} LM steps, converged="
+           f"{r1.converged}")
+    print(f"    SE(A)/A {r1.stderr['bending_modulus'] / r1.params['bending_modulus']:.3g}, "
+          f"SE(M)/M {r1.stderr['magnetization'] / r1.params['magnetization']:.3g}, "
+          f"A {r1.params['bending_modulus']:.4g}, M {r1.params['magnetization']:.4g}")
 
 
 if __name__ == "__main__":

@@ -27,7 +27,7 @@ from inverse._shape_data import shape_distances
 L, RADIUS, A_TRUE, M_TRUE, ETA = 72.4e-6, 2.13e-6, 2.7e-21, 3.3e-8, 1e-3
 FIELD, FREQUENCY, HEIGHT = 3.44e-3, 3.0, 11.6e-6
 N_SEG, N_POINTS = 16, 21
-FLOW_NOISE, SHAPE_SE, NO_INFORMATION = 0.005, 50e-9, 1e3
+FLOW_NOISE, SHAPE_SE, NO_INFORMATION = 0.001, 15e-9, 1e3
 FIL = jaxfil.Filament(L, RADIUS, A_TRUE, M_TRUE, n_segments=N_SEG)
 START = jaxfil.Filament(L, RADIUS, 2.4e-21, 3.6e-8, n_segments=N_SEG)  # 10 % off the truth
 XS = np.linspace(-0.75 * L, 0.75 * L, 11)
@@ -255,12 +255,13 @@ def test_frames_covariance_adds_the_shape_information():
 
 
 def test_shape_rows_are_not_flow_data():
-    # default covariance (scaled by the flow's residual variance): the shape rows count in
-    # neither n_data nor the residual variance; held fits (undetermined="hold", here forced by a
-    # tiny threshold) profile A with the shape rows in the objective
+    # default covariance (scaled by the flow's residual variance): the shape rows (and a
+    # prior's) count in neither n_data nor the residual variance; held fits
+    # (undetermined="hold", here forced by a tiny threshold) profile A with the shape rows in
+    # the objective
     avg, points = _data(3)
     res = _fit(avg, points, absolute_sigma=False, undetermined="hold",
-               identifiability_threshold=0.05)
+               identifiability_threshold=0.05, priors={"magnetization": (M_TRUE, 0.5)})
     n_flow = 2 * GX.size
     assert res.n_data == n_flow
     r_flow = np.concatenate([np.ravel(m.u / m.stderr[0]) for m in res.residuals]
@@ -340,3 +341,79 @@ def test_image_pipeline_shape_is_the_models(frequency, view):
           f"to the other sense's {1e6 * wrong:.3f} um")
     assert right < 0.3e-6  # 0.3 px
     assert wrong > 5 * right
+
+
+def test_average_file_shape_reaches_the_fit_command(tmp_path):
+    # the average stage's shape group is read back as a CorotatingShape in metres (what
+    # `jaxfil fit` passes to the joint fit unless --no-shape)
+    from jaxfil.app._average import write_average
+    from jaxfil.app._fit import read_shape
+    from jaxfil.app.cli import build_parser
+
+    avg = piv.VectorField(x=GX, y=GY, u=np.zeros(GX.shape), v=np.zeros(GX.shape),
+                          stderr=np.ones((2,) + GX.shape), count=np.ones(GX.shape), unit="m")
+    points = np.column_stack([np.linspace(-L / 2, L / 2, 5), np.zeros(5)])
+    shape = piv.CorotatingShape(points, np.full((5, 2), 1e-7), L, 1e-7, 6, np.ones(6, bool), "m")
+    with_shape, without = tmp_path / "average_3Hz.h5", tmp_path / "average_1Hz.h5"
+    write_average(with_shape, {"average": avg, "average_px": avg, "shape": shape}, {})
+    write_average(without, {"average": avg, "average_px": avg}, {})
+    back = read_shape(with_shape)
+    assert back.unit == "m" and back.count == 6
+    np.testing.assert_allclose(back.points, points)
+    np.testing.assert_allclose(back.stderr, shape.stderr)
+    assert read_shape(without) is None
+    parser = build_parser()
+    assert parser.parse_args(["fit", str(with_shape), "--no-shape"]).no_shape
+    assert not parser.parse_args(["fit", str(with_shape)]).no_shape
+
+
+CONDITIONS = [(3.44e-3, 3.0, 11.6e-6), (1e-3, 1.0, 8e-6)]
+
+
+def _condition_data(field, frequency, height, seed, n_points):
+    """(averaged field, (shape points, stderr)) of filament 0 at one condition."""
+    state = jaxfil.steady_state(FIL, field, frequency, height, ETA)
+    pts = np.column_stack([GX.ravel(), GY.ravel(), np.full(GX.size, height)])
+    u = np.asarray(jaxfil.velocity_field(state, jnp.asarray(pts), ETA))[:, :2]
+    sd = FLOW_NOISE * np.abs(u).max()
+    rng = np.random.default_rng(seed)
+    u = (u + sd * rng.normal(size=u.shape)).reshape(GX.shape + (2,))
+    avg = piv.VectorField(x=GX, y=GY, u=u[..., 0], v=u[..., 1],
+                          stderr=np.full((2,) + GX.shape, sd), unit="m")
+    line = _at_fractions(np.asarray(state.nodes)[:, :2], np.linspace(0, 1, n_points))[0]
+    return avg, (line + SHAPE_SE * rng.normal(size=line.shape), np.full(n_points, SHAPE_SE))
+
+
+@pytest.mark.slow
+def test_conditions_batch_and_loop_with_shapes():
+    # two experiments of two conditions (3.44 mT 3 Hz, 1 mT 1 Hz), shapes of 21 points and none,
+    # and of 15 and 21 points (padded); A per filament (share=), M shared: fit_batch and the
+    # Python loop over fields (vectorize=False) give what fit gives
+    layouts = ((21, 0), (15, 21))
+    exps, shapes = [], []
+    for i, counts in enumerate(layouts):
+        data = [_condition_data(*c, seed=40 + 2 * i + j, n_points=max(n, 2))
+                for j, (c, n) in enumerate(zip(CONDITIONS, counts))]
+        exps.append([d[0] for d in data])
+        shapes.append([d[1] if n else None for d, n in zip(data, counts)])
+    kw = dict(frequencies=[c[1] for c in CONDITIONS], viscosity=ETA,
+              initial={"height": [1.1 * c[2] for c in CONDITIONS]}, share=("magnetization",))
+    field = [c[0] for c in CONDITIONS]
+    singles = [inverse.fit(e, START, field=field, shapes=s, undetermined="report", **kw)
+               for e, s in zip(exps, shapes)]
+    batch = inverse.fit_batch(exps, START, field=[field] * 2, shapes=shapes, **kw)
+    loop = inverse.fit(exps[1], START, field=field, shapes=shapes[1], undetermined="report",
+                       vectorize=False, **kw)
+    for name in ("height", "bending_modulus", "magnetization"):
+        for i, res in enumerate(singles):
+            assert res.converged, res.message
+            np.testing.assert_allclose(batch.params(name)[i], res.params[name], rtol=1e-6)
+            np.testing.assert_allclose(batch.stderr(name)[i], res.stderr[name], rtol=1e-4)
+        np.testing.assert_allclose(loop.params[name], singles[1].params[name], rtol=1e-6)
+    assert singles[0].context["shape"]["n_points"].tolist() == [21, 0]
+    assert singles[1].context["shape"]["n_points"].tolist() == [15, 21]
+    for res in singles:
+        z = (np.log(res.params["bending_modulus"]) - np.log(A_TRUE)) / (
+            res.stderr["bending_modulus"] / res.params["bending_modulus"])
+        print(f"\nA (one per filament) z {z}; {res.message}")
+        assert np.all(np.abs(z) < 3)

@@ -29,14 +29,15 @@ from ._shared import (
     steady,
 )
 
-__all__ = ["SCHEMA", "fit_stage", "write_fit", "read_fit", "estimate", "height_lines",
-           "near_cutoff", "exclude_near_filament"]
+__all__ = ["SCHEMA", "fit_stage", "write_fit", "read_fit", "read_shape", "estimate",
+           "height_lines", "near_cutoff", "exclude_near_filament"]
 
 #: The layout of ``fit.h5`` (``<case>``: one subgroup per frequency).
 SCHEMA = {
     "fit": Group({"frequencies": "Hz", "excluded": "1"}, required=("frequencies", "height"),
                  meaning="attrs: start (JSON), joint, near_cutoff (m), window (m), "
-                         "averaging_radius (m), window_order"),
+                         "averaging_radius (m), window_order, shape_points (measured "
+                         "centre-line points in the joint fit, per field; 0: none)"),
     "fit/height/<case>": Group({}, meaning="one height fit (FitResult.to_groups layout)"),
     "fit/height/<case>/line<j>": Group({"x": "m", "y": "m", "v": "m/s", "stderr": "m/s"},
                                        meaning="the data along x = +-L/4 (attrs: label)"),
@@ -77,6 +78,21 @@ def near_cutoff(window, pixel_size):
     return 1.5 * float(np.atleast_1d(window)[-1]) * float(pixel_size)
 
 
+def read_shape(path):
+    """The measured co-rotating centre line of an average file (its ``shape`` group, written by
+    the average stage) as a :class:`piv.CorotatingShape` in metres, or None without one."""
+    groups, _ = read_hdf5(path)
+    g = groups.get("shape")
+    if not g or "points" not in g or "stderr" not in g:
+        return None
+    points = np.asarray(g["points"], float)
+    count = int(np.asarray(g.get("count", 0)))
+    return piv.CorotatingShape(points, np.asarray(g["stderr"], float),
+                               float(np.asarray(g.get("length", np.nan))),
+                               float(np.asarray(g.get("length_stderr", np.nan))), count,
+                               np.ones(count, dtype=bool), "m")
+
+
 # ---------------------------------------------------------------------------------- fit stage
 def _inverse(name):
     if not hasattr(inverse, name):
@@ -112,7 +128,7 @@ def height_lines(avg, length):
 def fit_stage(averages: Sequence, frequencies: Sequence[float], *, params, n_segments=80,
               free=None, initial=None, joint=True, depth_of_correlation=None, distances=None,
               near_cutoff=None, window=None, averaging_radius=None, window_order=2,
-              frames=None, priors=None, progress=True):
+              frames=None, priors=None, shapes=None, progress=True):
     """Height fit per frequency and the joint (h, A, M) fit, with the fitted model's shapes.
 
     **Arguments:**
@@ -139,6 +155,8 @@ def fit_stage(averages: Sequence, frequencies: Sequence[float], *, params, n_seg
       fit's standard errors are then correlation-aware (``covariance_method="frames"``); None,
       or a None entry: the independent-vector covariance.
     - `priors`: ``inverse.fit``'s priors, ``{name: (value, relative_sd)}``.
+    - `shapes`: per field, its measured co-rotating centre line (:func:`read_shape`, m) or
+      None: the joint fit's ``shapes`` (the shape as data next to the flow).
     - `progress`: show progress bars.
 
     **Returns:** dict with ``frequencies``, ``height`` (one :class:`inverse.FitResult` per
@@ -153,6 +171,9 @@ def fit_stage(averages: Sequence, frequencies: Sequence[float], *, params, n_seg
                          f"{len(freqs)} frequencies")
     if not freqs:
         raise ValueError("no averaged fields to fit")
+    if shapes is not None and len(shapes) != len(freqs):
+        raise ValueError(f"one shape (or None) per averaged field: {len(averages)} fields, "
+                         f"{len(shapes)} shapes")
     fit_height = _inverse("fit_height")
     length, radius = params["length"], params["radius"]
     data, excluded = list(averages), [0] * len(freqs)
@@ -165,6 +186,8 @@ def fit_stage(averages: Sequence, frequencies: Sequence[float], *, params, n_seg
     windowed = window is not None or averaging_radius is not None
     out = {"frequencies": np.asarray(freqs), "height": [], "lines": [], "joint": None,
            "excluded": excluded, "near_cutoff": near_cutoff,
+           "shape_points": [0 if s is None else len(s.points)
+                            for s in (shapes or [None] * len(freqs))],
            "window": dict(window=window, averaging_radius=averaging_radius,
                           window_order=int(window_order)) if windowed else None}
     bar = progress_bar(desc="height fit", total=len(freqs), enabled=progress)
@@ -192,6 +215,8 @@ def fit_stage(averages: Sequence, frequencies: Sequence[float], *, params, n_seg
             kwargs["frames"] = list(frames)
         if priors:
             kwargs["priors"] = dict(priors)
+        if shapes is not None and any(s is not None for s in shapes):
+            kwargs["shapes"] = list(shapes)
         bar = progress_bar(desc="joint fit (h, A, M)", total=1, enabled=progress)
         out["joint"] = fit(data, fil, field=params["field"], frequencies=freqs,
                            viscosity=params["viscosity"], initial={"height": heights0},
@@ -273,7 +298,9 @@ def write_fit(path, result, params):
     shapes and line integrals); :data:`SCHEMA` is the layout."""
     attrs = {"start": result["start"], "joint": result["joint"] is not None,
              "near_cutoff": np.nan if result["near_cutoff"] is None
-             else float(result["near_cutoff"])}
+             else float(result["near_cutoff"]),
+             "shape_points": [int(n) for n in result.get("shape_points") or []]
+             if result["joint"] is not None else []}
     win = result.get("window")
     if win is not None:
         attrs.update(

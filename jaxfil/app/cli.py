@@ -292,6 +292,8 @@ OPTIONS: dict[str, tuple[Option, ...]] = {
                     "the co-rotating averaging disk (sizes read from the files) by an N x N "
                     "Gauss-Legendre rule, as PIV measures it; 0: the model at the nodes"),
         Option("height-only", FLAG, help="only the straight-rod height fit"),
+        Option("no-shape", FLAG, help="leave the measured centre line (the average files' shape "
+                                      "group) out of the joint fit: flow data only"),
         _out("fit.h5"),
     ),
     "mixing": (
@@ -589,16 +591,17 @@ def _cmd_average(args):
 
 def _cmd_fit(args):
     from ._average import read_average
-    from ._fit import estimate, fit_stage, near_cutoff, write_fit
+    from ._fit import estimate, fit_stage, near_cutoff, read_shape, write_fit
 
     if not args.averages:
         raise UserError("no averaged fields given (outputs of 'jaxfil average')")
     params = _filament_params(args)
     averages, freqs, distances, cutoffs, file_params = [], [], [], [], []
-    frame_stacks = []
+    frame_stacks, shapes = [], []
     for path in args.averages:
         avg, info, p = read_average(path)
         averages.append(avg)
+        shapes.append(None if args.no_shape else read_shape(path))
         frame_stacks.append(info.get("frames"))
         file_params.append(p)
         freqs.append(p.get("frequency"))
@@ -646,7 +649,8 @@ def _cmd_fit(args):
             window_order=args.window_order)
     res = fit_stage(averages, freqs, params=params, n_segments=args.n_segments, free=free,
                     joint=not args.height_only, depth_of_correlation=args.depth_of_correlation,
-                    distances=distances, near_cutoff=cutoff, frames=frame_stacks, **window)
+                    distances=distances, near_cutoff=cutoff, frames=frame_stacks,
+                    shapes=shapes, **window)
     path = write_fit(args.out, res, dict(params, n_segments=args.n_segments,
                                          files=list(args.averages)))
     for f, r in zip(freqs, res["height"]):
@@ -660,6 +664,9 @@ def _cmd_fit(args):
         print("joint fit: h = " + ", ".join(f"{v:.4g} ± {e:.2g}" for v, e in zip(h, sh))
               + f" m, A = {a[0]:.4g} ± {sa[0]:.2g} J m, M = {m[0]:.4g} ± {sm[0]:.2g} A m "
               f"({j.message})")
+        used = [f for f, n in zip(args.averages, res["shape_points"]) if n]
+        print("shape data (measured centre line) used from " + ", ".join(used) if used else
+              "no shape data in the joint fit" + (" (--no-shape)" if args.no_shape else ""))
     print(f"wrote {path}")
     return 0
 
