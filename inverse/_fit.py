@@ -731,9 +731,10 @@ def fit(avgs, fil, field=3.44e-3, frequencies=(1.0,), viscosity=1e-3, *, free=DE
       co-rotating frame, or None. Each point adds the residual (signed distance to the model's
       centre line, the steady state's nodes turned by ``angle_offset`` and shifted by
       ``centre_offset`` like the flow) / (its standard error along the line's normal),
-      :mod:`inverse._shape_data`. The shape does not depend on A and M only through
-      ``zeta_perp omega L^2 / (mu0 M H)`` (the flow's near-degeneracy): its ends bend over the
-      elastic length ``sqrt(A / (mu0 M H))``, so it separates A from M. Its standard errors are
+      :mod:`inverse._shape_data`. Away from the ends the shape, like the flow, depends on A and
+      M nearly only through ``zeta_perp omega L^2 / (mu0 M H)``, but its ends bend over the
+      elastic length ``sqrt(A / (mu0 M H))``, which the shape resolves far better than the flow
+      does: it separates A from M (tests/test_inverse_shape.py). Its standard errors are
       taken at face value like the phase lag's (not scaled by the flow's residual variance; in
       ``covariance="frames"`` added to the frames' flow score covariance as independent
       measurements); the points are treated as independent, so give points no closer than the
