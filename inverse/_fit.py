@@ -323,10 +323,10 @@ def prior_residuals(values, problem: JointProblem):
 
 
 def joint_residuals(theta_free, args):
-    """Normalised residuals (model - data) / sigma, flattened (K P 2,), then the (K M,) shape
-    residuals (signed distance of each measured centre-line point to the model's centre line
-    over its standard error, :mod:`inverse._shape_data`; 0 where none), then the (K,) phase-lag
-    residuals (:func:`phase_lag_residuals`), then the (n,) prior residuals
+    """Normalised residuals (model - data) / sigma, flattened (K P 2,), then the (K,) phase-lag
+    residuals (:func:`phase_lag_residuals`), then the (K M,) shape residuals (signed distance of
+    each measured centre-line point to the model's centre line over its standard error,
+    :mod:`inverse._shape_data`; 0 where none), then the (n,) prior residuals
     (:func:`prior_residuals`); and ``{"ok": (K,) success per field, "model": (K, P, 2) model
     velocities, "phase_lag": (K,) model phase lags (rad), "shape_distance": (K, M) signed
     distances (m)}``."""
@@ -335,7 +335,7 @@ def joint_residuals(theta_free, args):
     u, ok, lags, r_shape, distance = _model_evaluate(values, problem, model)
     r = jnp.where(problem.mask, (u - problem.values) / problem.sigma, 0.0)
     r_lag = phase_lag_residuals(lags, values, problem, model)
-    return jnp.concatenate([r.reshape(-1), r_shape.reshape(-1), r_lag,
+    return jnp.concatenate([r.reshape(-1), r_lag, r_shape.reshape(-1),
                             prior_residuals(values, problem)]), \
         {"ok": ok, "model": u, "phase_lag": lags, "shape_distance": distance}
 
@@ -1240,8 +1240,8 @@ def _shape_summary(residuals, problem, aux):
     mask = np.asarray(problem.shape_mask)
     if not mask.any():
         return None
-    n_flow = int(np.asarray(problem.mask).size)
-    rows = np.asarray(residuals)[n_flow:n_flow + mask.size].reshape(mask.shape)
+    start = int(np.asarray(problem.mask).size) + mask.shape[0]  # after the flow and lag rows
+    rows = np.asarray(residuals)[start:start + mask.size].reshape(mask.shape)
     return {"n_points": mask.sum(axis=1), "chi2": float(np.sum(rows[mask] ** 2)),
             "residuals": np.where(mask, rows, np.nan),
             "distance": np.where(mask, np.asarray(aux["shape_distance"]), np.nan), "mask": mask}
@@ -1284,7 +1284,7 @@ def _assemble(out, problem, model, options, spec, datas, fields, freqs, absolute
     labels = coordinate_labels(comp_names, kinds, scale_labels)
     lower, upper = np.asarray(tr.lower)[free_index], np.asarray(tr.upper)[free_index]
     n_data = int(np.asarray(problem.mask).sum())
-    # The shape rows (K M), the phase-lag rows (K) and the prior rows are measurements with
+    # The phase-lag rows (K), the shape rows (K M) and the prior rows are measurements with
     # their own, absolute standard errors: statistics adds their information unscaled.
     n_prior = spec.size + model.n_fields + problem.shape_mask.size
     st = statistics(np.asarray(jac), np.asarray(r), np.asarray(out.theta), transform_of,

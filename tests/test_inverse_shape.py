@@ -198,7 +198,7 @@ def test_jacobian_and_gradient_with_shape_equal_finite_differences():
                    for e in np.eye(theta_hat.size)], axis=1)
     jac = np.asarray(best.jacobian)
     n_flow = prep.problem.mask.size
-    rows = slice(n_flow, n_flow + N_POINTS)  # the shape rows follow the flow rows
+    rows = slice(n_flow + 1, n_flow + 1 + N_POINTS)  # after the flow rows and the lag row
     rel = np.linalg.norm(jac - fd, axis=0) / np.linalg.norm(fd, axis=0)
     rel_shape = np.linalg.norm(jac[rows] - fd[rows], axis=0) / np.linalg.norm(fd[rows], axis=0)
     print(f"\nJacobian vs central differences, relative error per column {rel}; shape rows "
