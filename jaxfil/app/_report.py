@@ -1,8 +1,9 @@
 """The report stage (``jaxfil report``): figures and ``summary.md`` from the stages' files.
 
 It reads what the other stages wrote (``average_*.h5``, ``fit.h5``, and when present
-``simulation.h5`` and the demo's ``truth.h5``) with their readers; it computes nothing but the
-fitted straight-rod curves drawn over the height-fit data.
+``simulation.h5`` and the demo's ``truth.h5``) with their readers; it computes only the fitted
+straight-rod curves drawn over the height-fit data and the standard error of the fitted model's
+flow (:func:`model_flow_stderr`, :func:`inverse.propagate` of the stored joint fit).
 """
 
 from __future__ import annotations
@@ -11,20 +12,33 @@ import glob
 import json
 import os
 
+import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 
+import inverse
+import jaxfil
 from piv import VectorField
 
 from . import plot
 from ._average import read_average
 from ._fit import SCHEMA as FIT_SCHEMA
 from ._mixing_stage import read_fitted_flux
-from ._shared import FILAMENT_0, case_name, jitted, json_list, read_optional, required, write_text
+from ._shared import (
+    FILAMENT_0,
+    case_name,
+    jitted,
+    json_list,
+    model_filament,
+    read_optional,
+    required,
+    write_text,
+)
 from ._simulate import SCHEMA as SIMULATION_SCHEMA
 from ._simulate import simulation_figures
 
-__all__ = ["report_stage", "summary_text"]
+__all__ = ["report_stage", "summary_text", "model_flow_stderr"]
 
 
 def _fmt(value, se=None, scale=1.0, unit=""):
@@ -73,6 +87,60 @@ def _bound(interval, scale=1.0):
     if hi is None:
         return f"> {lo / scale:.3g} (profile)"
     return f"[{lo / scale:.3g}, {hi / scale:.3g}] (profile)"
+
+
+@eqx.filter_jit
+def _plane_flow(fil, field, frequency, height, viscosity, xy):
+    """In-plane lab-frame flow (u, v) (m/s) of the steady state at co-rotating points (P, 2) (m)
+    in the filament's plane z = height; one compilation for every frequency of a grid."""
+    state = jaxfil.steady_state(fil, field, frequency, height, viscosity)
+    points = jnp.concatenate([xy, jnp.full((xy.shape[0], 1), height)], axis=1)
+    return jaxfil.velocity_field(state, points, viscosity)[:, :2]
+
+
+def model_flow_stderr(joint, params, index, frequency, x, y, n_segments):
+    """The fitted model's in-plane flow at points of the plane z = h and its standard errors.
+
+    The flow of the steady state at the joint fit's (h_k, A, M) (as ``fit/model/<case>`` holds
+    it), its standard errors by the delta method (:func:`inverse.propagate`) with the covariance
+    the fit reports (``covariance_method``). Conditional on held components where the fit holds
+    one (A when the data do not determine it): the flow in the measured plane is what the data
+    constrain, and it barely depends on them.
+
+    **Arguments:**
+    - `joint`: the stored joint fit group (``fit.h5``'s ``/fit/joint``, read back).
+    - `params`: length, radius, field, viscosity (SI).
+    - `index`, `frequency`: which of the fit's fields (its height component) and its frequency
+      (Hz).
+    - `x`, `y`: co-rotating points (m), any equal shapes.
+    - `n_segments`: segments of the model filament (as in the fit).
+
+    **Returns:** dict of arrays of the points' shape: ``u``, ``v``, ``speed`` (m/s) and
+    ``se_u``, ``se_v``, ``se_speed`` (m/s); and ``held`` (bool: conditional on held
+    components).
+    """
+    x, y = np.asarray(x, float), np.asarray(y, float)
+    xy = jnp.asarray(np.column_stack([x.ravel(), y.ravel()]))
+    fitted = {k: float(np.ravel(joint["params"][k])[0]) for k in ("bending_modulus",
+                                                                   "magnetization")}
+    base = model_filament(dict(params, **fitted), n_segments)
+    as_array = lambda v: jnp.asarray(v, dtype=float)  # noqa: E731  one compilation for all values
+
+    def flow_of(p):
+        fil = jax.tree_util.tree_map(as_array, base.replace(
+            bending_modulus=as_array(p["bending_modulus"]),
+            magnetization=as_array(p["magnetization"])))
+        uv = _plane_flow(fil, as_array(params["field"]), as_array(frequency),
+                         jnp.ravel(p["height"])[index], as_array(params["viscosity"]), xy)
+        return jnp.stack([uv[:, 0], uv[:, 1], jnp.hypot(uv[:, 0], uv[:, 1])])
+
+    held = bool(_not_determined(joint))
+    value, se = inverse.propagate(joint, flow_of, held="conditional" if held else "nan")
+    out = {name: value[k].reshape(x.shape) for k, name in enumerate(("u", "v", "speed"))}
+    out.update({f"se_{name}": se[k].reshape(x.shape)
+                for k, name in enumerate(("u", "v", "speed"))})
+    out["held"] = held
+    return out
 
 
 def report_stage(folder, out_dir=None, *, extra_lines=()):
@@ -138,6 +206,7 @@ def report_stage(folder, out_dir=None, *, extra_lines=()):
         save(plot.plot_model_vs_measured(avg, model, speed_scale=speed_scale(f), nodes=m["nodes"],
                                          title=f"{f:g} Hz: fitted model vs measured"),
              f"model_vs_measured_{case_name(f)}.png")
+    uncertainty = _flow_uncertainty_figures(fit, params, models, speed_scale, save)
     with_int = [(f, i) for f, _, i, _ in averages if i is not None]
     if with_int:
         mods = [models.get(case_name(f)) for f, _ in with_int]
@@ -196,10 +265,55 @@ def report_stage(folder, out_dir=None, *, extra_lines=()):
                                                        "tracer_paths.png")
                     if os.path.exists(os.path.join(out_dir, n))]
     summary = summary_text(fit, truth, params, averages, figures,
-                           list(_frame_lines(folder)) + _flux_lines(pumped) + list(extra_lines))
+                           list(_frame_lines(folder)) + _flux_lines(pumped)
+                           + _uncertainty_lines(fit, uncertainty) + list(extra_lines))
     path = os.path.join(out_dir, "summary.md")
     write_text(path, summary)
     return path
+
+
+def _flow_uncertainty_figures(fit, params, models, speed_scale, save):
+    """``model_uncertainty_<case>.png`` per fitted frequency: the fitted model flow and the
+    standard error of its speed (:func:`model_flow_stderr`); returns ``{case: that dict}``."""
+    joint = None if fit is None else fit.get("joint")
+    if joint is None or "covariance" not in joint:
+        return {}
+    method = str(joint["attrs"].get("covariance_method", "independent"))
+    out = {}
+    for k, f in enumerate(np.asarray(fit["frequencies"], float)):
+        m = models.get(case_name(f))
+        if m is None or "u" not in m:
+            continue
+        se = model_flow_stderr(joint, params, k, f, m["x"], m["y"], len(m["nodes"]) - 1)
+        out[case_name(f)] = se
+        model = VectorField(x=m["x"], y=m["y"], u=se["u"], v=se["v"], unit="m")
+        note = (f"delta method (inverse.propagate), {method} covariance"
+                + (", conditional on the held " + ", ".join(_not_determined(joint))
+                   if se["held"] else ""))
+        save(plot.plot_model_uncertainty(model, se["se_speed"], speed_scale=speed_scale(f),
+                                         nodes=m["nodes"], note=note,
+                                         title=f"{f:g} Hz: fitted model flow and its SE"),
+             f"model_uncertainty_{case_name(f)}.png")
+    return out
+
+
+def _uncertainty_lines(fit, uncertainty):
+    """The Markdown lines on the fitted model flow's standard error (which covariance)."""
+    if not uncertainty:
+        return []
+    joint = fit["joint"]
+    method = str(joint["attrs"].get("covariance_method", "independent"))
+    held = _not_determined(joint)
+    cases = "; ".join(
+        f"{name}: median {np.nanmedian(u['se_speed']) * 1e6:.2g} µm/s, "
+        f"{100 * np.nanmedian(u['se_speed'] / u['speed']):.2g} % of |u|"
+        for name, u in uncertainty.items())
+    return ["## Flow uncertainty", "",
+            "Standard error of the fitted model's in-plane speed on the averaged field's grid "
+            f"(`model_uncertainty_*.png`), by the delta method (inverse.propagate) with the "
+            f"joint fit's {method} covariance"
+            + (f", conditional on the held {', '.join(held)}" if held else "")
+            + f": {cases}.", ""]
 
 
 def _flux_lines(pumped):

@@ -10,6 +10,7 @@ The figure set:
 
 - :func:`plot_field` / :func:`plot_fields`: averaged fields with streamlines and normalised speed;
 - :func:`plot_model_vs_measured`: model and measured fields side by side, and their difference;
+- :func:`plot_model_uncertainty`: the fitted model flow and the standard error of its speed;
 - :func:`plot_rod_fields`: straight-rod fields at several heights;
 - :func:`plot_height_fit`: the height-fit lines, v_y along x = +-L/4, data and fitted model;
 - :func:`plot_height_vs_frequency`: fitted height against frequency with error bars;
@@ -39,7 +40,7 @@ __all__ = [
     "plot_field", "plot_fields", "plot_model_vs_measured", "plot_rod_fields", "plot_height_fit",
     "plot_height_vs_frequency", "plot_line_integrals", "plot_tracer_paths", "plot_shapes",
     "plot_profile_likelihood", "plot_mixing_sweep", "plot_meridional_flow", "plot_fitted_flux",
-    "save_figure",
+    "plot_model_uncertainty", "save_figure",
 ]
 
 UM = 1e-6  # metres per micrometre, for axis labels
@@ -222,6 +223,55 @@ def plot_model_vs_measured(measured, model, *, speed_scale=None, nodes=None, tit
     if title:
         fig.suptitle(title)
     fig.tight_layout()
+    return fig
+
+
+def plot_model_uncertainty(model, speed_stderr, *, speed_scale=None, nodes=None, title=None,
+                           note=None):
+    """The fitted model flow, the standard error of its speed and that error relative to it.
+
+    **Arguments:**
+    - `model`: the fitted model field (:class:`piv.VectorField` in metres).
+    - `speed_stderr`: the standard error (m/s) of the model's speed |u| at the same points
+      (e.g. :func:`inverse.propagate` of the flow), NaN where none.
+    - `speed_scale`: normalising speed (m/s), e.g. omega L / 2.
+    - `nodes`: optional filament centre line (m).
+    - `title`: figure title; `note`: a line under the panels (e.g. the covariance used).
+
+    **Returns:** the figure.
+    """
+    se = np.asarray(speed_stderr, float)
+    if se.shape != np.shape(model.u):
+        raise ValueError(f"speed_stderr has shape {se.shape}, the model field {np.shape(model.u)}")
+    x, y, u, v = _field_arrays(model)
+    speed = np.hypot(u, v)
+    fig, axs = plt.subplots(1, 3, figsize=(13.2, 4.1))
+    plot_field(model, axs[0], speed_scale=speed_scale, nodes=nodes, title="fitted model")
+    axes = _regular_axes(x, y)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        relative = 100 * se / speed
+    panels = ((axs[1], np.ma.masked_invalid(se / UM), "SE of |u| (µm/s)", "magma", None),
+              (axs[2], np.ma.masked_invalid(relative), "SE of |u| / |u| (%)", "cividis",
+               float(np.nanpercentile(relative, 95)) if np.isfinite(relative).any() else 1.0))
+    for ax, values, label, cmap, top in panels:
+        if axes is not None:
+            mesh = ax.pcolormesh(*axes, values, shading="nearest", cmap=cmap, vmin=0, vmax=top)
+        else:
+            mesh = ax.scatter(x.ravel(), y.ravel(), c=values.ravel(), cmap=cmap, vmin=0,
+                              vmax=top, s=12)
+        if nodes is not None:
+            nd = np.asarray(nodes, float)
+            ax.plot(nd[:, 0] / UM, nd[:, 1] / UM, color="w", lw=1.5)
+        ax.set_aspect("equal")
+        ax.set_xlabel("x (µm)")
+        ax.set_ylabel("y (µm)")
+        ax.set_title(label, fontsize=10)
+        fig.colorbar(mesh, ax=ax, shrink=0.85, label=label)
+    if title:
+        fig.suptitle(title)
+    if note:
+        fig.text(0.5, 0.01, note, ha="center", fontsize=8)
+    fig.tight_layout(rect=(0, 0.04 if note else 0, 1, 1))
     return fig
 
 
