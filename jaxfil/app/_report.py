@@ -250,7 +250,8 @@ def report_stage(folder, out_dir=None, *, extra_lines=()):
                 pr["values"], pr["delta"], float(pr["attrs"]["threshold"]), name=component,
                 unit=unit, interval=(float(pr["attrs"]["ci_lower"]),
                                      float(pr["attrs"]["ci_upper"])),
-                title=f"{component}: not determined; profile likelihood"),
+                title=f"{component} ({unit}): not determined, "
+                      f"{_bound(_profile_interval(joint, component))}"),
                 f"profile_{base}{component[len(base):].strip('[]')}.png")
     pumped = read_fitted_flux(os.path.join(folder, "fitted_flux.h5"))
     if pumped is not None:
@@ -372,6 +373,16 @@ def _add_rod_model(lines, height, frequency, params):
         line["y_model"], line["v_model"] = y, np.asarray(rod(pts, *args))[:, 1]
 
 
+def _determined_text(joint, name, held):
+    """The summary table's "determined" cell of a joint-fit parameter."""
+    if joint is None:
+        return "—"
+    if held:
+        return "no: held, profile bound"
+    priors = [p.split(":")[0] for p in json_list(joint["attrs"].get("priors"))]
+    return "yes (with prior)" if name in priors else "yes"
+
+
 def _relative(value, truth):
     if truth is None or not np.isfinite(value) or truth == 0:
         return "—"
@@ -421,11 +432,14 @@ def summary_text(fit, truth, params, averages, figures, extra_lines=()):
                   "(estimate − truth) / truth."
                   + (f" Joint-fit standard errors: {method} covariance ({method_text})."
                      if joint is not None else "")
+                  + " Height-fit (rod) standard errors: every vector independent."
                   + (" A parameter the data do not determine shows its profile-likelihood "
-                     "interval instead." if held else ""), "",
+                     "interval instead (\"< x\": a one-sided 95 % bound), and the standard "
+                     "errors of the others are marginal over that interval, not conditional on "
+                     "the held value." if held else ""), "",
                   "| parameter | true | height fit (rod) | joint fit | z (rod) | z (joint) | "
-                  "error (joint) |",
-                  "|---|---|---|---|---|---|---|"]
+                  "error (joint) | determined |",
+                  "|---|---|---|---|---|---|---|---|"]
         jh, js = _fit_estimate(joint, "height")
         unbounded = []
         for k, f in enumerate(freqs):
@@ -445,7 +459,8 @@ def summary_text(fit, truth, params, averages, figures, extra_lines=()):
                 joint_z = "—"
             lines.append(f"| h at {f:g} Hz (µm) | {_fmt(t, None, 1e-6)} | {rod} | "
                          f"{joint_text} | {_zscore(h[0], se[0], t)} | "
-                         f"{joint_z} | {_relative(jv, t)} |")
+                         f"{joint_z} | {_relative(jv, t)} | "
+                         f"{_determined_text(joint, 'height', f'height[{k}]' in held)} |")
         for name, unit in (("bending_modulus", "J m"), ("magnetization", "A m")):
             t = None if truth is None else float(truth[name])
             v, se = _fit_estimate(joint, name)
@@ -461,7 +476,9 @@ def summary_text(fit, truth, params, averages, figures, extra_lines=()):
                     inside = ((interval[0] is None or interval[0] <= t)
                               and (interval[1] is None or t <= interval[1]))
                     rel = "truth inside" if inside else "truth outside"
-            lines.append(f"| {name} ({unit}) | {_fmt(t)} | — | {text} | — | {z} | {rel} |")
+            det = _determined_text(joint, name, name in held) if fitted else "—"
+            lines.append(f"| {name} ({unit}) | {_fmt(t)} | — | {text} | — | {z} | {rel} | "
+                         f"{det} |")
         lines.append("")
         if joint is not None:
             a = joint["attrs"]

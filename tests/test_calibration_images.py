@@ -1,0 +1,102 @@
+"""Image-level calibration of the joint fit's standard errors: the demo's pipeline (synthetic
+images -> PIV -> co-rotating average with its per-frame stack -> joint fit of (h, A, M) with the
+correlation-aware covariance) at quick settings, repeated over seeds with known truth.
+
+One frequency, 3 Hz at the paper's 11.6 um: one fit shape, so the whole run compiles one fit
+program. A is not determined there by the in-plane flow (it is held and bounded by its profile),
+so each seed gives two determined estimates (h and M, their SEs marginal over A's profile); 60
+seeds give 120: the sd of a calibrated 2-SE coverage is then sqrt(0.95 * 0.05 / 120) = 0.020 and
+of the z rms about 1 / sqrt(2 * 120) = 0.065, so the bands (0.95 +- 0.04, 1.0 +- 0.15) are two
+sds or more and a calibrated fit does not fail by chance. The default suite has no fast version:
+one seed costs ~15 s of images and PIV and ~30 s of fits (the held A's profile walk), so 10
+seeds would be several minutes.
+"""
+
+import numpy as np
+import pytest
+
+import inverse
+import jaxfil
+
+N_SEEDS = 60
+FREQUENCY = 3.0
+FREE = ("height", "bending_modulus", "magnetization")
+
+
+def _pipeline(app, seed, state, height):
+    """Images -> PIV -> co-rotating average of one seed, as ``run_demo`` runs them; the average
+    with the nodes next to the filament left out (as the demo's fit stage) and its frame stack."""
+    imaging, settings, _, _ = app.demo_settings(True)
+    seq = app.synthesize(state, FREQUENCY, imaging, seed, app.FILAMENT_0["length"])
+    res = app.piv_stage(seq.frames, times=seq.times, settings=settings, progress=False)
+    window = np.atleast_1d(settings.window)[-1]
+    extent = settings.grid * np.floor((min(imaging.shape) / 2 - window / 2) / settings.grid)
+    avg = app.average_stage(res["fields"], res["angles"], res["centres"],
+                            pixel_size=imaging.pixel_size, dt=seq.dt, view=imaging.view,
+                            frequency=FREQUENCY, settings=settings, extent=extent,
+                            length=app.FILAMENT_0["length"], footprint=res["footprint"],
+                            centrelines=res["centrelines"])
+    cut = app.near_cutoff(settings.window, imaging.pixel_size)
+    data, _ = app.exclude_near_filament(avg["average"], avg["distance"], cut)
+    return data, avg["frames"]
+
+
+@pytest.mark.slow
+def test_image_level_calibration_over_seeds():
+    from jaxfil import app
+    from jaxfil.app._shared import model_filament, steady
+
+    imaging, settings, n_seg, options = app.demo_settings(True)
+    p = dict(app.FILAMENT_0)
+    height = dict(zip(app.DEMO_FREQUENCIES, app.DEMO_HEIGHTS))[FREQUENCY]
+    truth = {"height": height, "bending_modulus": p["bending_modulus"],
+             "magnetization": p["magnetization"]}
+    state = steady(model_filament(p, n_seg), p["field"], FREQUENCY, height,
+                       p["viscosity"])
+    # The demo's starting point: A twice, M 0.6 times the truth.
+    start = jaxfil.Filament(p["length"], p["radius"], 2 * p["bending_modulus"],
+                            0.6 * p["magnetization"], n_segments=n_seg)
+    window = np.atleast_1d(settings.window)[-1] * imaging.pixel_size
+    z = {name: [] for name in FREE}
+    z_independent = {name: [] for name in FREE}
+    held, inside, converged = 0, 0, 0
+    for seed in range(N_SEEDS):
+        data, frames = _pipeline(app, seed, state, height)
+        res = inverse.fit([data], start, p["field"], [FREQUENCY], p["viscosity"], free=FREE,
+                          frames=[frames], window=window,
+                          averaging_radius=settings.radius * imaging.pixel_size,
+                          window_order=options["window_order"])
+        converged += bool(res.converged)
+        se_independent = dict(zip(res.names, res.frame_correlation["stderr_independent"]))
+        line = [f"seed {seed}:"]
+        for name in FREE:
+            component = name + ("[0]" if name == "height" else "")
+            if not np.all(res.determined[name]):
+                held += 1
+                lo, hi = res.profile_ci[component]
+                ok = (lo is None or lo <= truth[name]) and (hi is None or truth[name] <= hi)
+                inside += ok
+                line.append(f"{name} held in [{lo}, {hi}] ({'in' if ok else 'OUT'})")
+                continue
+            est = float(np.ravel(res.params[name])[0])
+            z[name].append((est - truth[name]) / float(np.ravel(res.stderr[name])[0]))
+            z_independent[name].append((est - truth[name]) / se_independent[component])
+            line.append(f"{name} {est:.4g} z {z[name][-1]:+.2f} (independent "
+                        f"{z_independent[name][-1]:+.2f})")
+        print(" ".join(line), flush=True)
+    print(f"\n{N_SEEDS} seeds, {converged} converged; held components {held}, truth inside "
+          f"the profile interval in {inside}")
+    for name in FREE:
+        for label, values in (("frames", z[name]), ("independent", z_independent[name])):
+            v = np.asarray(values)
+            if v.size:
+                print(f"{name} ({label}): {v.size} determined, 2-SE coverage "
+                      f"{np.mean(np.abs(v) <= 2):.3f}, z mean {v.mean():+.2f}, "
+                      f"rms {np.sqrt(np.mean(v**2)):.2f}")
+    pooled = np.concatenate([np.asarray(v) for v in z.values()])
+    cover, rms = np.mean(np.abs(pooled) <= 2), np.sqrt(np.mean(pooled**2))
+    print(f"pooled (frames): {pooled.size} estimates, coverage {cover:.3f}, z rms {rms:.2f}")
+    assert converged == N_SEEDS
+    assert pooled.size >= 120  # the bands below are then >= 2 sd of the estimates
+    assert abs(cover - 0.95) <= 0.04
+    assert abs(rms - 1.0) <= 0.15
