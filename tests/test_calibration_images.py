@@ -10,6 +10,11 @@ of the z rms about 1 / sqrt(2 * 120) = 0.065, so the bands (0.95 +- 0.04, 1.0 +-
 sds or more and a calibrated fit does not fail by chance. The default suite has no fast version:
 one seed costs ~15 s of images and PIV and ~30 s of fits (the held A's profile walk), so 10
 seeds would be several minutes.
+
+Measured (README, "Uncertainties of the fits"; 40 seeds, run stopped for time): NOT calibrated,
+h coverage 0.70 and z rms 1.85, M 0.85 and 1.40 (nearly one orientation per rotation at 3 Hz
+with the 6.1 Hz camera: an error that repeats in every frame). This test fails until that is
+modelled.
 """
 
 import numpy as np
@@ -82,7 +87,7 @@ def test_image_level_calibration_over_seeds():
             z[name].append((est - truth[name]) / float(np.ravel(res.stderr[name])[0]))
             z_independent[name].append((est - truth[name]) / se_independent[component])
             line.append(f"{name} {est:.4g} z {z[name][-1]:+.2f} (independent "
-                        f"{z_independent[name][-1]:+.2f})")
+                        f"{z_independent[name][-1]:+.2f})")  # conditional on a held A
         print(" ".join(line), flush=True)
     print(f"\n{N_SEEDS} seeds, {converged} converged; held components {held}, truth inside "
           f"the profile interval in {inside}")
