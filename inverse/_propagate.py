@@ -35,7 +35,7 @@ def _from_file(group):
     return params, tuple(free), tuple(names), np.asarray(group["covariance"], dtype=float)
 
 
-def propagate(result: FitResult, fn, *, held: str = "nan"):
+def propagate(result: FitResult | dict, fn, *, held: str = "nan"):
     """Value and standard error of ``fn(params)`` by the delta method.
 
     ``se^2 = g^T C g`` with ``g = d fn / d p`` (``jax.jacfwd``, in SI units) at the estimate and

@@ -101,3 +101,15 @@ def test_flow_stderr_equals_finite_difference_propagation(finite_differences):
     assert len(fig.axes) == 6  # three panels and their colour bars
     with pytest.raises(ValueError, match="speed_stderr"):
         plot.plot_model_uncertainty(_model_field(out), out["se_speed"][:1])
+
+
+def test_propagate_refuses_an_incomplete_stored_fit():
+    import inverse
+
+    with pytest.raises(ValueError, match="result: a stored fit group needs covariance"):
+        inverse.propagate({"params": {}, "attrs": {}}, lambda p: p["height"])
+    bad = _stored_fit(np.eye(2))
+    with pytest.raises(ValueError, match="covariance of shape"):
+        inverse.propagate(bad, lambda p: p["height"])
+    with pytest.raises(ValueError, match="result must be"):
+        inverse.propagate([1.0], lambda p: p["height"])
