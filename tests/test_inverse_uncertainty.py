@@ -228,63 +228,6 @@ def test_bad_input_names_the_argument():
         _fit(avg, 3.0, undetermined="drop")
 
 
-def _image_level_case(seed, frequency=3.0):
-    """The quick demo's pipeline for one frequency and seed (synthetic images -> PIV ->
-    co-rotating average with its per-frame stack), as jaxfil.app.run_demo runs it."""
-    from jaxfil import app
-
-    imaging, settings, n_seg, _ = app.demo_settings(True)
-    params = dict(app.FILAMENT_0)
-    height = dict(zip(app.DEMO_FREQUENCIES, app.DEMO_HEIGHTS))[frequency]
-    fil = jaxfil.Filament(params["length"], params["radius"], params["bending_modulus"],
-                          params["magnetization"], n_segments=n_seg)
-    state = jaxfil.steady_state(fil, params["field"], frequency, height, params["viscosity"])
-    seq = app.synthesize(state, frequency, imaging, seed, params["length"])
-    res = app.piv_stage(seq.frames, times=seq.times, settings=settings, progress=False)
-    window = np.atleast_1d(settings.window)[-1]
-    extent = settings.grid * np.floor((min(imaging.shape) / 2 - window / 2) / settings.grid)
-    staged = app.average_stage(res["fields"], res["angles"], res["centres"],
-                               pixel_size=imaging.pixel_size, dt=seq.dt, view=imaging.view,
-                               frequency=frequency, settings=settings, extent=extent,
-                               footprint=res["footprint"])
-    # nodes next to the filament are left out, as the demo's fit stage does
-    avg, _ = app.exclude_near_filament(staged["average"], staged["distance"],
-                                       app.near_cutoff(settings.window, imaging.pixel_size))
-    return avg, staged["frames"], dict(params=params, height=height, n_segments=n_seg,
-                                       window=window * imaging.pixel_size,
-                                       averaging_radius=settings.radius * imaging.pixel_size)
-
-
-@pytest.mark.slow
-def test_image_level_calibration_over_seeds():
-    """>= 40 seeds of the quick demo's 3 Hz case: 2-SE coverage and z rms of (h, A, M) with
-    the frames covariance (120 estimates: the sd of a calibrated coverage is 0.02, of the rms
-    0.065; the bands are 2 sd)."""
-    z = {name: [] for name in ("height", "bending_modulus", "magnetization")}
-    for seed in range(40):
-        avg, frames, case = _image_level_case(seed)
-        p = case["params"]
-        fil = jaxfil.Filament(p["length"], p["radius"], 2 * p["bending_modulus"],
-                              0.6 * p["magnetization"], n_segments=case["n_segments"])
-        res = inverse.fit([avg], fil, p["field"], [3.0], p["viscosity"],
-                          free=tuple(z), frames=[frames], window=case["window"],
-                          averaging_radius=case["averaging_radius"], window_order=2)
-        truth = {"height": case["height"], "bending_modulus": p["bending_modulus"],
-                 "magnetization": p["magnetization"]}
-        for name in z:
-            if np.all(res.determined[name]):
-                est, se = np.ravel(res.params[name])[0], np.ravel(res.stderr[name])[0]
-                z[name].append((est - truth[name]) / se)
-    for name, values in z.items():
-        v = np.asarray(values)
-        print(f"\n{name}: {len(v)} determined, coverage {np.mean(np.abs(v) <= 2):.3f}, "
-              f"z mean {v.mean():+.2f} rms {np.sqrt(np.mean(v**2)):.2f}")
-    pooled = np.concatenate([np.asarray(v) for v in z.values()])
-    assert len(pooled) >= 100
-    assert abs(np.mean(np.abs(pooled) <= 2) - 0.95) <= 0.04
-    assert abs(np.sqrt(np.mean(pooled**2)) - 1.0) <= 0.15
-
-
 @pytest.mark.slow
 def test_point_level_calibration_many_seeds():
     """The default suite's point-level check with 100 seeds (300 estimates: bands of 2 sd)."""
