@@ -29,3 +29,6 @@ from ._result import FitResult as FitResult  # noqa: E402
 from ._result import ParameterTable as ParameterTable  # noqa: E402
 from ._result import ProfileLikelihood as ProfileLikelihood  # noqa: E402
 from ._stats import Identifiability as Identifiability  # noqa: E402
+from ._transient import TransientFit as TransientFit  # noqa: E402
+from ._transient import fit_transient as fit_transient  # noqa: E402
+from ._transient import transient_solution as transient_solution  # noqa: E402

@@ -20,6 +20,7 @@ from ._drag import drag_law_valid as drag_law_valid  # noqa: E402
 from ._dynamics import Solution as Solution  # noqa: E402
 from ._dynamics import simulate as simulate  # noqa: E402
 from ._filament import Filament as Filament  # noqa: E402
+from ._schedule import FieldSchedule as FieldSchedule  # noqa: E402
 from ._flow import rod_velocity as rod_velocity  # noqa: E402
 from ._flow import velocity_field as velocity_field  # noqa: E402
 from ._kernels import wall_source_doublet as wall_source_doublet  # noqa: E402

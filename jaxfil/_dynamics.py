@@ -62,6 +62,7 @@ from ._filament import (
     segment_tangents,
 )
 from ._model import model_scales
+from ._schedule import FieldSchedule, as_schedule
 
 # The velocity of node i depends on nodes i-2..i+2; the extension rate of segment k on nodes
 # k-2..k+3. Columns (nodes) six apart therefore never meet in one row: six colours suffice.
@@ -197,9 +198,19 @@ def _velocity_jvp(primals, tangents):
 _velocity.defjvp(_velocity_jvp, symbolic_zeros=True)
 
 
+def _end_force(t, schedule, cm_per_tesla, time, dim):
+    """cm(t) * field direction at model time t (the field's amplitude and phase at t * time s)."""
+    t_si = t * time
+    phi = schedule.phase(t_si)
+    b = jnp.array([jnp.cos(phi), jnp.sin(phi)])
+    b = b if dim == 2 else jnp.concatenate([b, jnp.zeros(1)])
+    return cm_per_tesla * schedule.amplitude(t_si) * b
+
+
 def _vector_field(t, x, args):
-    cm, omega, ratio, relaxation = args
-    return _velocity(x, (cm * _field_direction(t, omega, x.shape[-1]), ratio, relaxation))
+    cm_per_tesla, schedule, time, ratio, relaxation, speed = args
+    end_force = _end_force(t, schedule, cm_per_tesla, time, x.shape[-1])
+    return speed * _velocity(x, (end_force, ratio, relaxation))
 
 
 class _Kvaerno5(diffrax.Kvaerno5):
@@ -208,35 +219,51 @@ class _Kvaerno5(diffrax.Kvaerno5):
     calculate_jacobian = diffrax.CalculateJacobian.every_stage
 
 
-def simulate(fil: Filament, field, frequency, height, viscosity, t1=None, n_save: int = 101,
-             initial=None, drag=None, throw: bool = True, *, ts=None, rtol: float = 1e-7,
-             atol: float = 1e-7, max_steps: int = 100_000) -> Solution:
+def simulate(fil: Filament, field, frequency=None, height=None, viscosity=None, t1=None,
+             n_save: int = 101, initial=None, drag=None, throw: bool = True, *, ts=None,
+             rtol: float = 1e-7, atol: float = 1e-7, max_steps: int = 100_000,
+             adjoint: diffrax.AbstractAdjoint | None = None) -> Solution:
     """Integrate the filament's motion in the rotating field, in the lab frame.
 
     **Arguments:**
-    - `fil`, `field` (T), `frequency` (Hz), `height` (m), `viscosity` (Pa s), `drag`: as for
-      :func:`steady_state`. With a concrete ``height=inf`` the motion is free in 3-D (a traced
-      height is taken as finite); otherwise it is planar at z = height.
-    - `t1`: end time (s); default 10 field periods.
+    - `fil`, `height` (m), `viscosity` (Pa s), `drag`: as for :func:`steady_state`. With a
+      concrete ``height=inf`` the motion is free in 3-D (a traced height is taken as finite);
+      otherwise it is planar at z = height.
+    - `field`, `frequency`: a constant field, mu0 H (T) rotating at `frequency` (Hz); or `field` a
+      :class:`jaxfil.FieldSchedule` (amplitude and frequency as functions of time: switch-off,
+      start-up, steps, ...) and ``frequency=None``.
+    - `t1`: end time (s); default 10 field periods of a constant field (a schedule needs `t1`
+      or `ts`).
     - `n_save`: number of equally spaced save times in [0, t1] (ignored when `ts` is given).
     - `ts`: explicit save times (s), non-decreasing, from 0 or later; the integration ends at
       ``ts[-1]`` (then `t1` and `n_save` are ignored).
     - `initial`: (N+1, 3) initial node positions (m), equally spaced (L/N apart) along the centre
-      line; default straight along the field at t = 0 (along +x), centred on the origin. Near a
-      wall only x and y are used (z = height).
+      line; default straight along +x (along a constant field at t = 0), centred on the origin.
+      Near a wall only x and y are used (z = height).
     - `throw`: raise if the solver fails; with ``throw=False`` check ``sol.result``.
     - `rtol`, `atol`: relative / absolute error tolerances per step on the node positions
       (absolute in units of L). The shape's global error is ~2 atol L (the default 1e-7 agrees with
       :func:`steady_state` to ~1e-7 L) and the length drift ~4 atol.
     - `max_steps`: the most time steps allowed.
+    - `adjoint`: how derivatives go through the solve: diffrax's default
+      ``RecursiveCheckpointAdjoint()`` (reverse mode, ``jax.grad``: backpropagation through the
+      solver's own steps with checkpointing, so the gradient is that of the discrete solution and
+      matches finite differences), or ``diffrax.ForwardMode()`` for ``jax.jacfwd`` (cheaper for
+      few parameters and many outputs: the fits of :func:`inverse.fit_transient`).
+
+    Units inside: length L, time tau = zeta_perp L^4 / A (the bending time, finite whatever the
+    field does, also when it is switched off), force A / L^2.
 
     **Returns:** a :class:`Solution`.
     """
+    if height is None or viscosity is None:
+        raise ValueError("simulate: give height (m) and viscosity (Pa s)")
+    schedule = as_schedule(field, frequency)
     n = fil.n_segments
     free_3d = (not is_traced(height)) and bool(jnp.all(jnp.isinf(jnp.asarray(height))))
     dim = 3 if free_3d else 2
-    sc = model_scales(fil, field, height, viscosity, drag)
-    omega = 2.0 * jnp.pi * jnp.asarray(frequency, dtype=float)
+    # Scales at 1 T: sc.cm is mu0 M L^2 / A per tesla; the time scale is the bending time.
+    sc = model_scales(fil, 1.0, height, viscosity, drag)
     z = 0.0 if free_3d else jnp.asarray(height, dtype=float)
     if initial is None:
         x0 = jnp.stack([jnp.linspace(-0.5, 0.5, n + 1)] + [jnp.zeros(n + 1)] * (dim - 1), -1)
@@ -250,6 +277,8 @@ def simulate(fil: Filament, field, frequency, height, viscosity, t1=None, n_save
                    "initial nodes must be equally spaced, L/n_segments apart (to 1e-6)")
     if ts is None:
         if t1 is None:
+            if isinstance(field, FieldSchedule):
+                raise ValueError("simulate: give t1 or ts with a FieldSchedule")
             if is_traced(frequency) or not math.isfinite(float(jnp.max(jnp.abs(frequency)))):
                 raise ValueError("give t1 explicitly when frequency is traced")
             f_max = float(jnp.max(jnp.abs(jnp.asarray(frequency))))
@@ -264,11 +293,14 @@ def simulate(fil: Filament, field, frequency, height, viscosity, t1=None, n_save
         raise ValueError("ts must be a non-empty 1-D array of save times")
     if not is_traced(ts) and (bool(jnp.any(ts < 0)) or bool(jnp.any(jnp.diff(ts) < 0))):
         raise ValueError("ts must be non-decreasing and non-negative")
-    eager = not is_traced(x0, ts, sc, omega, z)
+    eager = not is_traced(x0, ts, sc, schedule, z)
+    if adjoint is None:
+        adjoint = diffrax.RecursiveCheckpointAdjoint()
     # Eagerly, the solver's status is checked here on the host rather than by diffrax's
     # ``eqx.error_if`` inside the program: a program with a host callback is never stored in the
     # persistent compilation cache. Under jit/vmap diffrax's own check stays.
-    sol = _integrate(x0, ts, sc, omega, z, dim, rtol, atol, max_steps, throw and not eager)
+    sol = _integrate(x0, ts, sc, schedule, z, dim, rtol, atol, max_steps, throw and not eager,
+                     adjoint)
     if throw and eager and not bool(sol.result == diffrax.RESULTS.successful):
         # The exception type diffrax raises, with its message.
         raise eqx.EquinoxRuntimeError(f"simulate: {diffrax.RESULTS[sol.result]}")
@@ -276,28 +308,43 @@ def simulate(fil: Filament, field, frequency, height, viscosity, t1=None, n_save
 
 
 @eqx.filter_jit
-def _integrate(x0, ts, sc, omega, z, dim, rtol, atol, max_steps, throw):
-    omega_nd = omega * sc.time
+def _integrate(x0, ts, sc, schedule, z, dim, rtol, atol, max_steps, throw, adjoint):
+    # The solver's clock runs in units of the bending time tau = zeta_perp L^4 / A taken as a
+    # constant (stop_gradient), and the velocities are scaled by time / tau (1, with the
+    # derivative): save and switching times in the solver's units then do not depend on the
+    # parameters, so a step of the schedule at a fixed time (s) stays at a fixed solver time and
+    # the derivatives are those of the physical solution (with t / tau as the clock, d/dA missed
+    # the motion of a switch's solver time: 7e-4 relative at N = 16).
+    time = jax.lax.stop_gradient(sc.time)
+    speed = time / sc.time
+    ts_nd = ts / time
+    args0 = (sc.cm, schedule, time, sc.ratio, 0.0, speed)
     # Rate of the motion in units of 1/tau: the field's rotation, magnetic relaxation
-    # (mu0 M H L^2 / A) or the initial shape's relaxation. Segment lengths that drifted relax back
+    # (mu0 M H L^2 / A, at the schedule's largest amplitude) or the initial shape's relaxation
+    # (the rate a field switched off leaves). Segment lengths that drifted relax back
     # 10x faster, and the velocities of the implicit stages are resolved to 10 atol rate (units
     # L/tau), i.e. atol L over a tenth of the time 1/rate (by the end of a Newton iteration the
     # remaining error is ~ kappa = 1e-2 of that).
-    initial_speed = jnp.max(jnp.abs(_vector_field(0.0, x0, (sc.cm, omega_nd, sc.ratio, 0.0))))
-    rate = jnp.maximum(jnp.maximum(jnp.abs(omega_nd), jnp.abs(sc.cm)), initial_speed)
+    peak_field, peak_frequency = schedule.peaks(ts[-1])
+    initial_speed = jnp.max(jnp.abs(_vector_field(0.0, x0, args0)))
+    rate = jnp.maximum(jnp.maximum(2.0 * jnp.pi * peak_frequency * time,
+                                   jnp.abs(sc.cm * peak_field)), initial_speed)
     rate = jax.lax.stop_gradient(jnp.maximum(rate, 1e-12))
-    args = (sc.cm, omega_nd, sc.ratio, 10.0 * rate)
+    args = (sc.cm, schedule, time, sc.ratio, 10.0 * rate, speed)
     solver = _Kvaerno5(root_finder=diffrax.VeryChord(rtol=rtol, atol=10.0 * atol * rate))
-    ts_nd = ts / sc.time
+    controller = diffrax.PIDController(rtol=rtol, atol=atol, pcoeff=0.3, icoeff=0.4)
+    jumps = schedule.jumps()
+    if jumps is not None:
+        # Step onto the schedule's switching times (the right-hand side jumps or kinks there).
+        controller = diffrax.ClipStepSizeController(controller, jump_ts=jumps / time)
     sol = diffrax.diffeqsolve(
         diffrax.ODETerm(_vector_field), solver, t0=0.0, t1=ts_nd[-1], dt0=1e-3 / rate, y0=x0,
-        args=args, saveat=diffrax.SaveAt(ts=ts_nd),
-        stepsize_controller=diffrax.PIDController(rtol=rtol, atol=atol, pcoeff=0.3, icoeff=0.4),
-        max_steps=max_steps, throw=throw)
+        args=args, saveat=diffrax.SaveAt(ts=ts_nd), stepsize_controller=controller,
+        max_steps=max_steps, throw=throw, adjoint=adjoint)
     xs = sol.ys
 
     def tension(t, x):
-        params = (sc.cm * _field_direction(t, omega_nd, dim), sc.ratio, args[3])
+        params = (_end_force(t, schedule, sc.cm, time, dim), sc.ratio, args[4])
         return _projected_velocity(x, params)[1]
 
     nodes = xs * sc.length

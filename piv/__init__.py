@@ -45,6 +45,8 @@ from ._average import ensemble_average as ensemble_average
 from ._integrals import line_integrals as line_integrals
 from ._mask import FilamentSegmentation as FilamentSegmentation
 from ._phase import PhaseLag as PhaseLag
+from ._relaxation import CentrelineSeries as CentrelineSeries
+from ._relaxation import relaxation_sequence as relaxation_sequence
 from ._phase import phase_lag as phase_lag
 from ._phase import physical_angle as physical_angle
 from ._mask import filament_mask as filament_mask
