@@ -87,7 +87,7 @@ def main():
     parser.add_argument("--n-segments", type=int, default=80)
     parser.add_argument("--grid", type=int, default=37)
     parser.add_argument("--repeat", type=int, default=5)
-    parser.add_argument("--only", choices=("two-condition",), default=None,
+    parser.add_argument("--only", choices=("two-condition", "relaxation"), default=None,
                         help="run only this part")
     args = parser.parse_args()
     n, grid = args.n_segments, args.grid
@@ -99,6 +99,8 @@ def main():
     print(f"filament 0, N = {n} segments, {grid} x {grid} field over +-L, free {FREE}")
     if args.only == "two-condition":
         return two_conditions(n, grid, report)
+    if args.only == "relaxation":
+        return relaxation(n, report)
     start = jaxfil.Filament(L, RADIUS, 0.7 * BENDING, 1.3 * MAGNETIZATION, n_segments=n)
 
     print("one joint fit at 3 Hz (h = 11.6 um)")
@@ -167,6 +169,7 @@ def main():
     report("first-call ratio loop / vmapped", times["loop"][0] / times["vmapped"][0], unit="")
     report("Jacobian ratio loop / vmapped", times["loop"][2] / times["vmapped"][2], unit="")
     two_conditions(n, grid, report)
+    relaxation(n, report)
 
 
 def condition(fil, field, frequency, height, grid, seed):
@@ -226,6 +229,35 @@ def two_conditions(n, grid, report):
         report(f"N = {n} and {n2} ({what}): warm call", t1,
                note=f"{r1.n_steps} LM steps, SE(A)/A "
                f"{r1.stderr['bending_modulus'] / r1.params['bending_modulus']:.3g}")
+
+
+def relaxation(n, report):
+    """Relaxation fit (issue 15): filament 0 in its steady state at 3.44 mT, 3 Hz, the field
+    switched off at 5 ms; 21 frames over 50 ms, 25 points each with 0.2 um noise; A free from
+    30 % off, h known (``inverse.fit_transient``): first call (compile) and warm call."""
+    import types
+
+    from inverse import _transient
+
+    fil = jaxfil.Filament(L, RADIUS, BENDING, MAGNETIZATION, n_segments=n)
+    schedule = jaxfil.FieldSchedule.switch_off(FIELD, 3.0, 5e-3)
+    times = np.linspace(0.0, 0.05, 21)
+    problem = _transient.transient_problem(fil, schedule, times, height=HEIGHTS[3.0],
+                                           viscosity=VISCOSITY)
+    t_model, (nodes, _, _) = timed(_transient.trajectory_and_jacobian, problem, jnp.zeros(3))
+    trajectory = types.SimpleNamespace(ts=times, nodes=np.asarray(nodes))
+    start = fil.replace(bending_modulus=0.7 * BENDING)
+    print(f"relaxation fit: 21 frames x 25 points, N = {n}, A free (h known)")
+    report("model + Jacobian, first call (compile)", t_model)
+    for label, seed in (("first fit (compiled model)", 0), ("warm fit (new noise)", 1)):
+        series = piv.relaxation_sequence(trajectory, n_points=25, noise=0.2e-6, seed=seed)
+        t, res = timed(lambda s=series: inverse.fit_transient(
+            s, start, schedule, height=HEIGHTS[3.0], viscosity=VISCOSITY))
+        report(label, t, note=f"{res.n_steps} evaluations, converged={res.converged}, "
+               f"A {res.params['bending_modulus']:.4g} +- {res.stderr['bending_modulus']:.2g}")
+    t_eval = median_time(_transient.trajectory_and_jacobian, problem, jnp.full(3, 0.01),
+                         repeat=3)
+    report("one model + Jacobian evaluation (one LM step), warm", t_eval)
 
 
 if __name__ == "__main__":

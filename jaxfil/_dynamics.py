@@ -2,7 +2,10 @@
 
 The state is the node positions in units of L; the right-hand side is the inextensible projection
 (:func:`~jaxfil.inextensible_projection`) of the resistive-force-theory velocities under the elastic
-and magnetic forces in the rotating field B(t) = mu0 H (cos wt, sin wt, 0). Bending makes the system
+and magnetic forces in the rotating field B(t) = mu0 H(t) (cos phi(t), sin phi(t), 0): constant
+(phi = 2 pi f t) or a :class:`jaxfil.FieldSchedule` (switch-off, start-up, steps; the phase in
+closed form, see :mod:`jaxfil._schedule`). The clock is the bending time zeta_perp L^4 / A, which
+stays finite when the field is switched off (relaxation has no magnetic time scale). Bending makes the system
 stiff (eigenvalues ~ 16 N^4 in units of 1/tau), so an L-stable implicit Runge-Kutta method
 (Kvaerno5, ESDIRK) with a PID step-size controller is used.
 
