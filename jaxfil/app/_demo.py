@@ -15,15 +15,18 @@ from collections.abc import Callable
 
 import numpy as np
 
+import inverse
 import jaxfil
+import piv
 from jaxfil.io import write_hdf5
 
 from ._average import average_stage, write_average
-from ._fit import fit_stage, near_cutoff, write_fit
+from ._design_stage import candidates_from, design_stage, write_design
+from ._fit import estimate, fit_stage, near_cutoff, write_fit
 from ._images import Imaging, synthesize, write_images
 from ._mixing_stage import fitted_flux, write_fitted_flux
 from ._piv import piv_stage, write_piv
-from ._report import report_stage
+from ._report import design_lines, report_stage
 from ._shared import (
     DEMO_FREQUENCIES,
     DEMO_HEIGHTS,
@@ -31,10 +34,19 @@ from ._shared import (
     PivSettings,
     StageMissing,
     case_name,
+    model_filament,
 )
 from ._simulate import simulate_stage
 
-__all__ = ["demo_settings", "run_demo"]
+__all__ = ["DESIGN_FIELDS", "DESIGN_FREQUENCIES", "demo_settings", "run_demo"]
+
+#: Candidates of the demo's design step: field amplitudes (T) x frequencies (Hz), filament 0,
+#: flow and phase lag.
+DESIGN_FIELDS = (1.0e-3, 2.0e-3)
+DESIGN_FREQUENCIES = (1.0, 3.0)
+#: Systematic error (deg) of the measured absolute filament angle in the phase lags: the
+#: synthetic images' angle error is a few tenths of a degree.
+PHASE_ANGLE_ACCURACY = 0.25
 
 
 def demo_settings(quick: bool):
@@ -65,7 +77,7 @@ def demo_settings(quick: bool):
 
 def run_demo(out_dir="jaxfil-demo", *, quick=False, seed=0, progress=True,
              log: Callable[[str], None] = print, frequencies=DEMO_FREQUENCIES,
-             heights=DEMO_HEIGHTS):
+             heights=DEMO_HEIGHTS, design=None):
     """The whole pipeline on synthetic µPIV data of filament 0, with a report.
 
     Steady shapes and flows at 1, 3, 5 Hz -> synthetic double-frame sequences (TIFF) -> mask,
@@ -79,9 +91,15 @@ def run_demo(out_dir="jaxfil-demo", *, quick=False, seed=0, progress=True,
     - `progress`: tqdm progress bars.
     - `log`: where one-line stage messages go.
     - `frequencies`, `heights`: the cases (Hz, m).
+    - `design`: after the joint fit, :func:`inverse.design` at its A and M over
+      :data:`DESIGN_FIELDS` x :data:`DESIGN_FREQUENCIES`, the recommended condition measured
+      (in ``design_<condition>/``) and all conditions fitted jointly with the phase lags; None:
+      on in full mode, off in quick mode.
 
-    **Returns:** dict with ``out_dir``, ``summary`` (path), ``timings`` (s per stage) and
-    ``missing`` (stages that could not run, with the reason).
+    **Returns:** dict with ``out_dir``, ``summary`` (path), ``timings`` (s per stage),
+    ``missing`` (stages that could not run, with the reason) and, with `design`, ``design``:
+    the :class:`inverse.DesignResult`, the final ``fit`` (:func:`fit_stage`'s dict), the
+    extra condition's ``folder`` and ``label``.
     """
     jaxfil.enable_compilation_cache()  # the demo's programs are compiled once per machine
     os.makedirs(out_dir, exist_ok=True)
@@ -89,7 +107,9 @@ def run_demo(out_dir="jaxfil-demo", *, quick=False, seed=0, progress=True,
     params = dict(FILAMENT_0)
     freqs = [float(f) for f in frequencies]
     hs = [float(h) for h in heights]
+    design = (not quick) if design is None else bool(design)
     timings, missing = {}, {}
+    design_extra, design_result = [], {}
     streams = np.random.SeedSequence(seed).generate_state(len(freqs))
 
     def stage(name):
@@ -115,18 +135,23 @@ def run_demo(out_dir="jaxfil-demo", *, quick=False, seed=0, progress=True,
              "attrs": {"imaging": json.dumps(dataclasses.asdict(imaging)),
                        "piv": json.dumps(dataclasses.asdict(settings)), "seed": int(seed),
                        "quick": bool(quick)}}
-    averages, distances, frame_stacks = [], [], []
     # One co-rotating grid for every frequency: the largest that the image covers at any angle.
     window = np.atleast_1d(settings.window)[-1]
     extent = settings.grid * np.floor((min(imaging.shape) / 2 - window / 2) / settings.grid)
-    for k, (f, st) in enumerate(zip(freqs, states)):
-        name = case_name(f)
+    def acquire(folder, name, f, st, seed, field, truth):
+        """Images -> PIV -> co-rotating average of one condition, its files in ``folder``;
+        the acquisition records the field's direction at each frame (a trigger)."""
         stage(f"images {name}")
-        seq = synthesize(st, f, imaging, int(streams[k]), params["length"])
-        tif = write_images(os.path.join(out_dir, f"images_{name}.tif"), seq.frames)
+        seq = synthesize(st, f, imaging, seed, params["length"])
+        tif = write_images(os.path.join(folder, f"images_{name}.tif"), seq.frames)
+        # The field leads the filament's mid-part (the sequence's +x) by the true phase lag.
+        field_phase = piv.physical_angle(seq.angles, imaging.view) + float(st.phase_lag)
         truth[name] = {"angles": seq.angles, "centres": seq.centres, "times": seq.times,
-                       "units": {"angles": "deg", "centres": "px", "times": "s"},
-                       "attrs": {"dt": seq.dt, "frame_rate": seq.frame_rate, "tiff": tif}}
+                       "field_phase": field_phase,
+                       "units": {"angles": "deg", "centres": "px", "times": "s",
+                                 "field_phase": "rad"},
+                       "attrs": {"dt": seq.dt, "frame_rate": seq.frame_rate, "tiff": tif,
+                                 "field": field, "phase_lag": float(st.phase_lag)}}
         done(f"images {name}", f"{imaging.n_frames} double frames {imaging.shape} -> {tif}")
 
         stage(f"piv {name}")
@@ -134,11 +159,11 @@ def run_demo(out_dir="jaxfil-demo", *, quick=False, seed=0, progress=True,
         used = res["frame_index"]  # flagged frames are dropped by the stage
         res["times"], res["window"] = seq.times[used], settings.window
         # The PIV window and averaging radius (px) go with the files: `jaxfil fit` reads them.
-        case_params = dict(params, frequency=f, pixel_size=imaging.pixel_size, dt=seq.dt,
-                           view=imaging.view, frame_rate=imaging.frame_rate,
+        case_params = dict(params, field=field, frequency=f, pixel_size=imaging.pixel_size,
+                           dt=seq.dt, view=imaging.view, frame_rate=imaging.frame_rate,
                            window=list(np.atleast_1d(settings.window).tolist()),
                            averaging_radius=float(settings.radius))
-        piv_path = write_piv(os.path.join(out_dir, f"piv_{name}.h5"), res, case_params)
+        piv_path = write_piv(os.path.join(folder, f"piv_{name}.h5"), res, case_params)
         err = np.abs((res["angles"] - seq.angles[used] + 90) % 180 - 90)
         cerr = np.hypot(*(res["centres"] - seq.centres[used]).T)
         truth[name]["attrs"].update(angle_error_max=float(err.max()),
@@ -152,30 +177,109 @@ def run_demo(out_dir="jaxfil-demo", *, quick=False, seed=0, progress=True,
                             frequency=f, settings=settings, length=params["length"],
                             extent=extent,
                             footprint=res["footprint"], centrelines=res["centrelines"])
-        avg_path = write_average(os.path.join(out_dir, f"average_{name}.h5"), avg, case_params)
-        averages.append(avg["average"])
-        distances.append(avg["distance"])
-        frame_stacks.append(avg["frames"])
-        done(f"average {name}", f"{avg['average'].shape} co-rotating grid -> {avg_path}")
+        # The measured angles against the recorded field phase (frame a: instantaneous exposure).
+        avg["phase_lag"] = piv.phase_lag(res["angles"], field_phase[used], view=imaging.view,
+                                         angle_accuracy=PHASE_ANGLE_ACCURACY)
+        avg_path = write_average(os.path.join(folder, f"average_{name}.h5"), avg, case_params)
+        lag = avg["phase_lag"]
+        truth[name]["attrs"].update(measured_phase_lag=lag.value,
+                                    measured_phase_lag_stderr=lag.stderr)
+        done(f"average {name}", f"{avg['average'].shape} co-rotating grid, phase lag "
+                                f"{np.rad2deg(lag.value):.2f} ± {np.rad2deg(lag.stderr):.2f} deg "
+                                f"(true {np.rad2deg(float(st.phase_lag)):.2f}) -> {avg_path}")
+        return avg
+
+    cases = [acquire(out_dir, case_name(f), f, st, int(streams[k]), params["field"], truth)
+             for k, (f, st) in enumerate(zip(freqs, states))]
     write_hdf5(os.path.join(out_dir, "truth.h5"), {"truth": truth}, params=params)
+
+    def joint_fit(cases, freqs, start, **more):
+        """The fit stage (height fits, joint fit) on the averages of ``cases``."""
+        # Tracer images fall off as exp(-8 dz^2 / dof^2); a correlation peak weighs the product
+        # of both exposures, exp(-16 dz^2 / dof^2): a Gaussian in z of sd dof / sqrt(32).
+        depth = imaging.depth_of_field / np.sqrt(32.0) if fit_options["depth"] else None
+        return fit_stage([c["average"] for c in cases], freqs, params=params,
+                         n_segments=n_segments, initial=start, free=fit_options["free"],
+                         depth_of_correlation=depth, distances=[c["distance"] for c in cases],
+                         near_cutoff=near_cutoff(settings.window, imaging.pixel_size),
+                         window=window * imaging.pixel_size,
+                         averaging_radius=settings.radius * imaging.pixel_size,
+                         window_order=fit_options["window_order"],
+                         frames=[c["frames"] for c in cases], progress=progress, **more)
+
+    def design_step(first):
+        """Design at the first fit's A and M (what a user has), measure the recommended
+        condition through the same stages, fit every condition jointly with the phase lags;
+        returns the summary's lines."""
+        stage("design")
+        before = first["joint"]
+        guess = {n: float(estimate(before, n)[0][0])
+                 for n in ("bending_modulus", "magnetization")}
+        fitted_h = estimate(before, "height")[0]
+        fil = model_filament(dict(params, **guess), n_segments)
+        lags = [c["phase_lag"] for c in cases]
+        common = dict(frames=imaging.n_frames, extent=extent * imaging.pixel_size,
+                      spacing=settings.grid * imaging.pixel_size,
+                      piv_window=window * imaging.pixel_size)
+        base = [inverse.Candidate(params["field"], f, float(h), fil=fil,
+                                  phase_se=lag.stderr, **common)
+                for f, h, lag in zip(freqs, fitted_h, lags)]
+        order = np.argsort(freqs)
+        cand_h = np.interp(DESIGN_FREQUENCIES, np.asarray(freqs)[order], fitted_h[order])
+        candidates = candidates_from(
+            DESIGN_FIELDS, DESIGN_FREQUENCIES, [params["length"]], cand_h, fil=fil,
+            phase_se=float(np.median([lag.stderr for lag in lags])), **common)
+        chosen, group = design_stage(candidates, base, fil=fil, viscosity=params["viscosity"],
+                                     criterion="bending_modulus", k=1)
+        design_path = write_design(os.path.join(out_dir, "design.h5"), group, params)
+        pick = chosen.rows[chosen.steps[0].index].candidate
+        label = chosen.rows[chosen.steps[0].index].label
+        done("design", f"{len(candidates)} candidates; recommended {label} -> {design_path}")
+
+        # The new condition's truth: the demo's heights interpolated to its frequency.
+        h_true = float(np.interp(pick.frequency, np.asarray(freqs)[order],
+                                 np.asarray(hs)[order]))
+        folder = os.path.join(out_dir, f"design_{1e3 * pick.field:g}mT_"
+                                       f"{case_name(pick.frequency)}")
+        os.makedirs(folder, exist_ok=True)
+        extra_params = dict(params, field=pick.field)
+        stage("forward (design)")
+        _, (st,) = simulate_stage(folder, params=extra_params, frequencies=[pick.frequency],
+                                  heights=[h_true], n_segments=n_segments,
+                                  grid_points=25 if quick else 41, figures=False,
+                                  progress=progress, tracers=False)
+        done("forward (design)", f"steady state at {label} -> {folder}")
+        name = case_name(pick.frequency)
+        extra_truth = {"heights": np.asarray([h_true]),
+                       "frequencies": np.asarray([pick.frequency]),
+                       "bending_modulus": params["bending_modulus"],
+                       "magnetization": params["magnetization"]}
+        seed_extra = int(np.random.SeedSequence([seed, 1]).generate_state(1)[0])
+        extra_case = acquire(folder, name, pick.frequency, st, seed_extra, pick.field,
+                             extra_truth)
+        write_hdf5(os.path.join(folder, "truth.h5"), {"truth": extra_truth},
+                   params=extra_params)
+
+        stage("fit (design)")
+        all_cases = cases + [extra_case]
+        after = joint_fit(all_cases, freqs + [pick.frequency], guess,
+                          fields=[params["field"]] * len(freqs) + [pick.field],
+                          phase_lags=[c["phase_lag"] for c in all_cases])
+        fit_path = write_fit(os.path.join(out_dir, "fit_design.h5"), after, params)
+        done("fit (design)", f"joint fit of {len(all_cases)} conditions with phase lags "
+                             f"-> {fit_path}")
+        design_result.update(design=chosen, fit=after, folder=folder, label=label)
+        return design_lines(chosen, before, after["joint"], params, extra_label=label)
 
     stage("fit")
     try:
         start = {"bending_modulus": 2.0 * params["bending_modulus"],
                  "magnetization": 0.6 * params["magnetization"]}
-        # Tracer images fall off as exp(-8 dz^2 / dof^2); a correlation peak weighs the product
-        # of both exposures, exp(-16 dz^2 / dof^2): a Gaussian in z of sd dof / sqrt(32).
-        depth = imaging.depth_of_field / np.sqrt(32.0) if fit_options["depth"] else None
-        result = fit_stage(averages, freqs, params=params, n_segments=n_segments, initial=start,
-                           free=fit_options["free"], depth_of_correlation=depth,
-                           distances=distances, near_cutoff=near_cutoff(settings.window,
-                                                                        imaging.pixel_size),
-                           window=window * imaging.pixel_size,
-                           averaging_radius=settings.radius * imaging.pixel_size,
-                           window_order=fit_options["window_order"], frames=frame_stacks,
-                           progress=progress)
+        result = joint_fit(cases, freqs, start)
         fit_path = write_fit(os.path.join(out_dir, "fit.h5"), result, params)
         done("fit", f"height fit and joint fit -> {fit_path}")
+        if design and result.get("joint") is not None:
+            design_extra = design_step(result)
         if result.get("joint") is not None:
             stage("mixing")
             pumped = fitted_flux(result["joint"], params, freqs, n_segments, true_heights=hs)
@@ -207,7 +311,10 @@ def run_demo(out_dir="jaxfil-demo", *, quick=False, seed=0, progress=True,
               f"- PIV window {settings.window}, step {settings.step}; averaging grid "
               f"{settings.grid:g} px, radius {settings.radius:g} px; model N = {n_segments}",
               f"- seed {seed}{' (quick mode)' if quick else ''}", ""]
-    summary = report_stage(out_dir, extra_lines=extra)
+    summary = report_stage(out_dir, extra_lines=design_extra + extra)
     done("report", f"figures and {summary}")
-    return {"out_dir": out_dir, "summary": summary, "timings": timings, "missing": missing}
+    out = {"out_dir": out_dir, "summary": summary, "timings": timings, "missing": missing}
+    if design_result:
+        out["design"] = design_result
+    return out
 

@@ -128,7 +128,8 @@ def height_lines(avg, length):
 def fit_stage(averages: Sequence, frequencies: Sequence[float], *, params, n_segments=80,
               free=None, initial=None, joint=True, depth_of_correlation=None, distances=None,
               near_cutoff=None, window=None, averaging_radius=None, window_order=2,
-              frames=None, priors=None, shapes=None, progress=True):
+              frames=None, priors=None, shapes=None, fields=None, phase_lags=None,
+              progress=True):
     """Height fit per frequency and the joint (h, A, M) fit, with the fitted model's shapes.
 
     **Arguments:**
@@ -157,6 +158,9 @@ def fit_stage(averages: Sequence, frequencies: Sequence[float], *, params, n_seg
     - `priors`: ``inverse.fit``'s priors, ``{name: (value, relative_sd)}``.
     - `shapes`: per field, its measured co-rotating centre line (:func:`read_shape`, m) or
       None: the joint fit's ``shapes`` (the shape as data next to the flow).
+    - `fields`: per field, its amplitude mu0 H (T); None: ``params["field"]`` for all.
+    - `phase_lags`: per field, its measured phase lag (:func:`piv.phase_lag`, or None): the
+      joint fit's ``phase_lags``.
     - `progress`: show progress bars.
 
     **Returns:** dict with ``frequencies``, ``height`` (one :class:`inverse.FitResult` per
@@ -174,6 +178,11 @@ def fit_stage(averages: Sequence, frequencies: Sequence[float], *, params, n_seg
     if shapes is not None and len(shapes) != len(freqs):
         raise ValueError(f"one shape (or None) per averaged field: {len(averages)} fields, "
                          f"{len(shapes)} shapes")
+    amplitudes = [float(params["field"])] * len(freqs) if fields is None else \
+        [float(b) for b in fields]
+    if len(amplitudes) != len(freqs):
+        raise ValueError(f"one field amplitude per averaged field: {len(averages)} fields, "
+                         f"{len(amplitudes)} amplitudes")
     fit_height = _inverse("fit_height")
     length, radius = params["length"], params["radius"]
     data, excluded = list(averages), [0] * len(freqs)
@@ -200,7 +209,8 @@ def fit_stage(averages: Sequence, frequencies: Sequence[float], *, params, n_seg
     bar.close()
     start = dict(params)
     start.update(initial or {})
-    heights0 = _initial_heights(out["height"], freqs, start)
+    out["fields"] = np.asarray(amplitudes)
+    heights0 = _initial_heights(out["height"], freqs, start, amplitudes)
     out["start"] = {"bending_modulus": float(start["bending_modulus"]),
                     "magnetization": float(start["magnetization"]),
                     "height": [float(h) for h in heights0]}
@@ -217,17 +227,20 @@ def fit_stage(averages: Sequence, frequencies: Sequence[float], *, params, n_seg
             kwargs["priors"] = dict(priors)
         if shapes is not None and any(s is not None for s in shapes):
             kwargs["shapes"] = list(shapes)
+        if phase_lags is not None and any(p is not None for p in phase_lags):
+            kwargs["phase_lags"] = list(phase_lags)
         bar = progress_bar(desc="joint fit (h, A, M)", total=1, enabled=progress)
-        out["joint"] = fit(data, fil, field=params["field"], frequencies=freqs,
+        field = amplitudes if fields is not None else params["field"]
+        out["joint"] = fit(data, fil, field=field, frequencies=freqs,
                            viscosity=params["viscosity"], initial={"height": heights0},
                            depth_of_correlation=depth_of_correlation, **kwargs)
         bar.update()
         bar.close()
-    out["model"] = _fitted_models(averages, freqs, params, out, n_segments)
+    out["model"] = _fitted_models(averages, freqs, params, out, n_segments, amplitudes)
     return out
 
 
-def _initial_heights(height_fits, freqs, start):
+def _initial_heights(height_fits, freqs, start, fields):
     """Starting heights of the joint fit: the height fits' estimates, where they are finite and
     leave the frequency well below step-out; else the lowest height that does.
 
@@ -236,23 +249,22 @@ def _initial_heights(height_fits, freqs, start):
     """
     length, radius = start["length"], start["radius"]
 
-    def step_out(h):  # rigid-rod estimate 12 mu0 M H / (2 pi zeta_perp L^2)
+    def step_out(h, field):  # rigid-rod estimate 12 mu0 M H / (2 pi zeta_perp L^2)
         _, zperp = jaxfil.drag_coefficients(length, radius, h, start["viscosity"])
-        return 12.0 * start["magnetization"] * start["field"] / (2 * np.pi * float(zperp)
-                                                                  * length**2)
+        return 12.0 * start["magnetization"] * field / (2 * np.pi * float(zperp) * length**2)
 
     scan = np.geomspace(1.2 * radius, 20 * length, 200)
     heights = []
-    for res, f in zip(height_fits, freqs):
+    for res, f, field in zip(height_fits, freqs, fields):
         h = float(estimate(res, "height")[0][0])
-        if not (np.isfinite(h) and h > radius and abs(f) < 0.7 * step_out(h)):
-            ok = [x for x in scan if abs(f) < 0.7 * step_out(x)]
+        if not (np.isfinite(h) and h > radius and abs(f) < 0.7 * step_out(h, field)):
+            ok = [x for x in scan if abs(f) < 0.7 * step_out(x, field)]
             h = ok[0] if ok else scan[-1]
         heights.append(h)
     return np.asarray(heights)
 
 
-def _fitted_models(averages, freqs, params, result, n_segments):
+def _fitted_models(averages, freqs, params, result, n_segments, fields):
     """Fitted model shapes, fields at the averages' points and their line integrals, per frequency.
 
     The full model in the plane z = h at the joint fit's (h, A, M) (without its nuisance offsets,
@@ -261,7 +273,7 @@ def _fitted_models(averages, freqs, params, result, n_segments):
     """
     joint = result["joint"]
     models = []
-    for k, (avg, f) in enumerate(zip(averages, freqs)):
+    for k, (avg, f, field) in enumerate(zip(averages, freqs, fields)):
         if joint is not None:
             h = float(estimate(joint, "height")[0][k])
             p = dict(params, bending_modulus=float(estimate(joint, "bending_modulus")[0][0]),
@@ -272,7 +284,7 @@ def _fitted_models(averages, freqs, params, result, n_segments):
         if not (np.isfinite(h) and h > params["radius"]):
             models.append(None)
             continue
-        st = steady(model_filament(p, n_segments), p["field"], f, h, p["viscosity"], throw=False)
+        st = steady(model_filament(p, n_segments), field, f, h, p["viscosity"], throw=False)
         if not bool(st.converged):
             models.append(None)
             continue

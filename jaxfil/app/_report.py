@@ -38,7 +38,7 @@ from ._shared import (
 from ._simulate import SCHEMA as SIMULATION_SCHEMA
 from ._simulate import simulation_figures
 
-__all__ = ["report_stage", "summary_text", "model_flow_stderr"]
+__all__ = ["design_lines", "report_stage", "summary_text", "model_flow_stderr"]
 
 
 def _fmt(value, se=None, scale=1.0, unit=""):
@@ -546,3 +546,52 @@ def summary_text(fit, truth, params, averages, figures, extra_lines=()):
     lines += list(extra_lines)
     return "\n".join(lines) + "\n"
 
+
+
+def design_lines(design, before, after, truth, *, extra_label):
+    """Markdown lines of the demo's design step: the design table, then A and M before and after
+    the extra condition was measured and fitted.
+
+    **Arguments:**
+    - `design`: the :class:`inverse.DesignResult` (its base: the conditions already measured).
+    - `before`, `after`: the joint fits (:class:`inverse.FitResult`) without and with the extra
+      condition.
+    - `truth`: ``{"bending_modulus": J m, "magnetization": A m}``.
+    - `extra_label`: the condition that was added.
+
+    **Returns:** a list of lines.
+    """
+    short = {"bending_modulus": "A", "magnetization": "M"}
+    names = [n for n in ("bending_modulus", "magnetization") if n in design.shared]
+    lines = ["## Experiment design: the next condition", "",
+             f"Expected SEs (Fisher information at the first fit's A and M; criterion "
+             f"{design.criterion}) of each candidate measured alone and added to the conditions "
+             f"already measured (flow and phase lag).", "",
+             "| # | condition | " + " | ".join(f"SE(ln {short[n]}) alone" for n in names)
+             + " | " + " | ".join(f"SE(ln {short[n]}) with it" for n in names) + " | chosen |",
+             "|---|---|" + "---|" * (2 * len(names) + 1)]
+    for r in design.rows:
+        chosen = f"step {r.chosen}" if r.chosen else ("above step-out" if not r.feasible else "")
+        lines.append(f"| {r.index} | {r.label} | "
+                     + " | ".join(f"{r.alone[n]:.3g}" for n in names) + " | "
+                     + " | ".join(f"{r.added[n]:.3g}" for n in names) + f" | {chosen} |")
+    if design.base_stderr is not None:
+        lines += ["", "Without the extra data (the conditions already measured): "
+                  + ", ".join(f"SE(ln {short[n]}) {design.base_stderr[n]:.3g}" for n in names)
+                  + "."]
+    lines += ["", f"Measured and fitted with the extra condition {extra_label} "
+              "(A and M shared, phase lags as data):", "",
+              "| parameter | true | first fit | with the extra condition | determined |",
+              "|---|---|---|---|---|"]
+    for n in names:
+        cells = []
+        for res in (before, after):
+            value = float(np.atleast_1d(res.params[n])[0])
+            se = float(np.atleast_1d(res.stderr[n])[0])
+            cells.append(f"{value:.3g} ± {se:.2g}")
+        det = bool(np.all(after.determined.get(n, False)))
+        lines.append(f"| {n} | {truth[n]:.3g} | {cells[0]} | {cells[1]} | "
+                     f"{'yes' if det else 'no'} |")
+    lines += ["", f"Joint fit with the extra condition: converged {bool(after.converged)}"
+              f" ({after.message}).", ""]
+    return lines

@@ -212,6 +212,9 @@ OPTIONS: dict[str, tuple[Option, ...]] = {
         _out("jaxfil-demo", " for the report"),
         Option("quick", FLAG, help="small images, few frames, N = 32 (about a minute)"),
         Option("seed", int, default=0, help="random seed"),
+        Option("design", FLAG, help="add the condition that experiment design recommends and "
+                                    "fit all jointly with the phase lags (default in full mode)"),
+        Option("no-design", FLAG, help="no design step (default in quick mode)"),
         Option("no-progress", FLAG, help="no progress bars"),
     ),
     "simulate": (
@@ -506,7 +509,11 @@ def _progress_enabled(args):
 def _cmd_demo(args):
     from ._demo import run_demo
 
-    res = run_demo(args.out, quick=args.quick, seed=args.seed, progress=_progress_enabled(args))
+    if args.design and args.no_design:
+        raise UserError("give --design or --no-design, not both")
+    design = True if args.design else (False if args.no_design else None)
+    res = run_demo(args.out, quick=args.quick, seed=args.seed, progress=_progress_enabled(args),
+                   design=design)
     print(f"report: {res['summary']}")
     if res["missing"]:
         for stage, why in res["missing"].items():
