@@ -39,7 +39,8 @@ def test_design_step_writes_its_files_and_table(demo):
     summary = (out / "summary.md").read_text()
     assert "## Experiment design: the next condition" in summary
     assert "SE(ln A) alone" in summary and "Without the extra data" in summary
-    rows = [line for line in summary.splitlines()
+    section = summary.split("## Experiment design: the next condition")[1].split("\n## ")[0]
+    rows = [line for line in section.splitlines()
             if line.startswith(("| bending_modulus |", "| magnetization |"))]
     assert len(rows) == 2 and all(r.rstrip().endswith("| yes |") for r in rows), rows
 

@@ -269,7 +269,8 @@ def run_demo(out_dir="jaxfil-demo", *, quick=False, seed=0, progress=True,
         done("fit (design)", f"joint fit of {len(all_cases)} conditions with phase lags "
                              f"-> {fit_path}")
         design_result.update(design=chosen, fit=after, folder=folder, label=label)
-        return design_lines(chosen, before, after["joint"], params, extra_label=label)
+        return design_lines(chosen, before, after["joint"], dict(params, heights=hs + [h_true]),
+                            extra_label=label)
 
     stage("fit")
     try:

@@ -556,7 +556,7 @@ def design_lines(design, before, after, truth, *, extra_label):
     - `design`: the :class:`inverse.DesignResult` (its base: the conditions already measured).
     - `before`, `after`: the joint fits (:class:`inverse.FitResult`) without and with the extra
       condition.
-    - `truth`: ``{"bending_modulus": J m, "magnetization": A m}``.
+    - `truth`: ``{"bending_modulus": J m, "magnetization": A m, "heights": m per condition}``.
     - `extra_label`: the condition that was added.
 
     **Returns:** a list of lines.
@@ -581,17 +581,28 @@ def design_lines(design, before, after, truth, *, extra_label):
                   + "."]
     lines += ["", f"Measured and fitted with the extra condition {extra_label} "
               "(A and M shared, phase lags as data):", "",
-              "| parameter | true | first fit | with the extra condition | determined |",
-              "|---|---|---|---|---|"]
+              "| parameter | true | first fit (flow only) | with the extra condition | z | "
+              "determined |", "|---|---|---|---|---|---|"]
+
+    def cell(res, n):
+        value = float(np.atleast_1d(res.params[n])[0])
+        if not np.all(res.determined.get(n, True)):
+            lo, hi = (res.profile_ci or {}).get(n) or (None, None)
+            bounds = ", ".join("-" if b is None else f"{float(b):.3g}" for b in (lo, hi))
+            return f"not determined (held at {value:.3g}; 95 % profile [{bounds}])"
+        return f"{value:.3g} ± {float(np.atleast_1d(res.stderr[n])[0]):.2g}"
+
     for n in names:
-        cells = []
-        for res in (before, after):
-            value = float(np.atleast_1d(res.params[n])[0])
-            se = float(np.atleast_1d(res.stderr[n])[0])
-            cells.append(f"{value:.3g} ± {se:.2g}")
+        value = float(np.atleast_1d(after.params[n])[0])
+        se = float(np.atleast_1d(after.stderr[n])[0])
         det = bool(np.all(after.determined.get(n, False)))
-        lines.append(f"| {n} | {truth[n]:.3g} | {cells[0]} | {cells[1]} | "
-                     f"{'yes' if det else 'no'} |")
-    lines += ["", f"Joint fit with the extra condition: converged {bool(after.converged)}"
+        lines.append(f"| {n} | {truth[n]:.3g} | {cell(before, n)} | {cell(after, n)} | "
+                     f"{(value - truth[n]) / se:+.2f} | {'yes' if det else 'no'} |")
+    heights = np.atleast_1d(after.params["height"])
+    h_se = np.atleast_1d(after.stderr["height"])
+    lines += ["", "Heights of the joint fit with the extra condition (µm, fitted ± SE / true): "
+              + ", ".join(f"{1e6 * h:.3g} ± {1e6 * e:.2g} / {1e6 * t:.3g}"
+                          for h, e, t in zip(heights, h_se, truth["heights"])) + ".",
+              "", f"Joint fit with the extra condition: converged {bool(after.converged)}"
               f" ({after.message}).", ""]
     return lines
