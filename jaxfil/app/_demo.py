@@ -2,7 +2,9 @@
 filament 0 (Table 1) with known truth, and a report that sets the fits against the truth.
 
 The stages do the work; this module holds the demo's settings and the order of the stages, and
-writes the truth (``truth.h5``) that the report compares with.
+writes the truth (``truth.h5``) that the report compares with. The design step (full mode, or
+``design=True``) records the field's phase, designs the next condition at the first fit's A and
+M, measures it through the same stages and fits every condition jointly with the phase lags.
 """
 
 from __future__ import annotations
@@ -138,11 +140,12 @@ def run_demo(out_dir="jaxfil-demo", *, quick=False, seed=0, progress=True,
     # One co-rotating grid for every frequency: the largest that the image covers at any angle.
     window = np.atleast_1d(settings.window)[-1]
     extent = settings.grid * np.floor((min(imaging.shape) / 2 - window / 2) / settings.grid)
-    def acquire(folder, name, f, st, seed, field, truth):
+
+    def acquire(folder, name, f, st, stream, field, truth):
         """Images -> PIV -> co-rotating average of one condition, its files in ``folder``;
         the acquisition records the field's direction at each frame (a trigger)."""
         stage(f"images {name}")
-        seq = synthesize(st, f, imaging, seed, params["length"])
+        seq = synthesize(st, f, imaging, stream, params["length"])
         tif = write_images(os.path.join(folder, f"images_{name}.tif"), seq.frames)
         # The field leads the filament's mid-part (the sequence's +x) by the true phase lag.
         field_phase = piv.physical_angle(seq.angles, imaging.view) + float(st.phase_lag)
