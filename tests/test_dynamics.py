@@ -183,6 +183,9 @@ def test_vmap_over_frequency_with_status():
         np.testing.assert_allclose(batch.nodes[i, -1], one.nodes[-1], rtol=0, atol=1e-6 * L)
 
 
+# slow (~60 s): the default suite checks derivatives through simulate against central
+# differences in tests/test_transient.py (the steady state followed by a switch-off solve).
+@pytest.mark.slow
 def test_grad_through_simulate_matches_finite_differences():
     """d(tip deflection after half a period)/d(log mu0 H, log A, log h) by reverse-mode autodiff
     through the ODE solve (jit of grad), against central differences of the same

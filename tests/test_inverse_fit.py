@@ -194,6 +194,10 @@ def test_identifiability_and_profile(single_fits):
         inverse.profile_likelihood(res, "viscosity")
 
 
+# slow (~100 s, its own optax program): the default suite keeps the robust loss (LM,
+# test_inverse_machinery::test_robust_loss_resists_outliers) and the optax paths reaching the LM
+# optimum (test_inverse_machinery::test_optax_paths_reach_the_lm_optimum).
+@pytest.mark.slow
 def test_robust_optax_path_resists_outliers():
     field = _field(3.0, seed=77)
     rng = np.random.default_rng(0)

@@ -25,7 +25,14 @@ def test_notebook_is_stored_without_outputs(path):
             assert cell.outputs == [] and cell.execution_count is None, path.name
 
 
-@pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
+# The design notebook compiles a two-condition fit (~1 min on 2 cores): it runs with `-m slow`;
+# the default suite checks inverse.design and `jaxfil design` in tests/test_design.py.
+SLOW_NOTEBOOKS = {"06_design"}
+
+
+@pytest.mark.parametrize("path", [pytest.param(p, marks=pytest.mark.slow)
+                                  if p.stem in SLOW_NOTEBOOKS else p for p in NOTEBOOKS],
+                         ids=lambda p: p.stem)
 def test_notebook_executes(path, tmp_path, monkeypatch):
     # The kernel inherits this environment: small sizes, one BLAS thread, no display.
     monkeypatch.setenv("JAXFIL_NOTEBOOK_QUICK", "1")

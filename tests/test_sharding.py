@@ -108,6 +108,9 @@ def test_gradient_on_eight_devices(sharded):
     assert abs(sharded["grad8"] - sharded["fd8"]) <= 1e-6 * abs(sharded["fd8"])
 
 
+# slow (~80 s: two JAX processes start and compile): the default suite keeps the eight-device
+# sharding and the cluster detection; `-m slow` runs the two-process path.
+@pytest.mark.slow
 def test_two_processes_give_the_single_process_result(multihost):
     _, reference, _ = single_device_reference()
     for i, result in enumerate(multihost):

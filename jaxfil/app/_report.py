@@ -143,7 +143,7 @@ def model_flow_stderr(joint, params, index, frequency, x, y, n_segments):
     return out
 
 
-def report_stage(folder, out_dir=None, *, extra_lines=()):
+def report_stage(folder, out_dir=None, *, extra_lines=(), flow_uncertainty=True):
     """Figures and ``summary.md`` from the result files in ``folder``.
 
     Reads ``average_*.h5`` (measured fields and line integrals), ``fit.h5`` (fits and fitted
@@ -154,6 +154,8 @@ def report_stage(folder, out_dir=None, *, extra_lines=()):
     - `folder`: where the result files are.
     - `out_dir`: where figures and summary go (default `folder`).
     - `extra_lines`: Markdown lines appended to the summary (e.g. stage timings).
+    - `flow_uncertainty`: draw the fitted flow's standard-error maps (compiling their Jacobian
+      costs about half a minute on 2 cores; the quick demo leaves them to ``jaxfil report``).
 
     **Returns:** path of ``summary.md``.
     """
@@ -206,7 +208,8 @@ def report_stage(folder, out_dir=None, *, extra_lines=()):
         save(plot.plot_model_vs_measured(avg, model, speed_scale=speed_scale(f), nodes=m["nodes"],
                                          title=f"{f:g} Hz: fitted model vs measured"),
              f"model_vs_measured_{case_name(f)}.png")
-    uncertainty = _flow_uncertainty_figures(fit, params, models, speed_scale, save)
+    uncertainty = (_flow_uncertainty_figures(fit, params, models, speed_scale, save)
+                   if flow_uncertainty else {})
     with_int = [(f, i) for f, _, i, _ in averages if i is not None]
     if with_int:
         mods = [models.get(case_name(f)) for f, _ in with_int]
