@@ -50,10 +50,12 @@ def pytest_unconfigure(config):
 # The files that take longest (their tests' sum, measured with --durations), longest first. The
 # suite runs on two pytest-xdist workers, a whole file each (pyproject.toml); starting the long
 # files first lets the two finish together instead of one waiting on a long file left to the end.
-LONGEST_FIRST = ("test_inverse_fit.py", "test_notebooks.py", "test_demo.py", "test_flow.py",
-                 "test_inverse_window.py", "test_batch_fit.py", "test_inverse_conditions.py",
-                 "test_inverse_uncertainty.py", "test_cli.py", "test_mixing.py",
-                 "test_sharding.py", "test_dynamics.py")
+LONGEST_FIRST = ("test_demo.py", "test_inverse_fit.py", "test_notebooks.py", "test_flow.py",
+                 "test_inverse_conditions.py", "test_inverse_shape.py", "test_inverse_window.py",
+                 "test_batch_fit.py", "test_inverse_uncertainty.py", "test_cli.py",
+                 "test_mixing.py", "test_design.py", "test_dynamics.py", "test_transient.py",
+                 "test_sweep.py", "test_sharding.py", "test_mechanics.py",
+                 "test_report_uncertainty.py")
 
 
 def pytest_collection_modifyitems(config, items):
