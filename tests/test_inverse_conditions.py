@@ -12,6 +12,7 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from _held_residuals import fit_and_held_residuals
 
 import inverse
 import jaxfil
@@ -136,17 +137,7 @@ def test_multi_condition_jacobian_and_gradient_equal_finite_differences():
                            frequencies=[c[2] for c in conditions], viscosity=ETA, free=FREE,
                            initial={"height": [1.1 * c[3] for c in conditions]},
                            phase_lags=[(lags[0] + 0.02, 0.01), None])
-    free_index = np.asarray(prep.model.free_index)
-    fit_at = lambda theta, problem: inverse.fit_core(  # noqa: E731
-        jnp.asarray(theta), problem, prep.model, prep.options)
-    best = fit_at(prep.theta0, prep.problem)
-    assert bool(best.success)
-    hold = jnp.zeros_like(prep.problem.hold).at[free_index].set(True)
-
-    def residuals_at(theta):
-        full = jnp.asarray(prep.problem.theta_fixed).at[free_index].set(jnp.asarray(theta))
-        held = eqx.tree_at(lambda p: (p.theta_fixed, p.hold), prep.problem, (full, hold))
-        return np.asarray(fit_at(theta, held).residuals)
+    best, residuals_at = fit_and_held_residuals(prep)
 
     theta_hat = np.asarray(best.theta)
     assert np.allclose(residuals_at(theta_hat), np.asarray(best.residuals), rtol=0, atol=1e-9)
@@ -171,9 +162,7 @@ def test_multi_condition_jacobian_and_gradient_equal_finite_differences():
                             (jnp.asarray(values), prep.problem.phase_lag + 0.03))
 
     def residuals_q(theta):
-        full = jnp.asarray(problem_q.theta_fixed).at[free_index].set(jnp.asarray(theta))
-        held = eqx.tree_at(lambda p: (p.theta_fixed, p.hold), problem_q, (full, hold))
-        return np.asarray(fit_at(theta, held).residuals)
+        return residuals_at(theta, problem_q)
 
     grad = jac.T @ residuals_q(theta_hat)
     loss = lambda t: 0.5 * np.sum(residuals_q(t) ** 2)  # noqa: E731

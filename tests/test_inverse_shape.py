@@ -18,6 +18,7 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from _held_residuals import fit_and_held_residuals
 
 import inverse
 import jaxfil
@@ -179,17 +180,7 @@ def test_jacobian_and_gradient_with_shape_equal_finite_differences():
     prep = inverse.prepare([avg], START, FIELD, [FREQUENCY], ETA,
                            initial={"height": [1.1 * HEIGHT]},
                            shapes=[(points, np.full(N_POINTS, SHAPE_SE))])
-    free_index = np.asarray(prep.model.free_index)
-    fit_at = lambda theta, problem: inverse.fit_core(  # noqa: E731
-        jnp.asarray(theta), problem, prep.model, prep.options)
-    best = fit_at(prep.theta0, prep.problem)
-    assert bool(best.success)
-    hold = jnp.zeros_like(prep.problem.hold).at[free_index].set(True)
-
-    def residuals_at(theta, problem):  # every component held: the residuals at theta
-        full = jnp.asarray(problem.theta_fixed).at[free_index].set(jnp.asarray(theta))
-        held = eqx.tree_at(lambda p: (p.theta_fixed, p.hold), problem, (full, hold))
-        return np.asarray(fit_at(theta, held).residuals)
+    best, residuals_at = fit_and_held_residuals(prep)  # every component held: residuals at theta
 
     theta_hat = np.asarray(best.theta)
     step = 1e-5
