@@ -301,4 +301,5 @@ def test_reverse_mode_gradient_through_simulate_wrt_schedule_parameters():
     a = jaxfil.simulate(fil, FIELD, FREQ, HEIGHT, ETA, ts=ts)
     b = jaxfil.simulate(fil, jaxfil.FieldSchedule.from_functions(
         lambda t: FIELD + 0.0 * t, lambda t: 2 * jnp.pi * FREQ * t), None, HEIGHT, ETA, ts=ts)
-    np.testing.assert_allclose(a.nodes, b.nodes, rtol=0, atol=1e-9 * L)  # not round-off: another CPU may step differently
+    # not at round-off: another CPU may take other steps
+    np.testing.assert_allclose(a.nodes, b.nodes, rtol=0, atol=1e-9 * L)
