@@ -15,7 +15,8 @@ from jaxfil.io import write_hdf5
 
 from ._shared import Group, PivSettings, group_content, read_hdf5, required
 
-__all__ = ["SCHEMA", "average_stage", "write_average", "read_average", "default_radii"]
+__all__ = ["SCHEMA", "average_stage", "write_average", "read_average", "read_average_shape",
+           "default_radii"]
 
 #: The layout of an ``average_<f>Hz.h5``.
 SCHEMA = {
@@ -33,9 +34,11 @@ SCHEMA = {
                     meaning="each frame's contribution to each node (n_frames, ny, nx), for the "
                             "correlation-aware standard errors of the fit"),
     "shape": Group({"points": "m", "stderr": "m", "length": "m", "length_stderr": "m",
-                    "count": "1"}, optional=True,
+                    "count": "1", "covariance": "m^2", "scatter_stderr": "m", "used": "1"},
+                   optional=True,
                    meaning="the measured centre line, averaged in the co-rotating frame "
-                           "(piv.corotating_shape), tip at -x to tip at +x"),
+                           "(piv.corotating_shape), tip at -x to tip at +x; covariance (2K, 2K) "
+                           "of the points flattened as (x0, y0, x1, y1, ...)"),
 }
 
 
@@ -133,9 +136,13 @@ def write_average(path, result, params):
         write_hdf5(path, {"filament": near}, mode="update")
     if "shape" in result:
         sh = result["shape"]
+        # the covariance keeps the errors all frames share (a turn anti-correlates the two
+        # ends), which the per-coordinate stderr alone loses
         shape = group_content(SCHEMA, "shape", {
             "points": sh.points, "stderr": sh.stderr, "length": np.float64(sh.length),
-            "length_stderr": np.float64(sh.length_stderr), "count": np.int64(sh.count)})
+            "length_stderr": np.float64(sh.length_stderr), "count": np.int64(sh.count),
+            "covariance": sh.covariance, "scatter_stderr": sh.scatter_stderr,
+            "used": None if sh.used is None else np.asarray(sh.used, np.int8)})
         write_hdf5(path, {"shape": shape}, mode="update")
     return path
 
@@ -153,3 +160,24 @@ def read_average(path):
             "frames": piv.load(path, group="frames") if "frames" in groups else None}
     return avg, info, params
 
+
+def read_average_shape(path):
+    """The ``/shape`` group of an average file as a :class:`piv.CorotatingShape` in metres (with
+    its ``covariance`` and ``scatter_stderr`` where the file has them), or None without one."""
+    groups, _ = read_hdf5(path)
+    g = groups.get("shape")
+    if not g or "points" not in g or "stderr" not in g:
+        return None
+    points = np.asarray(g["points"], float)
+    count = int(np.asarray(g.get("count", 0)))
+    used = (np.asarray(g["used"]).astype(bool) if "used" in g
+            else np.ones(count, dtype=bool))  # files written before it: every line used
+    covariance = np.asarray(g["covariance"], float) if "covariance" in g else None
+    if covariance is not None and covariance.shape != (2 * len(points),) * 2:
+        raise ValueError(f"{path}: /shape/covariance has shape {covariance.shape}, expected "
+                         f"{(2 * len(points),) * 2} for {len(points)} points")
+    scatter = np.asarray(g["scatter_stderr"], float) if "scatter_stderr" in g else None
+    return piv.CorotatingShape(points, np.asarray(g["stderr"], float),
+                               float(np.asarray(g.get("length", np.nan))),
+                               float(np.asarray(g.get("length_stderr", np.nan))), count, used,
+                               "m", covariance=covariance, scatter_stderr=scatter)
