@@ -80,17 +80,11 @@ def near_cutoff(window, pixel_size):
 
 def read_shape(path):
     """The measured co-rotating centre line of an average file (its ``shape`` group, written by
-    the average stage) as a :class:`piv.CorotatingShape` in metres, or None without one."""
-    groups, _ = read_hdf5(path)
-    g = groups.get("shape")
-    if not g or "points" not in g or "stderr" not in g:
-        return None
-    points = np.asarray(g["points"], float)
-    count = int(np.asarray(g.get("count", 0)))
-    return piv.CorotatingShape(points, np.asarray(g["stderr"], float),
-                               float(np.asarray(g.get("length", np.nan))),
-                               float(np.asarray(g.get("length_stderr", np.nan))), count,
-                               np.ones(count, dtype=bool), "m")
+    the average stage) as a :class:`piv.CorotatingShape` in metres, or None without one; with
+    its covariance where the file has one (:func:`jaxfil.app._average.read_average_shape`)."""
+    from ._average import read_average_shape
+
+    return read_average_shape(path)
 
 
 # ---------------------------------------------------------------------------------- fit stage
