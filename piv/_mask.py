@@ -30,6 +30,7 @@ __all__ = ["FilamentSegmentation", "filament_mask", "segment_filament"]
 _POLARITIES = ("auto", "bright", "dark")
 _STUCK_REACH = 2.5  # px: a tracer peak this close to a dark filament's core is stuck on it
 _SPOT_RADIUS = 1.5  # px: the part of a stuck tracer's spot that is inpainted
+_SOFT_EDGE = 1.5  # px: a bead's plateau is its radius less this (the optics' soft rim)
 
 
 def _check_image(image, name="image", allow_constant=False) -> np.ndarray:
@@ -62,7 +63,8 @@ class FilamentSegmentation:
     cleaned : ndarray (H, W)
         The signal with the tracers removed (grey opening at the bead scale).
     level : ndarray (H, W)
-        Local filament level (cleaned signal of the beads near each pixel; 0 far from them).
+        Local filament level (cleaned signal of the beads near each pixel; 0 far from them; on
+        beads too small for the cleaning's disk, the mean signal of the bead interiors).
     polarity : str
         ``"bright"`` or ``"dark"`` (the one used).
     bead_diameter : float
@@ -131,6 +133,44 @@ def _noise_sigma(img):
     return float(1.4826 * np.median(np.abs(diff - np.median(diff))) / np.sqrt(2.0))
 
 
+def _has_sharp_rims(signal, core, most=0.75):
+    """Whether the filament's rims are sharp for its width (beads: uniform disks with an
+    optical edge), not a peaked cross-section (a tube's Gaussian).
+
+    The statistic is the area of the 20-80 % band of the ridge's signal over the area above 50 %,
+    i.e. the edge's width over the half-width: scale-free, 0.96 for a Gaussian cross-section
+    whatever its width, 0.4-0.6 for chains of beads of 6-8 px with edges of 0.5 px (measured on
+    the synthetic images of tests/test_piv_beads.py; tubes of e^-2 half-width 2-8 px 0.9-1.1).
+    """
+    depth = ndimage.distance_transform_edt(np.pad(core, 1))[1:-1, 1:-1]
+    ridge = depth >= 0.7 * depth.max()
+    top = float(np.median(signal[ridge])) if ridge.any() else 0.0
+    if not top > 0:
+        return False
+    near, q = _grow(core, 3.0), signal / top
+    above = (near & (q >= 0.5)).sum()
+    return bool(above > 0 and (near & (q > 0.2) & (q < 0.8)).sum() <= most * above)
+
+
+def _plateau_level(signal, core, d):
+    """Local filament level of a bead chain: mean signal of the bead interiors near each pixel
+    (normalised Gaussian convolution, width half a bead diameter).
+
+    The interior is the core deeper than a quarter diameter: the rims, and tracers stuck on them,
+    are out. The grey opening's maximum underestimates the level of a bead only a few px across
+    (the opening's disk hardly fits in its plateau), and so would lower the half-level threshold.
+    """
+    depth = ndimage.distance_transform_edt(np.pad(core, 1))[1:-1, 1:-1]
+    deep = depth >= max(1.0, 0.25 * d)
+    if deep.sum() < 3:
+        deep = core
+    sigma = max(0.5 * d, 1.0)
+    weight = gaussian(deep.astype(float), sigma=sigma, mode="constant")
+    total = gaussian(np.where(deep, signal, 0.0), sigma=sigma, mode="constant",
+                     preserve_range=True)
+    return np.where(weight > 1e-6, total / np.maximum(weight, 1e-6), 0.0)
+
+
 def _tracer_peaks(img, lift, max_area):
     """Bright tracers: regional maxima of at least ``lift`` (h-maxima) of at most ``max_area`` px.
 
@@ -191,7 +231,8 @@ def _segment_uncached(img, polarity, bead_diameter, threshold, min_size, opening
     pol = _choose_polarity(img, polarity, high)
     sign = 1.0 if pol == "bright" else -1.0
     d = float(bead_diameter) if bead_diameter is not None else _estimate_diameter(img, sign, high)
-    small = disk(max(1, int(round(0.3 * d))))  # removes tracers, keeps beads
+    small_radius = max(1, int(round(0.3 * d)))
+    small = disk(small_radius)  # removes tracers, keeps beads
     # A dark filament among bright tracers: the tracers go first, or the background estimate
     # below would follow their troughs in the inverted image. Opening by reconstruction, so
     # that the bright cusps between touching beads (not tracers: joined to the background)
@@ -238,6 +279,12 @@ def _segment_uncached(img, polarity, bead_diameter, threshold, min_size, opening
         distance = ndimage.distance_transform_edt(~core)
         ring = (distance > 2) & (distance <= max(2.0, np.ceil(d)))
         offset = float(np.median(signal[ring])) if ring.any() else 0.0
+        # Beads a few px across: the opening's disk does not fit in a bead's plateau (radius less
+        # the soft rim), so its maximum is low and the rims would lie outside the beads; their
+        # interiors give the level (17 beads of 5.8 px: false pixels 9.4 -> 7.0 %). Not on a
+        # tube, whose peaked cross-section has no plateau (its mask would narrow).
+        if small_radius > 0.5 * d - _SOFT_EDGE and _has_sharp_rims(signal, core):
+            level = np.maximum(level, _plateau_level(signal, core, d))
         core = ((signal - offset > 0.5 * (level - offset))
                 & ndimage.binary_dilation(core, disk(1)))
         if pol == "dark" and not _inpainted:
