@@ -22,8 +22,8 @@ import numpy as np
 from scipy import ndimage
 from skimage.filters import gaussian, threshold_otsu
 from skimage.measure import label
-from skimage.restoration import inpaint_biharmonic
 from skimage.morphology import dilation, disk, h_maxima, opening, reconstruction, white_tophat
+from skimage.restoration import inpaint_biharmonic
 
 __all__ = ["FilamentSegmentation", "filament_mask", "segment_filament"]
 
