@@ -59,24 +59,42 @@ def _angle_error(a, b):
 # the noise floor of classifying the rim pixels one by one (~4 % noise relative to the dark
 # amplitude: ~1.4 % of the area expected missed with an unbiased threshold; the worst frame
 # misses 13 px, 12 of them within 0.1 px of the rim). On 17 small beads (radius 2.9 px) the
-# beads saturate and the grey opening's disk hardly fits in a bead's plateau, so the level is
-# low and the half-level rim lies outside the bead: false up to 0.094 (seed 3: <= 0.061); an
-# unbiased plateau level gave <= 0.056 but lowered the dark coverage to 0.972 and narrowed a
-# Gaussian tube's mask below what test_piv_geometry expects. The README lists both.
+# level now comes from the bead interiors (the cleaning's disk does not fit their plateau),
+# which took the false pixels from <= 0.094 to <= 0.070 (median 0.036; seed 3: <= 0.052); the
+# rest is the 8 stuck tracers (<= 0.043 without them: their tails push the rims out, and on
+# beads this small they are not separable from the rims' noise) and the saturation of the
+# beads at 1. The README lists both.
 MIN_COVERED = {"dark": 0.975}
-MAX_FALSE = {"small_beads": 0.07}
+MAX_FALSE = {"small_beads": 0.06}
+
+
+def _coverage(seq, opts, k):
+    truth = _true_mask(seq.bead_centres[k], opts["bead_radius"], seq.frames.shape[2:])
+    mask = piv.filament_mask(seq.frames[k, 0], dilation_radius=0)
+    return (mask & truth).sum() / truth.sum(), (mask & ~truth).sum() / truth.sum()
 
 
 def test_segmentation_finds_every_bead(case):
     name, seq, opts = case
     for k in range(len(seq.frames)):
-        truth = _true_mask(seq.bead_centres[k], opts["bead_radius"], seq.frames.shape[2:])
-        mask = piv.filament_mask(seq.frames[k, 0], dilation_radius=0)
-        covered = (mask & truth).sum() / truth.sum()
-        false = (mask & ~truth).sum() / truth.sum()
+        covered, false = _coverage(seq, opts, k)
         print(f"\n[{name}] frame {k}: covered {covered:.3f}, false {false:.3f}")
         assert covered >= MIN_COVERED.get(name, 0.98)
         assert false <= MAX_FALSE.get(name, 0.05)
+
+
+@pytest.mark.slow
+def test_segmentation_over_seeds():
+    """Seeds 0-5, 4 frames each (the README's figures): the issue's bounds, except the two
+    cases above (measured: dark covered >= 0.978, small beads false <= 0.070)."""
+    for name in CASES:
+        covered, false = np.array([_coverage(seq, opts, k) for seed in range(6)
+                                   for seq, opts in [_sequence(name, seed)]
+                                   for k in range(len(seq.frames))]).T
+        print(f"\n[{name}] covered >= {covered.min():.3f} (median {np.median(covered):.3f}), "
+              f"false <= {false.max():.3f} (median {np.median(false):.3f})")
+        assert covered.min() >= {"dark": 0.975}.get(name, 0.98)
+        assert false.max() <= {"small_beads": 0.075}.get(name, 0.05)
 
 
 def test_polarity_is_detected(case):
