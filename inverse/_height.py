@@ -26,7 +26,7 @@ from scipy import stats as sps
 
 import jaxfil
 import piv
-from jaxfil._checks import host_checked
+from jaxfil._checks import host_checked_call
 
 from . import _lsq
 from ._data import field_data
@@ -80,14 +80,9 @@ def _height_residuals(theta, problem: HeightProblem):
     return r, {"ok": valid & jnp.all(jnp.isfinite(r)), "model": model}
 
 
+@host_checked_call  # a failure is an infinite or NaN chi-square, judged on the host: no
+# input-check callbacks in the program, so the persistent compilation cache stores it
 def _chi2_at(problem: HeightProblem, height):
-    # A failure is an infinite or NaN chi-square, judged on the host: no input-check callbacks
-    # in the program, so the persistent compilation cache stores it.
-    with host_checked():
-        return _chi2_traced(problem, height)
-
-
-def _chi2_traced(problem: HeightProblem, height):
     valid = jaxfil.drag_law_valid(problem.length, problem.radius, height)
     model = _rod_v(problem, jnp.where(valid, height, problem.length))
     r = problem.weight * (model - problem.values) / problem.sigma

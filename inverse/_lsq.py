@@ -24,7 +24,7 @@ import optax
 import optax.tree_utils as otu
 import optimistix as optx
 
-from jaxfil._checks import host_checked
+from jaxfil._checks import host_checked_call
 
 LOSSES = ("linear", "huber", "cauchy")
 METHODS = ("lm", "lbfgs", "adam")
@@ -131,26 +131,141 @@ def _finish(safe, theta, args):
 
 def lm_solve(fn, theta0, args, *, loss="linear", f_scale=1.0, rtol=1e-8, atol=1e-8,
              max_steps=100) -> SolverOutcome:
-    """Levenberg-Marquardt (``optimistix.LevenbergMarquardt``) with forward-mode Jacobians.
+    """Levenberg-Marquardt with forward-mode Jacobians, the model traced once.
 
     **Arguments:**
     - `fn`: ``fn(theta, args) -> (residuals (n,), aux)`` with ``aux["ok"]`` the inner-solve flags.
     - `theta0`: (p,) start.
     - `args`: pytree passed to ``fn``.
     - `loss`, `f_scale`: robust loss (``rho`` applied through :func:`robust_residuals`).
-    - `rtol`, `atol`: termination tolerances on the step and the residual change.
-    - `max_steps`: iteration limit.
+    - `rtol`, `atol`: termination tolerances on the step and the loss change (see below).
+    - `max_steps`: iteration limit (evaluations after the first, rejected trials included).
 
     **Returns:** a :class:`SolverOutcome`. A model that fails at ``theta0`` makes every residual
     :data:`FAILED_RESIDUAL` with zero Jacobian, so LM stays at ``theta0`` and reports code 3.
 
+    One ``lax.while_loop`` whose body evaluates the residuals and their forward-mode Jacobian
+    (one ``jax.jacfwd`` pass, primal included) at the trial point, accepts or rejects it by the
+    gain ratio and proposes the next step from the damped normal equations
+    ``(J^T J + lambda diag(J^T J)) d = -J^T g`` (Marquardt's scaling: invariant to the units of
+    the coordinates), solved as the equivalent augmented least-squares problem. The damping
+    follows Nielsen (1999): ``lambda *= max(1/3, 1 - (2 rho - 1)^3)`` after an accepted step,
+    ``lambda *= nu, nu *= 2`` after a rejected one. It stops after a trial step with
+    ``max |d| / (atol + rtol |theta|) < 1`` and ``|loss change| < atol + rtol * loss``.
+    The model appears once in the compiled program and the residuals, Jacobian and aux at the
+    end are those of the last accepted evaluation; ``optimistix.LevenbergMarquardt``
+    (:func:`lm_solve_reference`, the same problem solved by the library, kept as the reference
+    the tests compare with) traces it twice (its step and the final Jacobian), which doubled the
+    compilation time of every fit.
+
     The model is traced inside :func:`jaxfil._checks.host_checked` (see the module docstring).
+
+    .. cite::
+        Madsen, Nielsen & Tingleff, *Methods for non-linear least squares problems*, 2nd ed.
+        (IMM, DTU, 2004), algorithm 3.16.
     """
-    with host_checked():
-        return _lm_solve(fn, theta0, args, loss, f_scale, rtol, atol, max_steps)
+    return _lm_solve(fn, theta0, args, loss, f_scale, rtol, atol, max_steps)
 
 
+class _LMState(eqx.Module):
+    theta: jax.Array  # last accepted point
+    residuals: jax.Array  # raw normalised residuals there
+    jacobian: jax.Array  # their Jacobian
+    robust: jax.Array  # robust residuals g there
+    robust_jacobian: jax.Array
+    aux: dict
+    cost: jax.Array  # 0.5 |g|^2
+    trial: jax.Array  # the point evaluated next
+    damping: jax.Array  # lambda
+    growth: jax.Array  # nu
+    step: jax.Array  # iterations taken
+    done: jax.Array
+    stuck: jax.Array  # the damping overflowed: no step reduces the loss
+
+
+@host_checked_call
 def _lm_solve(fn, theta0, args, loss, f_scale, rtol, atol, max_steps):
+    safe = guarded(fn)
+    theta0 = jnp.asarray(theta0, dtype=float)
+
+    def evaluate(theta):
+        def both(th):
+            r, aux = safe(th, args)
+            g = robust_residuals(r, loss, f_scale)
+            return (g, r), (g, r, aux)
+
+        (jg, jr), (g, r, aux) = jax.jacfwd(both, has_aux=True)(theta)
+        return g, jg, r, jr, aux
+
+    def propose(theta, g, jac, damping):
+        # (J^T J + lambda D) d = -J^T g as min |[J; sqrt(lambda D)] d + [g; 0]|: no squared
+        # condition number. D = diag(J^T J), floored so that a zero column (a failed model, a
+        # parameter the data do not touch) gives a zero step rather than a singular system.
+        scale = jnp.sum(jac**2, axis=0)
+        scale = jnp.maximum(scale, 1e-12 * jnp.max(scale) + 1e-300)
+        a = jnp.concatenate([jac, jnp.diag(jnp.sqrt(damping * scale))])
+        b = jnp.concatenate([-g, jnp.zeros_like(theta)])
+        d = jnp.linalg.lstsq(a, b)[0]
+        return d
+
+    g0, jg0, r0, jr0, aux0 = jax.eval_shape(evaluate, theta0)
+    zeros = lambda s: jnp.zeros(s.shape, s.dtype)  # noqa: E731
+    init = _LMState(theta0, zeros(r0), zeros(jr0), zeros(g0), zeros(jg0),
+                    jax.tree_util.tree_map(zeros, aux0), jnp.asarray(jnp.inf), theta0,
+                    jnp.asarray(0.0), jnp.asarray(2.0), jnp.asarray(0), jnp.asarray(False),
+                    jnp.asarray(False))
+
+    def body(s: _LMState):
+        g, jg, r, jr, aux = evaluate(s.trial)
+        cost = 0.5 * jnp.sum(g**2)
+        first = s.step == 0
+        d_old = s.trial - s.theta
+        # Gain ratio: actual over predicted (by the linear model at the accepted point) decrease.
+        linear = s.robust + s.robust_jacobian @ d_old
+        predicted = 0.5 * (jnp.sum(s.robust**2) - jnp.sum(linear**2))
+        ratio = (s.cost - cost) / jnp.where(predicted > 0, predicted, jnp.inf)
+        accept = first | (jnp.isfinite(cost) & (cost < s.cost) & (ratio > 1e-4))
+        pick = lambda new, old: jnp.where(accept, new, old)  # noqa: E731
+        theta = pick(s.trial, s.theta)
+        g, jg = pick(g, s.robust), pick(jg, s.robust_jacobian)
+        r, jr = pick(r, s.residuals), pick(jr, s.jacobian)
+        aux = jax.tree_util.tree_map(pick, aux, s.aux)
+        new_cost = pick(cost, s.cost)
+        shrink = jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * ratio - 1.0)**3)
+        damping = jnp.where(first, 1e-3, s.damping * jnp.where(accept, shrink, s.growth))
+        growth = jnp.where(accept, 2.0, 2.0 * s.growth)
+        small_step = jnp.max(jnp.abs(d_old) / (atol + rtol * jnp.abs(theta))) < 1.0
+        small_change = jnp.abs(s.cost - cost) < atol + rtol * cost
+        # Judged on the trial whether or not it was accepted: at the optimum a tiny step may
+        # raise the loss by round-off, which is convergence, not a reason to raise the damping.
+        converged = ~first & small_step & small_change
+        d = propose(theta, g, jg, damping)
+        # Nothing left to do: a zero gradient (the optimum, or a failed model with zero Jacobian).
+        flat = jnp.all(jg.T @ g == 0.0)
+        stuck = ~jnp.isfinite(damping) | (damping > 1e16)
+        return _LMState(theta, r, jr, g, jg, aux, new_cost, theta + d, damping, growth,
+                        s.step + 1, converged | flat | stuck, stuck & ~converged & ~flat)
+
+    def going(s: _LMState):
+        return ~s.done & (s.step <= max_steps)
+
+    s = jax.lax.while_loop(going, body, init)
+    ok = jnp.all(s.aux["ok"])
+    converged = s.done & ~s.stuck
+    success = converged & ok
+    code = jnp.where(~ok, 3, jnp.where(success, 0, jnp.where(s.stuck, 2, 1)))
+    return SolverOutcome(s.theta, s.residuals, s.jacobian, s.aux, success, s.step - 1, code)
+
+
+def lm_solve_reference(fn, theta0, args, *, loss="linear", f_scale=1.0, rtol=1e-8, atol=1e-8,
+                       max_steps=100) -> SolverOutcome:
+    """:func:`lm_solve` done by ``optimistix.LevenbergMarquardt`` (the earlier implementation;
+    the tests compare the two): same arguments and outcome."""
+    return _lm_solve_optimistix(fn, theta0, args, loss, f_scale, rtol, atol, max_steps)
+
+
+@host_checked_call
+def _lm_solve_optimistix(fn, theta0, args, loss, f_scale, rtol, atol, max_steps):
     safe = guarded(fn)
 
     def robust(theta):
@@ -203,11 +318,10 @@ def scalar_solve(fn, theta0, args, *, method="lbfgs", loss="linear", f_scale=1.0
     **Returns:** a :class:`SolverOutcome`. The model is traced inside
     :func:`jaxfil._checks.host_checked` (see the module docstring).
     """
-    with host_checked():
-        return _scalar_solve(fn, theta0, args, method, loss, f_scale, tol, max_steps,
-                             learning_rate)
+    return _scalar_solve(fn, theta0, args, method, loss, f_scale, tol, max_steps, learning_rate)
 
 
+@host_checked_call
 def _scalar_solve(fn, theta0, args, method, loss, f_scale, tol, max_steps, learning_rate):
     safe = guarded(fn)
 

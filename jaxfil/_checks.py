@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import contextlib
 import contextvars
+import functools
 
 import equinox as eqx
 import jax
@@ -52,6 +53,38 @@ def host_checked(skip: bool = True):
         yield
     finally:
         _SKIP_TRACED_CHECKS.reset(token)
+
+
+def host_checked_call(fn):
+    """``fn`` traced inside :func:`host_checked` (a decorator): for optimisers and scans that turn
+    every failure into a status flag of their own."""
+
+    @functools.wraps(fn)
+    def wrapped(*args, **kwargs):
+        with host_checked():
+            return fn(*args, **kwargs)
+
+    return wrapped
+
+
+def jit_host_checked(fn, *, default: bool = True):
+    """``eqx.filter_jit`` of ``fn`` traced inside ``host_checked(checked_on_host)``.
+
+    The compiled function takes one more keyword, ``checked_on_host`` (static, default
+    ``default``): ``True`` for an eager entry point that has checked its inputs on the host (the
+    program holds no ``eqx.error_if`` callback and the persistent compilation cache can store
+    it), ``False`` to keep the traced checks. Being static, the two modes are separate
+    compilations, so a user's own ``jit`` of the same function never reuses an unchecked trace.
+    """
+
+    @functools.wraps(fn)
+    def traced(*args, checked_on_host: bool = default, **kwargs):
+        with host_checked(checked_on_host):
+            return fn(*args, **kwargs)
+
+    # filter_jit binds arguments by the signature of `__wrapped__`, which lacks the keyword.
+    del traced.__wrapped__
+    return eqx.filter_jit(traced)
 
 
 def check(value, bad, message: str, error=ValueError):

@@ -13,13 +13,12 @@ The centre line lies in a plane z = const (always so for :class:`SteadyState`).
 
 from __future__ import annotations
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from ._checks import check, host_checked, is_traced
+from ._checks import check, is_traced, jit_host_checked
 from ._drag import drag_log_factors
 from ._kernels import planar_kernel_terms
 from ._quadrature import gauss_sources, map_tiles, point_force_sum, window_sum
@@ -276,12 +275,6 @@ def _velocity(state, points, viscosity, exact):
     return u.reshape(shape + (3,))
 
 
-@eqx.filter_jit
-def _velocity_checked_on_host(state, points, viscosity, exact):
-    with host_checked():
-        return _velocity(state, points, viscosity, exact)
-
-
 def rod_velocity(points: Float[Array, "... 3"], height, omega, radius, length
                  ) -> Float[Array, "... 3"]:
     """Flow around a straight rigid rod rotating about its midpoint parallel to the wall.
@@ -318,12 +311,6 @@ def _rod_inputs(points, height, radius, length):
     return c_perp, wall, flat, shape
 
 
-@eqx.filter_jit
-def _rod_checked_on_host(points, height, omega, radius, length):
-    with host_checked():
-        return _rod(points, height, omega, radius, length)
-
-
 def _rod(points, height, omega, radius, length):
     c_perp, wall, flat, shape = _rod_inputs(points, height, radius, length)
     z = jnp.where(wall, height, 0.0)
@@ -334,3 +321,8 @@ def _rod(points, height, omega, radius, length):
     v = omega * jnp.array([[0.0, -0.5, 0.0], [0.0, 0.5, 0.0]]) * length
     u = filament_flow(flat, ends, f, v, radius, 1.0 / (8.0 * jnp.pi), wall)
     return u.reshape(shape + (3,))
+
+
+# The eager entry points' compiled programs: inputs checked on the host, no callbacks inside.
+_velocity_checked_on_host = jit_host_checked(_velocity)
+_rod_checked_on_host = jit_host_checked(_rod)

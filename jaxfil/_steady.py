@@ -21,7 +21,12 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float
 
-from ._checks import check_steady_state_inputs, host_checked, is_traced, traced_checks_skipped
+from ._checks import (
+    check_steady_state_inputs,
+    is_traced,
+    jit_host_checked,
+    traced_checks_skipped,
+)
 from ._drag import drag_coefficients
 from ._filament import (
     Filament,
@@ -253,23 +258,11 @@ def _usable_linear_guess(n, cm, omega):
     return linear, jnp.all(jnp.isfinite(linear)) & (jnp.max(jnp.abs(linear[:n])) < 1.4)
 
 
-@eqx.filter_jit
-def _solve(fil: Filament, field, frequency, height, viscosity, drag, q0, rtol, atol, max_steps,
-           q0_groups=None, checked_on_host: bool = False):
+def _solve_traced(fil: Filament, field, frequency, height, viscosity, drag, q0, rtol, atol,
+                  max_steps, q0_groups=None):
     """The steady state from ``q0`` (default: the small-deflection shape). With ``q0_groups`` =
     (cm, omega tau) that ``q0`` was solved at, the change of the small-deflection shape between
-    those and the new groups is added to it (continuation; ~1 Newton step fewer).
-
-    ``checked_on_host`` (static, so a separate compilation): the caller has checked the inputs,
-    the program is traced without ``eqx.error_if`` callbacks and the persistent compilation cache
-    can store it."""
-    with host_checked(checked_on_host):
-        return _solve_traced(fil, field, frequency, height, viscosity, drag, q0, rtol, atol,
-                             max_steps, q0_groups)
-
-
-def _solve_traced(fil: Filament, field, frequency, height, viscosity, drag, q0, rtol, atol,
-                  max_steps, q0_groups):
+    those and the new groups is added to it (continuation; ~1 Newton step fewer)."""
     n = fil.n_segments
     sc = model_scales(fil, field, height, viscosity, drag)
     omega = 2.0 * jnp.pi * jnp.asarray(frequency, dtype=float)
@@ -326,6 +319,12 @@ def _solve_traced(fil: Filament, field, frequency, height, viscosity, drag, q0, 
         radius=fil.radius, length=fil.length, viscosity=jnp.asarray(viscosity, dtype=float),
         field=jnp.asarray(field, dtype=float), zeta_par=sc.zeta_par, zeta_perp=sc.zeta_perp,
         step_out_estimate=f_c, n_steps=n_steps.astype(int), residual=residual)
+
+
+# ``checked_on_host`` (static, so a separate compilation): the caller has checked the inputs, the
+# program is traced without ``eqx.error_if`` callbacks and the persistent compilation cache can
+# store it.
+_solve = jit_host_checked(_solve_traced, default=False)
 
 
 def _check_configuration(fil, height, viscosity, drag):
