@@ -2,7 +2,7 @@
 two-condition joint fits, a fit with phase-lag and shape data.
 
     python benchmarks/inverse.py [--n-segments 80] [--grid 37] [--repeat 5]
-                                 [--only two-condition|phase-shape]
+                                 [--only speed|two-condition|design|phase-shape|relaxation]
 
 Synthetic data from the forward model (the paper's filament 0: L = 72.4 um, a = 2.13 um,
 A = 2.7e-21 J m, M = 3.3e-8 A m, mu0 H = 3.44 mT, eta = 1e-3 Pa s) on a ``--grid`` x ``--grid``
@@ -28,6 +28,12 @@ averaged field over +-L in the filament's plane, 0.3 % Gaussian noise:
 - one condition (filament 0, 3.44 mT, 3 Hz) with its phase lag measured to 1 degree and its
   co-rotating centre line (25 points, 50 nm noise per coordinate) as data (``phase_lags=``,
   ``shapes=``): first call and warm call, SE(A)/A and SE(M)/M.
+
+``--only speed`` runs just the one-fit and three-frequency fits (no loss/gradient part): the
+side-by-side old-vs-new comparison runs it from two worktrees, interleaved. Every first call is
+split into compilation (JAX's own trace, lowering and XLA compile durations, from
+``jax.monitoring``) and the rest (running, host work); the machine's load (``os.getloadavg``) is
+printed with it.
 
 Wall-clock times on this machine (named in the output), medians over ``--repeat`` calls where
 warm; no assertions. Other processes on a shared machine inflate the absolute times.
@@ -78,6 +84,32 @@ def synthetic(n_segments, grid, frequency, seed):
                            stderr=np.full((2,) + gx.shape, sigma), unit="m")
 
 
+_COMPILE_EVENTS = ("/jax/core/compile/jaxpr_trace_duration",
+                   "/jax/core/compile/jaxpr_to_mlir_module_duration",
+                   "/jax/core/compile/backend_compile_duration")
+_compile_seconds = [0.0, 0]
+
+
+def _on_duration(event, duration, **_):
+    if event in _COMPILE_EVENTS:
+        _compile_seconds[0] += duration
+        _compile_seconds[1] += event == _COMPILE_EVENTS[-1]
+
+
+jax.monitoring.register_event_duration_secs_listener(_on_duration)
+
+
+def timed_split(fn, *args):
+    """(total s, of it compilation s, number of XLA compilations, output) of one call."""
+    before = tuple(_compile_seconds)
+    t, out = timed(fn, *args)
+    return t, _compile_seconds[0] - before[0], _compile_seconds[1] - before[1], out
+
+
+def load():
+    return "load {:.1f} {:.1f} {:.1f}".format(*os.getloadavg())
+
+
 def timed(fn, *args):
     t = time.perf_counter()
     out = fn(*args)
@@ -94,7 +126,7 @@ def main():
     parser.add_argument("--n-segments", type=int, default=80)
     parser.add_argument("--grid", type=int, default=37)
     parser.add_argument("--repeat", type=int, default=5)
-    parser.add_argument("--only", choices=("two-condition", "design", "phase-shape",
+    parser.add_argument("--only", choices=("speed", "two-condition", "design", "phase-shape",
                                            "relaxation"),
                         default=None, help="run only this part")
     args = parser.parse_args()
@@ -115,15 +147,17 @@ def main():
         return relaxation(n, report)
     start = jaxfil.Filament(L, RADIUS, 0.7 * BENDING, 1.3 * MAGNETIZATION, n_segments=n)
 
-    print("one joint fit at 3 Hz (h = 11.6 um)")
+    print(f"one joint fit at 3 Hz (h = 11.6 um), {load()}")
     data = [synthetic(n, grid, 3.0, seed) for seed in (0, 1)]
-    t_first, res = timed(lambda: inverse.fit([data[0]], start, FIELD, [3.0], VISCOSITY,
-                                             free=FREE))
+    t_first, t_compile, n_compiled, res = timed_split(
+        lambda: inverse.fit([data[0]], start, FIELD, [3.0], VISCOSITY, free=FREE))
     report("first call (rod height fit + compile + fit)", t_first,
            note=f"{res.n_steps} LM steps, converged={res.converged}")
+    report("  of which compilation (trace + lower + XLA)", t_compile,
+           note=f"{n_compiled} programs; the rest {t_first - t_compile:.3g} s")
     t_warm, res = timed(lambda: inverse.fit([data[1]], start, FIELD, [3.0], VISCOSITY,
                                             free=FREE))
-    report("warm call (new noise, compiled)", t_warm, note=f"{res.n_steps} LM steps")
+    report("warm call (new noise, compiled)", t_warm, note=f"{res.n_steps} LM steps, {load()}")
     report("time per LM step, warm", t_warm / max(res.n_steps, 1))
     for name in FREE:
         est = np.ravel(res.params[name])[0]
@@ -132,6 +166,19 @@ def main():
                  "magnetization": MAGNETIZATION}[name]
         print(f"    {name:<18s} {est:.4g} +- {se:.2g} (truth {truth:.4g})")
 
+    if args.only != "speed":
+        loss_and_gradient(res, args, report)
+    three_frequencies(n, grid, start, args, report)
+    if args.only == "speed":
+        return
+    two_conditions(n, grid, report)
+    design_candidates(n, grid, report)
+    phase_and_shape(n, grid, report)
+    relaxation(n, report)
+
+
+def loss_and_gradient(res, args, report):
+    """Loss, reverse-mode gradient and forward-mode Jacobian of a fit's problem, warm."""
     print("loss, gradient and Jacobian of the same problem (warm)")
     ctx = res.context
     problem, model = ctx["problem"], ctx["model"]
@@ -151,7 +198,11 @@ def main():
     report(f"jax.jacfwd of the {problem.mask.size} residuals, 3 columns", t_jac,
            note=f"ratio {t_jac / t_loss:.2f} x loss")
 
-    print("three-frequency joint fit (1, 3, 5 Hz): vmapped model vs Python loop over frequencies")
+
+def three_frequencies(n, grid, start, args, report):
+    """The three-frequency fit, vmapped model against a Python loop over the fields."""
+    print(f"three-frequency joint fit (1, 3, 5 Hz): vmapped model vs Python loop over "
+          f"frequencies, {load()}")
     fields = [[synthetic(n, grid, f, seed) for f in HEIGHTS] for seed in (2, 3)]
     freqs = list(HEIGHTS)
     times = {}
@@ -162,28 +213,29 @@ def main():
             return inverse.fit(fields[k], start, FIELD, freqs, VISCOSITY, free=FREE,
                                vectorize=vectorize)
 
-        t0, r0 = timed(run, 0)
+        t0, c0, k0, r0 = timed_split(run, 0)
         t1, r1 = timed(run, 1)
-        # one residual + Jacobian evaluation (the cost of an LM step), same point for both
-        c = r1.context
-        jac = jax.jit(jax.jacfwd(lambda t, c=c: _fit.joint_residuals(t, (c["problem"],
-                                                                          c["model"]))[0]))
-        point = jnp.asarray(c["theta"])
-        timed(jac, point)
-        t_jac = median_time(jac, point, repeat=args.repeat)
+        t_jac = np.nan
+        if args.only != "speed":  # (its compilation costs as much as a fit's)
+            # one residual + Jacobian evaluation (the cost of an LM step), same point for both
+            c = r1.context
+            jac = jax.jit(jax.jacfwd(lambda t, c=c: _fit.joint_residuals(
+                t, (c["problem"], c["model"]))[0]))
+            point = jnp.asarray(c["theta"])
+            timed(jac, point)
+            t_jac = median_time(jac, point, repeat=args.repeat)
+            report(f"{label}: one Jacobian of the residuals (one LM step)", t_jac)
         times[label] = (t0, t1, t_jac)
-        report(f"{label}: one Jacobian of the residuals (one LM step)", t_jac)
         report(f"{label}: first call (compile + fit)", t0, note=f"{r0.n_steps} steps")
+        report(f"{label}:   of which compilation", c0,
+               note=f"{k0} programs; the rest {t0 - c0:.3g} s")
         report(f"{label}: warm call", t1, note=f"{r1.n_steps} steps, "
                f"{t1 / max(r1.n_steps, 1):.3g} s/step")
     report("warm ratio loop / vmapped (whole fits)", times["loop"][1] / times["vmapped"][1],
            unit="", note="step counts may differ: round-off changes the LM path")
     report("first-call ratio loop / vmapped", times["loop"][0] / times["vmapped"][0], unit="")
-    report("Jacobian ratio loop / vmapped", times["loop"][2] / times["vmapped"][2], unit="")
-    two_conditions(n, grid, report)
-    design_candidates(n, grid, report)
-    phase_and_shape(n, grid, report)
-    relaxation(n, report)
+    if args.only != "speed":
+        report("Jacobian ratio loop / vmapped", times["loop"][2] / times["vmapped"][2], unit="")
 
 
 def condition(fil, field, frequency, height, grid, seed):

@@ -28,6 +28,7 @@ from scipy import stats as sps
 
 import jaxfil
 import piv
+from jaxfil._steady import differentiable_at
 
 from . import _lsq
 from ._covariance import (
@@ -77,7 +78,8 @@ class JointModel(eqx.Module):
     - `depth_order`: Gauss-Hermite order of the depth-of-correlation average (0: none).
     - `window_order`: Gauss-Legendre nodes per side of the in-plane window average (0: none,
       the model is sampled at the data points).
-    - `vectorize`: vmap the model over the fields (True) or loop over them in Python (False).
+    - `vectorize`: vmap the model over the fields (True) or evaluate them one after another
+      (False: ``lax.map``, the model traced once).
     """
 
     n_segments: tuple = eqx.field(static=True)
@@ -200,11 +202,11 @@ def _field_velocity(h, angle, centre, frequency, points, focal, window, length, 
     valid = jaxfil.drag_law_valid(length, radius, h)
     # Outside the drag law's range (never for h > a in practice): a safe stand-in, flagged not ok.
     h_safe = jnp.where(valid, h, length)
-    # A failed Newton solve returns a non-finite root, and the implicit-function-theorem
-    # derivative of a non-finite root raises inside lineax even with throw=False. So first solve
-    # without derivatives to learn whether the state exists; where it does not, the differentiated
-    # solve is done for a harmless stand-in configuration (cm = 10, far below step-out; always
-    # solvable, its result discarded), so that no derivative ever meets a failed solve.
+    # Solve once without derivatives to learn whether the state exists, then attach the
+    # implicit-function-theorem derivative at that root (jaxfil._steady.differentiable_at: no
+    # second Newton solve in the program or at run time). Where the state does not exist the
+    # derivative is taken for a harmless stand-in configuration (cm = 10, far below step-out;
+    # its result discarded), so that no derivative (forward or reverse) meets a failed solve.
     sg = jax.lax.stop_gradient
     check = jaxfil.steady_state(
         jaxfil.Filament(length, radius, sg(a_mod), sg(m_mag), n_segments=n_segments),
@@ -217,8 +219,8 @@ def _field_velocity(h, angle, centre, frequency, points, focal, window, length, 
     pick = lambda x, fallback: jnp.where(ok, x, fallback)  # noqa: E731
     fil = jaxfil.Filament(length, radius, pick(a_mod, a_fb), pick(m_mag, m_fb),
                           n_segments=n_segments)
-    state = jaxfil.steady_state(fil, pick(field, field_fb), pick(frequency, f_fb),
-                                pick(h_safe, length), pick(eta, eta_fb), throw=False)
+    state = differentiable_at(check, fil, pick(field, field_fb), pick(frequency, f_fb),
+                              pick(h_safe, length), pick(eta, eta_fb))
     ok = ok & state.converged
     sample, w_window = window_points(points, window, model.window_order)
     n_pts, n_win = sample.shape[0], sample.shape[1]
@@ -260,7 +262,8 @@ def model_outputs(values, problem: JointProblem, model: JointModel):
     (K,) phase lags (rad).
 
     Fields are grouped by their filament's ``n_segments`` (a static shape): each group is one
-    vmapped evaluation (or a Python loop without ``model.vectorize``)."""
+    vmapped evaluation (``lax.map`` without ``model.vectorize``; a lone field is called
+    directly)."""
     return _model_evaluate(values, problem, model)[:3]
 
 
@@ -277,12 +280,18 @@ def _model_evaluate(values, problem: JointProblem, model: JointModel):
             return _field_velocity(hk, ak, ck, fk, pk, zk, wk, lk, rk, amk, mmk, bk, eta,
                                    problem, model, n_seg, shape=(spk, ssk, smk))
 
-        if model.vectorize:
-            sel = np.asarray(idx)
-            outs.append(jax.vmap(one)(*(x[sel] for x in per_field)))
+        sel = np.asarray(idx)
+        group = tuple(x[sel] for x in per_field)
+        if len(idx) == 1:
+            # One field: called directly. Under vmap (even of size 1) the flow's lax.cond and
+            # skipped tiles become selects that compute every branch.
+            outs.append(tuple(o[None] for o in one(*(x[0] for x in group))))
+        elif model.vectorize:
+            outs.append(jax.vmap(one)(*group))
         else:
-            res = [one(*(x[i] for x in per_field)) for i in idx]
-            outs.append(tuple(jnp.stack([r[j] for r in res]) for j in range(len(res[0]))))
+            # One field after another, the model traced once (a Python loop traced and
+            # compiled it once per field).
+            outs.append(jax.lax.map(lambda xs: one(*xs), group))
         order += list(idx)
     back = np.argsort(np.asarray(order))
     return tuple(jnp.concatenate([o[j] for o in outs])[back] for j in range(len(outs[0])))
@@ -789,7 +798,8 @@ def fit(avgs, fil, field=3.44e-3, frequencies=(1.0,), viscosity=1e-3, *, free=DE
     - `confidence`: level of the intervals.
     - `profile`: a parameter component (e.g. ``"magnetization"``, ``"height[0]"``) whose profile
       likelihood to compute, or a dict of :func:`profile_likelihood` arguments with ``name``.
-    - `vectorize`: vmap the model over the fields (True) or loop over them (False).
+    - `vectorize`: vmap the model over the fields (True) or evaluate them one after another
+      (False, ``lax.map``: the model traced once).
     - `height_lines`: lines x / L used by the initial height fits.
     - `identifiability_threshold`: sd along a Fisher eigen-direction above which it is reported
       as not determined (in the dimensionless fit coordinates).

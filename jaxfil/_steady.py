@@ -201,9 +201,27 @@ def _root_jvp(rtol, atol, max_steps, primals, tangents):
     q0, args = primals
     _, d_args = tangents
     q, k, done = _root(q0, args, rtol, atol, max_steps)
+    return (q, k, done), (_implicit_tangent(q, args, d_args), jnp.zeros_like(k),
+                          jnp.zeros_like(done))
+
+
+def _implicit_tangent(q, args, d_args):
+    """dq = -(dR/dq)^-1 (dR/dargs . d_args) at a root q of R = :func:`_residual`."""
     d_residual = jax.jvp(lambda a: _residual(q, a), (args,), (d_args,))[1]
-    dq = -jnp.linalg.solve(_jacobian(q, args), d_residual)
-    return (q, k, done), (dq, jnp.zeros_like(k), jnp.zeros_like(done))
+    return -jnp.linalg.solve(_jacobian(q, args), d_residual)
+
+
+@jax.custom_jvp
+def _at_root(q, args):
+    """``q``, a root of :func:`_residual` found without derivatives, differentiable in ``args``
+    by the implicit function theorem (``q`` itself gets no tangent)."""
+    return q
+
+
+@_at_root.defjvp
+def _at_root_jvp(primals, tangents):
+    q, args = primals
+    return q, _implicit_tangent(q, args, tangents[1])
 
 
 def _small_deflection_guess(n, cm, omega):
@@ -259,32 +277,39 @@ def _usable_linear_guess(n, cm, omega):
 
 
 def _solve_traced(fil: Filament, field, frequency, height, viscosity, drag, q0, rtol, atol,
-                  max_steps, q0_groups=None):
+                  max_steps, q0_groups=None, root=None):
     """The steady state from ``q0`` (default: the small-deflection shape). With ``q0_groups`` =
     (cm, omega tau) that ``q0`` was solved at, the change of the small-deflection shape between
-    those and the new groups is added to it (continuation; ~1 Newton step fewer)."""
+    those and the new groups is added to it (continuation; ~1 Newton step fewer). With ``root``
+    (the coordinates of a state already solved at these parameters) no Newton iteration: the
+    state at ``root``, differentiable by the implicit function theorem."""
     n = fil.n_segments
     sc = model_scales(fil, field, height, viscosity, drag)
     omega = 2.0 * jnp.pi * jnp.asarray(frequency, dtype=float)
     omega_nd = omega * sc.time
     f_c = rigid_step_out_frequency(fil, field, sc.zeta_perp)
     args = (sc.cm, omega_nd, sc.ratio)
-    if q0 is None:
-        # The small-deflection shape (4 Newton steps instead of 5-6 for the paper's filament at
-        # 3-5 Hz); where linear theory is far off (large angles, cm <= 0) a straight rod at the
-        # rigid-rod phase lag sin(phi) = f / f_c, capped below step-out.
-        sin_phi = jnp.clip(jnp.asarray(frequency, dtype=float) / f_c, -0.9, 0.9)
-        straight = _straight_guess(n, -jnp.arcsin(sin_phi))
-        linear, usable = _usable_linear_guess(n, sc.cm, omega_nd)
-        q0 = jnp.where(usable, linear, straight)
-    elif q0_groups is not None:
-        linear, usable = _usable_linear_guess(n, sc.cm, omega_nd)
-        linear_before, usable_before = _usable_linear_guess(n, *q0_groups)
-        q0 = jnp.where(usable & usable_before, q0 + linear - linear_before, q0)
-    q0 = jax.lax.stop_gradient(q0)
-    # Round-off in the Newton update grows like N^2 (the bending stiffness in angle coordinates);
-    # keep the step tolerance above it. Convergence is still judged by the residual below.
-    q, n_steps, step_met = _root(q0, args, rtol, atol * max(1.0, (n / 80) ** 2), max_steps)
+    if root is not None:
+        q = _at_root(jax.lax.stop_gradient(root), args)
+        n_steps, step_met = jnp.asarray(0.0), jnp.asarray(1.0)
+    else:
+        if q0 is None:
+            # The small-deflection shape (4 Newton steps instead of 5-6 for the paper's filament
+            # at 3-5 Hz); where linear theory is far off (large angles, cm <= 0) a straight rod at
+            # the rigid-rod phase lag sin(phi) = f / f_c, capped below step-out.
+            sin_phi = jnp.clip(jnp.asarray(frequency, dtype=float) / f_c, -0.9, 0.9)
+            straight = _straight_guess(n, -jnp.arcsin(sin_phi))
+            linear, usable = _usable_linear_guess(n, sc.cm, omega_nd)
+            q0 = jnp.where(usable, linear, straight)
+        elif q0_groups is not None:
+            linear, usable = _usable_linear_guess(n, sc.cm, omega_nd)
+            linear_before, usable_before = _usable_linear_guess(n, *q0_groups)
+            q0 = jnp.where(usable & usable_before, q0 + linear - linear_before, q0)
+        q0 = jax.lax.stop_gradient(q0)
+        # Round-off in the Newton update grows like N^2 (the bending stiffness in angle
+        # coordinates); keep the step tolerance above it. Convergence is still judged by the
+        # residual below.
+        q, n_steps, step_met = _root(q0, args, rtol, atol * max(1.0, (n / 80) ** 2), max_steps)
     ds = 1.0 / n
     res = _residual(q, args)
     scale = 1.0 + jnp.abs(sc.cm) + jnp.abs(omega_nd)
@@ -325,6 +350,25 @@ def _solve_traced(fil: Filament, field, frequency, height, viscosity, drag, q0, 
 # program is traced without ``eqx.error_if`` callbacks and the persistent compilation cache can
 # store it.
 _solve = jit_host_checked(_solve_traced, default=False)
+
+
+def differentiable_at(state: SteadyState, fil: Filament, field, frequency, height, viscosity,
+                      drag=None) -> SteadyState:
+    """``state``, solved without derivatives (e.g. under ``stop_gradient``) at exactly these
+    parameters, made differentiable in them without solving again: the same values, the
+    implicit-function-theorem tangent of :func:`steady_state` (one linear solve per tangent).
+
+    For callers inside ``jit`` that solve once to learn whether the state exists and only then
+    differentiate (:mod:`inverse._fit`). A state that did not converge is replaced by a straight
+    rod (finite, its result meant to be discarded) so that no derivative meets a NaN.
+    """
+    n = fil.n_segments
+    q = _guess_from_state(state, n)
+    usable = jnp.all(jnp.isfinite(q)) & state.converged
+    q = jnp.where(usable, q, _straight_guess(n, 0.0))
+    return _solve_traced(fil, jnp.asarray(field, dtype=float), jnp.asarray(frequency, dtype=float),
+                         jnp.asarray(height, dtype=float), jnp.asarray(viscosity, dtype=float),
+                         drag, None, 0.0, 0.0, 0, root=q)
 
 
 def _check_configuration(fil, height, viscosity, drag):
