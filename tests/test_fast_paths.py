@@ -5,7 +5,8 @@
   analytic model and on a small joint fit;
 - :func:`jaxfil._steady.differentiable_at` (the implicit derivative attached to a state solved
   without derivatives) against :func:`jaxfil.steady_state`'s own derivative and finite differences;
-- :func:`jaxfil._checks.jit_host_checked`: the static ``checked_on_host`` switch.
+- :func:`jaxfil._checks.jit_host_checked`: the static ``checked_on_host`` switch;
+- the joint model evaluated field after field (``lax.map``) against the vmapped evaluation.
 """
 
 import jax
@@ -142,3 +143,25 @@ def test_jit_host_checked_switches_the_traced_checks():
     with pytest.raises(Exception, match="x must be positive"):
         jax.block_until_ready(compiled(jnp.asarray(-1.0)))
     np.testing.assert_allclose(compiled(jnp.asarray(2.0)), 2.0)
+
+
+def test_fields_one_after_another_match_the_vmapped_fields():
+    # vectorize=False evaluates the fields by lax.map (the model traced once); same residuals as
+    # the vmapped evaluation. Two fields at 1 and 3 Hz, N = 16, 5 x 5 points each, primal only.
+    import piv
+    from inverse import _fit
+
+    fil = jaxfil.Filament(L, RADIUS, 2.7e-21, 3.3e-8, n_segments=16)
+    xs = np.linspace(-L, L, 5)
+    gx, gy = np.meshgrid(xs, xs)
+    avg = piv.VectorField(x=gx, y=gy, u=np.zeros_like(gx), v=1e-6 * np.ones_like(gx),
+                          stderr=np.full((2,) + gx.shape, 1e-7), unit="m")
+    residuals = {}
+    for vectorize in (True, False):
+        prep = _fit.prepare([avg, avg], fil, 3.44e-3, [1.0, 3.0], 1e-3,
+                            initial={"height": [3e-6, 11.6e-6]}, vectorize=vectorize)
+        residuals[vectorize] = jax.jit(lambda t, p=prep: _fit.joint_residuals(
+            t, (p.problem, p.model))[0])(prep.theta0)
+    assert np.all(np.isfinite(residuals[True]))
+    np.testing.assert_allclose(residuals[False], residuals[True], rtol=1e-12,
+                               atol=1e-12 * np.abs(residuals[True]).max())
