@@ -284,7 +284,7 @@ def _model_evaluate(values, problem: JointProblem, model: JointModel):
         group = tuple(x[sel] for x in per_field)
         if len(idx) == 1:
             # One field: called directly. Under vmap (even of size 1) the flow's lax.cond and
-            # skipped tiles become selects that compute every branch.
+            # skipped tiles can become selects that compute every branch.
             outs.append(tuple(o[None] for o in one(*(x[0] for x in group))))
         elif model.vectorize:
             outs.append(jax.vmap(one)(*group))
