@@ -13,7 +13,9 @@ from ._batch import BatchFit as BatchFit  # noqa: E402
 from ._batch import fit_batch as fit_batch  # noqa: E402
 from ._design import Candidate as Candidate  # noqa: E402
 from ._design import DesignResult as DesignResult  # noqa: E402
+from ._design import MeasuredNoise as MeasuredNoise  # noqa: E402
 from ._design import design as design  # noqa: E402
+from ._design import measured_noise as measured_noise  # noqa: E402
 from ._fit import COVARIANCE_METHODS as COVARIANCE_METHODS  # noqa: E402
 from ._fit import DEFAULT_FREE as DEFAULT_FREE  # noqa: E402
 from ._fit import PARAMETERS as PARAMETERS  # noqa: E402

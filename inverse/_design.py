@@ -12,8 +12,12 @@ The shape part is the normal displacement of the model's centre line (the nodes 
 :func:`piv.corotating_shape` samples the measured one) per parameter, over its standard error:
 the first-order change of the distance of a measured point to the model line.
 
-Noise of an averaged vector: the per-vector standard error of one frame over ``sqrt(frames)``,
-inflated for the correlation of neighbouring vectors (:func:`noise_inflation`). Parameters are
+Noise of an averaged vector: the per-vector standard error of one frame over ``sqrt(frames)``
+(given, a fraction of the tip speed, or measured from the frames of an average already taken,
+:func:`measured_noise`). Correlated neighbouring vectors: a correlation profile measured from
+frames enters as the sandwich covariance the fit itself reports
+(:func:`_correlated_flow_information`); overlapping PIV windows without a measured profile as a
+scalar variance inflation (:func:`noise_inflation`). Parameters are
 logarithms (``ln h`` per condition, ``ln A``, ``ln M``; offsets in rad and m), so a standard error
 is a relative one. Conditions are independent: the information on the shared (A, M) of a set of
 conditions is the sum of each condition's Schur complement (its own height eliminated), which is
@@ -34,7 +38,7 @@ import jaxfil
 import piv
 
 from . import _fit
-from ._covariance import correlation_range
+from ._covariance import FrameDeviations, check_frames, correlation_profile, correlation_range
 
 #: Parameters a design may treat as free (the others are held at the guess).
 DESIGN_FREE = ("height", "bending_modulus", "magnetization", "angle_offset", "centre_offset")
@@ -51,6 +55,109 @@ _RCOND = 1e-13
 
 
 @dataclasses.dataclass(frozen=True)
+class MeasuredNoise:
+    """The noise of one frame's vectors, measured from an average's per-frame stack
+    (:func:`measured_noise`), for :class:`Candidate` ``noise=``.
+
+    **Fields:**
+    - `frame_noise`: standard error of one frame's vector at a node (m/s): ``sqrt(F)`` times the
+      root-mean-square standard error of the averaged vectors, measured from the scatter of the
+      F frames about the average.
+    - `relative_noise`: `frame_noise` over the tip speed ``|2 pi f| L / 2`` of the measured
+      condition (NaN without `frequency` and `length`).
+    - `correlation`: ``(lags, rho)``: the pooled correlation of the frames' deviations against
+      node separation (lags in grid spacings).
+    - `n_frames`: F; `n_vectors`: components used.
+    """
+
+    frame_noise: float
+    relative_noise: float
+    correlation: tuple
+    n_frames: int
+    n_vectors: int
+
+    def averaged_stderr(self, frames: int | None = None) -> float:
+        """The root-mean-square SE of an averaged vector (m/s) of `frames` frames (default
+        the measured number), before the correlation's inflation."""
+        return self.frame_noise / math.sqrt(self.n_frames if frames is None else frames)
+
+
+def measured_noise(frames, avg=None, *, frequency=None, length=None, mask=None) -> MeasuredNoise:
+    """One frame's vector noise and its spatial correlation, measured from the per-frame stack of
+    a co-rotating average (``piv.corotating_average(..., per_frame=True)``, in metres).
+
+    At node i frame f contributes its mean ``m_fi`` with weight ``w_fi`` (its share of the
+    node's vectors); the averaged vector ``y_i = sum_f w_fi m_fi`` has the variance
+    ``n_i / (n_i - 1) sum_f w_fi^2 (m_fi - y_i)^2`` (n_i frames at the node), the frames being
+    independent. `frame_noise` is ``sqrt(F)`` times the root mean square of those SEs over the
+    used nodes and both components, so that ``frame_noise / sqrt(F)`` is the typical SE of an
+    averaged vector, as :class:`Candidate` models it; the correlation of neighbouring nodes is
+    :func:`inverse._covariance.correlation_profile` of the same deviations.
+
+    **Arguments:**
+    - `frames`: the per-frame stack (a :class:`piv.VectorField` of shape (F, ny, nx) with
+      ``count``).
+    - `avg`: optional averaged field on the same grid: nodes where its u or v is NaN (no
+      vector, or left out of the fit, e.g. :func:`jaxfil.app.exclude_near_filament`) are not
+      used.
+    - `frequency` (Hz), `length` (m): the measured condition, for `relative_noise`.
+    - `mask`: optional (ny, nx) bool, the nodes to use.
+
+    **Returns:** a :class:`MeasuredNoise`.
+    """
+    if not isinstance(frames, piv.VectorField) or np.ndim(frames.u) != 3:
+        raise ValueError("frames must be the per-frame stack of piv.corotating_average(..., "
+                         "per_frame=True): a piv.VectorField of shape (n_frames, ny, nx)")
+    grid = tuple(np.shape(frames.u)[1:])
+    if avg is not None:
+        check_frames(frames, avg, "frames")
+    elif frames.count is None or np.shape(frames.count) != np.shape(frames.u) or \
+            frames.unit != "m":
+        raise ValueError("frames needs per-frame counts and metres (piv.to_physical of "
+                         "piv.corotating_average(..., per_frame=True))")
+    count = np.asarray(frames.count, dtype=float).reshape(len(frames.count), -1)
+    m = np.stack([np.asarray(frames.u, dtype=float).reshape(count.shape),
+                  np.asarray(frames.v, dtype=float).reshape(count.shape)], axis=-1)
+    has = (count > 0)[..., None] & np.isfinite(m)
+    total = np.sum(np.where(has, count[..., None], 0.0), axis=0)  # (P, 2)
+    w = np.where(has, count[..., None] / np.where(total > 0, total, 1.0)[None], 0.0)
+    m = np.where(has, m, 0.0)
+    y = np.sum(w * m, axis=0)
+    dev = np.where(has, m - y[None], 0.0)
+    n_i = has.sum(axis=0)
+    use = n_i >= 2
+    if mask is not None:
+        mask = np.asarray(mask, dtype=bool)
+        if mask.shape != grid:
+            raise ValueError(f"mask must have the grid's shape {grid}, got {mask.shape}")
+        use &= mask.reshape(-1)[:, None]
+    if avg is not None:
+        use &= np.stack([np.isfinite(np.asarray(avg.u, float)).reshape(-1),
+                         np.isfinite(np.asarray(avg.v, float)).reshape(-1)], axis=-1)
+    if use.sum() < 2:
+        raise ValueError("measured_noise: fewer than 2 vector components with at least 2 frames "
+                         "each among the nodes used")
+    with np.errstate(invalid="ignore", divide="ignore"):
+        var = n_i / np.maximum(n_i - 1, 1) * np.sum(w**2 * dev**2, axis=0)
+    n_frames = int(np.sum(np.any(count > 0, axis=1)))
+    frame_noise = float(math.sqrt(n_frames * np.mean(var[use])))
+    relative = math.nan
+    if frequency is not None and length is not None:
+        tip = abs(2.0 * math.pi * float(frequency)) * float(length) / 2.0
+        if not (math.isfinite(tip) and tip > 0):
+            raise ValueError(f"frequency and length must give a positive tip speed, got "
+                             f"{frequency!r} Hz, {length!r} m")
+        relative = frame_noise / tip
+    x = np.asarray(frames.x, float)
+    yy = np.asarray(frames.y, float)
+    x, yy = (x[0], yy[0]) if x.ndim == 3 else (x, yy)
+    points = np.column_stack([x.ravel(), yy.ravel()])
+    lags, rho, _ = correlation_profile(FrameDeviations(np.where(use[None], w * dev, 0.0),
+                                                       points, n_frames))
+    return MeasuredNoise(frame_noise, relative, (lags, rho), n_frames, int(use.sum()))
+
+
+@dataclasses.dataclass(frozen=True)
 class Candidate:
     """One candidate measurement (a condition), SI units.
 
@@ -61,7 +168,7 @@ class Candidate:
       replaced by the design's guess); None: the design's `fil`.
     - `frames`: frames averaged. `frame_noise`: standard error of one vector of one frame (m/s);
       None: `relative_noise` times the tip speed ``|omega| L / 2``. The averaged vector's is
-      ``frame_noise / sqrt(frames)``, times ``sqrt(noise_inflation(...))``.
+      ``frame_noise / sqrt(frames)``, times ``sqrt(noise_inflation(...))`` for `piv_window`.
     - `phase_se`: standard error of the measured phase lag (rad); None: no phase data.
     - `shape_se`: standard error of the measured centre line's points (m, normal to the line);
       None: no shape data. `shape_points`: points of the measured line, equally spaced in arc
@@ -70,8 +177,14 @@ class Candidate:
       spacing (m), default ``2 extent / 24`` (25 x 25 nodes), rounded to fit the extent.
     - `piv_window`: side of the PIV interrogation window (m), for the correlation of
       neighbouring vectors; `correlation`: instead, a measured ``(lags, rho)`` profile (lags in
-      grid spacings, :func:`inverse._covariance.correlation_profile`). None for both:
+      grid spacings, :func:`inverse._covariance.correlation_profile`), which enters as the
+      fit's sandwich covariance does (:func:`_correlated_flow_information`). None for both:
       independent vectors.
+    - `noise`: instead of `frame_noise` and `correlation`, the :class:`MeasuredNoise` of an
+      average already taken (:func:`measured_noise`): one frame's vector noise is its
+      ``relative_noise`` times this candidate's tip speed (PIV errors in pixels are about
+      constant, and the inter-frame time is set for a fixed tip displacement; its
+      ``frame_noise`` when it has no relative value), and the correlation its profile.
     - `exclude`: nodes closer than this to the model centre line carry no vector (m; default the
       radius a, where the model is the filament itself).
     - `label`: name in the table; default from the condition.
@@ -93,6 +206,7 @@ class Candidate:
     correlation: tuple | None = None
     exclude: float | None = None
     label: str | None = None
+    noise: MeasuredNoise | None = None
 
     def replace(self, **changes) -> Candidate:
         """A copy with some fields changed."""
@@ -153,7 +267,8 @@ class ConditionInformation:
       components.
     - `flow`, `phase`, `shape`: the parts (each (n, n)); they add up to `fisher`.
     - `sigma`: standard error of an averaged vector (m/s, inflation included); `inflation`: the
-      variance inflation of correlated vectors; `n_vectors`: components used.
+      scalar variance inflation of overlapping windows (1 with a measured correlation, which is
+      in `flow` itself); `n_vectors`: components used.
     - `values`: the parameter values at the guess (SI); `phase_lag`: the model's (rad).
     """
 
@@ -425,6 +540,14 @@ def _check_candidate(c, what: str, fil):
         raise ValueError(f"{what}.shape_points must be at least 3, got {c.shape_points!r}")
     if c.piv_window is not None and c.correlation is not None:
         raise ValueError(f"{what}: give piv_window or correlation, not both")
+    if c.noise is not None:
+        if not isinstance(c.noise, MeasuredNoise):
+            raise ValueError(f"{what}.noise must be an inverse.MeasuredNoise (from "
+                             f"inverse.measured_noise), got {type(c.noise).__name__}")
+        clash = [n for n in ("frame_noise", "correlation", "piv_window")
+                 if getattr(c, n) is not None]
+        if clash:
+            raise ValueError(f"{what}: noise (measured) replaces {', '.join(clash)}; give one")
     length = float(f.length)
     gx, _, spacing = _grid(c, length)
     if gx.shape[0] < 2:
@@ -464,6 +587,42 @@ def _noise_free_jacobian(prep):
     return np.asarray(out.jacobian), np.asarray(out.aux["ok"]), lag
 
 
+def _measured_correlation(c: Candidate):
+    """The candidate's measured ``(lags, rho)`` correlation profile, or None."""
+    if c.noise is not None:
+        return c.noise.correlation
+    return None if c.correlation is None else tuple(c.correlation[:2])
+
+
+def _correlated_flow_information(j_flow, points, spacing, correlation):
+    """Information of the flow rows when neighbouring vectors are correlated as measured.
+
+    The fit weights vectors as independent and takes the sandwich covariance ``H^-1 M H^-1``
+    (``H = J^T J``, ``M = J^T C J``, C the correlation of the rows: ``rho`` of the rounded node
+    separation within the measured range, between equal components, as the fit's banded
+    estimate); its inverse, ``H M^+ H``, is the information that covariance corresponds to.
+    With ``C = s I`` it is ``H / s``, the scalar inflation; in general it is larger than
+    ``H / sum(rho)``: the parameters' features are not smooth on the scale of the grid.
+    """
+    lags, rho = (np.asarray(a, dtype=float) for a in correlation)
+    band = int(correlation_range([(lags.astype(int), rho, spacing)]))
+    table = np.zeros(band)
+    for lag, r in zip(lags.astype(int), rho):
+        if 0 <= lag < band and math.isfinite(r):
+            table[lag] = r
+    table[0] = 1.0
+    dist = np.rint(np.hypot(*(points[:, None, :] - points[None, :, :]).transpose(2, 0, 1))
+                   / spacing).astype(int)
+    near = np.where(dist < band, table[np.minimum(dist, band - 1)], 0.0)
+    jac = j_flow.reshape(len(points), 2, -1)
+    h = j_flow.T @ j_flow
+    m = np.einsum("icq,ij,jcr->qr", jac, near, jac)
+    # a banded correlation need not be positive semi-definite: clip, as the fit does
+    evals, evecs = np.linalg.eigh(0.5 * (m + m.T))
+    m = (evecs * np.clip(evals, 0.0, None)) @ evecs.T
+    return h @ _pinv(m)[0] @ h
+
+
 def _flow_field(c: Candidate, fil, eta):
     """The candidate's grid as a VectorField of zeros (NaN where no vector) with its standard
     errors, the averaged vector's standard error (m/s) and the inflation; None above step-out
@@ -476,9 +635,16 @@ def _flow_field(c: Candidate, fil, eta):
     pts = np.column_stack([gx.ravel(), gy.ravel()])
     exclude = radius if c.exclude is None else float(c.exclude)
     keep = _distance_to_line(pts, np.asarray(state.nodes)[:, :2]) >= exclude
-    inflation = noise_inflation(spacing, c.piv_window, c.correlation)
     tip_speed = abs(2.0 * np.pi * c.frequency) * length / 2.0
-    frame_noise = c.relative_noise * tip_speed if c.frame_noise is None else c.frame_noise
+    if c.noise is not None:
+        frame_noise = c.noise.relative_noise * tip_speed \
+            if math.isfinite(c.noise.relative_noise) else c.noise.frame_noise
+    else:
+        frame_noise = c.relative_noise * tip_speed if c.frame_noise is None else c.frame_noise
+    # A measured correlation enters the information exactly (_correlated_flow_information);
+    # overlapping windows as the scalar inflation.
+    inflation = 1.0 if _measured_correlation(c) is not None else \
+        noise_inflation(spacing, c.piv_window, None)
     sigma = frame_noise / math.sqrt(c.frames) * math.sqrt(inflation)
     u = np.where(keep, 0.0, np.nan).reshape(gx.shape)
     avg = piv.VectorField(x=gx, y=gy, u=u, v=u.copy(),
@@ -567,7 +733,13 @@ def _chunk_informations(cands, fils, fields, eta, free, model_options):
                     n.split("[", 1)[1].split("]")[0].split(",")[0] == str(f)]
         cols = own_cols[:1] + shared_cols + own_cols[1:]  # height, A, M, offsets
         j_flow = jac[f * n_rows:(f + 1) * n_rows][:, cols]
-        f_flow = j_flow.T @ j_flow
+        measured = _measured_correlation(c)
+        if measured is None:
+            f_flow = j_flow.T @ j_flow
+        else:
+            f_flow = _correlated_flow_information(
+                j_flow, np.asarray(problem.points[f]), _grid(c, float(fils[f].length))[2],
+                measured)
         f_phase = np.zeros_like(f_flow)
         if c.phase_se is not None:
             row = jac[n_flow + f, cols]

@@ -15,7 +15,8 @@ from jaxfil.io import write_hdf5
 
 from ._shared import Group, PivSettings, group_content, read_hdf5, required
 
-__all__ = ["SCHEMA", "average_stage", "write_average", "read_average", "default_radii"]
+__all__ = ["SCHEMA", "average_stage", "write_average", "read_average", "default_radii",
+           "average_phase_lag", "write_phase_lag"]
 
 #: The layout of an ``average_<f>Hz.h5``.
 SCHEMA = {
@@ -52,7 +53,9 @@ def default_radii(length, max_radius=np.inf, n=9):
 
 def average_stage(fields, angles, centres, *, pixel_size, dt, view="below", frequency=None,
                   settings: PivSettings = PivSettings(), extent=None, radii=None,
-                  length=None, footprint=None, centrelines=None):
+                  length=None, footprint=None, centrelines=None,
+                  field_phase=None, start_phase=None, times=None, exposure=0.0,
+                  angle_accuracy=0.0):
     """Co-rotating average of PIV fields, in metres, and its line integrals.
 
     **Arguments:**
@@ -71,6 +74,11 @@ def average_stage(fields, angles, centres, *, pixel_size, dt, view="below", freq
       gives each node's distance to the filament.
     - `centrelines`: (n, K, 2) px, each frame's centre line (from :func:`piv_stage`); gives the
       measured shape (:func:`piv.corotating_shape`, m) as ``shape``.
+    - `field_phase` (rad, one per frame: the field's direction at frame a's mid-exposure,
+      physical frame), or `start_phase` (rad, at t = 0) with `frequency` and `times` (s, frame a's
+      start), `exposure` (s): the recorded field phase; gives the phase lag
+      (:func:`average_phase_lag`) as ``phase_lag``, with `angle_accuracy` (deg) added;
+      ``jaxfil fit`` reads it back (:func:`read_phase_lag`) and fits it.
 
     **Returns:** dict with ``average_px``, ``average`` (m, m/s, co-rotating frame with the centre of
     rotation at the origin and the mid-part along +x), ``frames`` (the per-frame stack of
@@ -111,6 +119,12 @@ def average_stage(fields, angles, centres, *, pixel_size, dt, view="below", freq
         out["shape"] = piv.corotating_shape(list(np.asarray(centrelines, float)), frame_a_angles,
                                             centres, out_unit="m", pixel_size=pixel_size,
                                             view=view)
+    if field_phase is not None or start_phase is not None:
+        out["phase_lag"] = average_phase_lag(
+            frame_a_angles, field_phase=field_phase, start_phase=start_phase,
+            frequency=frequency, times=times, exposure=exposure, view=view,
+            angle_accuracy=angle_accuracy)
+        out["phase_lag_angle_accuracy"] = float(angle_accuracy)
     return out
 
 
@@ -137,6 +151,8 @@ def write_average(path, result, params):
             "points": sh.points, "stderr": sh.stderr, "length": np.float64(sh.length),
             "length_stderr": np.float64(sh.length_stderr), "count": np.int64(sh.count)})
         write_hdf5(path, {"shape": shape}, mode="update")
+    if result.get("phase_lag") is not None:
+        write_phase_lag(path, result["phase_lag"], result.get("phase_lag_angle_accuracy"))
     return path
 
 
@@ -152,4 +168,49 @@ def read_average(path):
             "distance": groups["filament"]["distance"] if "filament" in groups else None,
             "frames": piv.load(path, group="frames") if "frames" in groups else None}
     return avg, info, params
+
+
+# ------------------------------------------------------------------------------ the phase lag
+SCHEMA["phase_lag"] = Group(
+    {"value": "rad", "stderr": "rad", "per_frame": "rad", "n_frames": "1"}, optional=True,
+    meaning="the field's lead over the filament's mid-part (piv.phase_lag: counter-clockwise "
+            "positive seen from +z, as SteadyState.phase_lag), from the frame-a angles and the "
+            "recorded field phase; stderr includes the systematic angle accuracy (attrs: "
+            "angle_accuracy, deg)")
+
+
+def average_phase_lag(angles, *, field_phase=None, start_phase=None, frequency=None, times=None,
+                      exposure=0.0, view="below", angle_accuracy=0.0):
+    """The phase lag of an averaged sequence (:func:`piv.phase_lag`) from its frame angles and
+    the recorded field phase, with its standard error.
+
+    **Arguments:**
+    - `angles`: (n,) image angles of frame a (deg, :func:`piv.rotation_angles`), the same the
+      co-rotating average used before its mid-exposure correction.
+    - `field_phase`: (n,) the field's direction at each frame a (rad, physical frame); or
+      `start_phase` (rad, at t = 0), `frequency` (Hz) and `times` (n,) (s, frame a's start), the
+      field then taken at ``times + exposure / 2``.
+    - `view`: as in :func:`piv.to_physical`; `angle_accuracy`: systematic error (deg) of the
+      absolute filament angle, added in quadrature.
+
+    **Returns:** :class:`piv.PhaseLag` (value, stderr, per_frame in rad).
+    """
+    if field_phase is not None:
+        return piv.phase_lag(angles, np.asarray(field_phase, float), view=view,
+                             angle_accuracy=angle_accuracy)
+    return piv.phase_lag(angles, start_phase=start_phase, frequency=frequency, times=times,
+                         exposure=exposure, view=view, angle_accuracy=angle_accuracy)
+
+
+def write_phase_lag(path, lag, angle_accuracy=None):
+    """Add the ``phase_lag`` group (:data:`SCHEMA`) of a :class:`piv.PhaseLag` to a file."""
+    attrs = {"convention": "field angle minus filament angle, counter-clockwise positive seen "
+                           "from +z (SteadyState.phase_lag)"}
+    if angle_accuracy is not None:
+        attrs["angle_accuracy"] = float(angle_accuracy)
+    group = group_content(SCHEMA, "phase_lag", {
+        "value": np.float64(lag.value), "stderr": np.float64(lag.stderr),
+        "per_frame": np.asarray(lag.per_frame, float), "n_frames": np.int64(lag.n_frames)},
+        attrs=attrs)
+    return write_hdf5(path, {"phase_lag": group}, mode="update")
 

@@ -3,8 +3,10 @@ filament 0 (Table 1) with known truth, and a report that sets the fits against t
 
 The stages do the work; this module holds the demo's settings and the order of the stages, and
 writes the truth (``truth.h5``) that the report compares with. The design step (full mode, or
-``design=True``) records the field's phase, designs the next condition at the first fit's A and
-M, measures it through the same stages and fits every condition jointly with the phase lags.
+``design=True``) records the field's phase (the average stage turns it into the phase lag in
+each average file), designs the next condition at the first fit's A and M with the noise
+measured from the first fit's frames, measures it through the same stages and fits every
+condition jointly with the phase lags.
 """
 
 from __future__ import annotations
@@ -24,7 +26,14 @@ from jaxfil.io import write_hdf5
 
 from ._average import average_stage, write_average
 from ._design_stage import candidates_from, design_stage, write_design
-from ._fit import estimate, fit_stage, near_cutoff, write_fit
+from ._fit import (
+    estimate,
+    exclude_near_filament,
+    fit_stage,
+    near_cutoff,
+    read_phase_lag,
+    write_fit,
+)
 from ._images import Imaging, synthesize, write_images
 from ._mixing_stage import fitted_flux, write_fitted_flux
 from ._piv import piv_stage, write_piv
@@ -94,7 +103,9 @@ def run_demo(out_dir="jaxfil-demo", *, quick=False, seed=0, progress=True,
     - `log`: where one-line stage messages go.
     - `frequencies`, `heights`: the cases (Hz, m).
     - `design`: after the joint fit, :func:`inverse.design` at its A and M over
-      :data:`DESIGN_FIELDS` x :data:`DESIGN_FREQUENCIES`, the recommended condition measured
+      :data:`DESIGN_FIELDS` x :data:`DESIGN_FREQUENCIES` (each condition's noise measured from
+      the frames of the average at the nearest frequency, :func:`inverse.measured_noise`, on
+      the nodes the fit uses), the recommended condition measured
       (in ``design_<condition>/``) and all conditions fitted jointly with the phase lags; None:
       on in full mode, off in quick mode.
 
@@ -179,12 +190,13 @@ def run_demo(out_dir="jaxfil-demo", *, quick=False, seed=0, progress=True,
                             pixel_size=imaging.pixel_size, dt=seq.dt, view=imaging.view,
                             frequency=f, settings=settings, length=params["length"],
                             extent=extent,
-                            footprint=res["footprint"], centrelines=res["centrelines"])
-        # The measured angles against the recorded field phase (frame a: instantaneous exposure).
-        avg["phase_lag"] = piv.phase_lag(res["angles"], field_phase[used], view=imaging.view,
-                                         angle_accuracy=PHASE_ANGLE_ACCURACY)
+                            footprint=res["footprint"], centrelines=res["centrelines"],
+                            # the recorded field phase at frame a (instantaneous exposure)
+                            field_phase=field_phase[used],
+                            angle_accuracy=PHASE_ANGLE_ACCURACY)
         avg_path = write_average(os.path.join(folder, f"average_{name}.h5"), avg, case_params)
-        lag = avg["phase_lag"]
+        # What `jaxfil fit` fits: the phase lag as the average file holds it.
+        avg["phase_lag"] = lag = read_phase_lag(avg_path)
         truth[name]["attrs"].update(measured_phase_lag=lag.value,
                                     measured_phase_lag_stderr=lag.stderr)
         done(f"average {name}", f"{avg['average'].shape} co-rotating grid, phase lag "
@@ -221,17 +233,32 @@ def run_demo(out_dir="jaxfil-demo", *, quick=False, seed=0, progress=True,
         fitted_h = estimate(before, "height")[0]
         fil = model_filament(dict(params, **guess), n_segments)
         lags = [c["phase_lag"] for c in cases]
+        # The noise the first fit's data have: measured from each average's frames on the
+        # nodes the fit used (near-filament ones left out, as the design's `exclude` does).
+        cutoff = near_cutoff(settings.window, imaging.pixel_size)
+        noises = [inverse.measured_noise(c["frames"],
+                                         exclude_near_filament(c["average"], c["distance"],
+                                                               cutoff)[0],
+                                         frequency=f, length=params["length"])
+                  for c, f in zip(cases, freqs)]
         common = dict(frames=imaging.n_frames, extent=extent * imaging.pixel_size,
                       spacing=settings.grid * imaging.pixel_size,
-                      piv_window=window * imaging.pixel_size)
+                      exclude=cutoff + params["radius"])
         base = [inverse.Candidate(params["field"], f, float(h), fil=fil,
-                                  phase_se=lag.stderr, **common)
-                for f, h, lag in zip(freqs, fitted_h, lags)]
+                                  phase_se=lag.stderr, noise=noise, **common)
+                for f, h, lag, noise in zip(freqs, fitted_h, lags, noises)]
         order = np.argsort(freqs)
         cand_h = np.interp(DESIGN_FREQUENCIES, np.asarray(freqs)[order], fitted_h[order])
-        candidates = candidates_from(
-            DESIGN_FIELDS, DESIGN_FREQUENCIES, [params["length"]], cand_h, fil=fil,
-            phase_se=float(np.median([lag.stderr for lag in lags])), **common)
+        # A candidate's noise: that of the measured frequency nearest to its own (relative to
+        # the tip speed; the inter-frame time is set for a fixed tip displacement).
+        candidates = [
+            c.replace(noise=noises[int(np.argmin(np.abs(np.asarray(freqs) - c.frequency)))])
+            for c in candidates_from(
+                DESIGN_FIELDS, DESIGN_FREQUENCIES, [params["length"]], cand_h, fil=fil,
+                phase_se=float(np.median([lag.stderr for lag in lags])), **common)]
+        log("[design] measured frame noise " + ", ".join(
+            f"{f:g} Hz {1e6 * n.frame_noise:.3g} um/s ({100 * n.relative_noise:.2g} % of the "
+            f"tip speed, {n.n_frames} frames)" for f, n in zip(freqs, noises)))
         chosen, group = design_stage(candidates, base, fil=fil, viscosity=params["viscosity"],
                                      criterion="bending_modulus", k=1)
         design_path = write_design(os.path.join(out_dir, "design.h5"), group, params)

@@ -24,7 +24,8 @@ _PER_CANDIDATE = {
     "field": "T", "frequency": "Hz", "length": "m", "height": "m", "frames": "1",
     "phase_se": "rad", "shape_se": "m", "feasible": "1", "chosen_step": "1", "criterion": "1",
     "stderr_height": "1", "stderr_bending_modulus": "1", "stderr_magnetization": "1",
-    "stderr_added_bending_modulus": "1", "stderr_added_magnetization": "1"}
+    "stderr_added_bending_modulus": "1", "stderr_added_magnetization": "1",
+    "vector_stderr": "m/s", "inflation": "1", "measured_noise": "1"}
 
 SCHEMA = {
     "design": Group(_PER_CANDIDATE, required=("field", "frequency", "length", "height",
@@ -32,8 +33,10 @@ SCHEMA = {
                     meaning="one entry per candidate: the condition, SEs of ln h, ln A, ln M "
                             "measured alone and of ln A, ln M added to the base, the criterion "
                             "added to the base, the greedy step that chose it (0: not); NaN "
-                            "phase_se / shape_se: no such data (attrs: criterion, k, labels, "
-                            "table, base_stderr_*)"),
+                            "phase_se / shape_se: no such data; vector_stderr: the averaged "
+                            "vector's SE the design assumed (correlation inflation included), "
+                            "measured_noise: whether it came from measured frames (attrs: "
+                            "criterion, k, labels, table, base_stderr_*)"),
     "design/steps": Group({"index": "1", "criterion": "1", "stderr_bending_modulus": "1",
                            "stderr_magnetization": "1"},
                           required=("index", "criterion"),
@@ -96,6 +99,11 @@ def design_stage(candidates, base=(), *, fil, viscosity=1e-3, criterion="bending
         "chosen_step": np.asarray([r.chosen for r in rows], dtype=int),
         "criterion": column(lambda r: r.criterion),
         "stderr_height": column(lambda r: r.alone["height"]),
+        "vector_stderr": np.asarray([nan if info is None else info.sigma
+                                     for info in res.information], dtype=float),
+        "inflation": np.asarray([nan if info is None else info.inflation
+                                 for info in res.information], dtype=float),
+        "measured_noise": np.asarray([r.candidate.noise is not None for r in rows]),
     }
     for name in res.shared:
         values[f"stderr_{name}"] = column(lambda r, n=name: r.alone[n])

@@ -29,7 +29,8 @@ from ._shared import (
     steady,
 )
 
-__all__ = ["SCHEMA", "fit_stage", "write_fit", "read_fit", "read_shape", "estimate",
+__all__ = ["SCHEMA", "fit_stage", "write_fit", "read_fit", "read_shape", "read_phase_lag",
+           "estimate",
            "height_lines", "near_cutoff", "exclude_near_filament"]
 
 #: The layout of ``fit.h5`` (``<case>``: one subgroup per frequency).
@@ -91,6 +92,20 @@ def read_shape(path):
                                float(np.asarray(g.get("length", np.nan))),
                                float(np.asarray(g.get("length_stderr", np.nan))), count,
                                np.ones(count, dtype=bool), "m")
+
+
+def read_phase_lag(path):
+    """The measured phase lag of an average file (its ``phase_lag`` group, written by the
+    average stage from the recorded field phase) as a :class:`piv.PhaseLag` (rad), or None
+    when the file has none."""
+    groups, _ = read_hdf5(path)
+    g = groups.get("phase_lag")
+    if not g or "value" not in g or "stderr" not in g:
+        return None
+    per_frame = np.asarray(g.get("per_frame", []), float)
+    n = int(np.asarray(g.get("n_frames", per_frame.size)))
+    return piv.PhaseLag(float(np.asarray(g["value"])), float(np.asarray(g["stderr"])),
+                        per_frame, n)
 
 
 # ---------------------------------------------------------------------------------- fit stage

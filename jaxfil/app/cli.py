@@ -272,6 +272,19 @@ OPTIONS: dict[str, tuple[Option, ...]] = {
                default_text="1.1 to 1.9 L/2"),
         Option("length", unit="m", default=_TABLE1["length"], help="filament length L",
                more=", for the default radii"),
+        Option("field-phase", str, metavar="FILE",
+               help="the recorded field direction at each double frame's frame a (rad, "
+                    "counter-clockwise seen from +z, 0 = the image's +x; a text or .npy file, "
+                    "one value per double frame of the sequence): writes the phase lag",
+               default_text="no phase lag"),
+        Option("start-phase", unit="rad", metavar="RAD",
+               help="instead, the field direction at t = 0 (the field then turns at the file's "
+                    "frequency; frame times from the PIV file)", default_text="no phase lag"),
+        Option("exposure", unit="s", default=0.0,
+               help="exposure time: the field is taken at mid-exposure", more=" (--start-phase)"),
+        Option("angle-accuracy", unit="deg", default=0.0,
+               help="systematic error of the absolute filament angle",
+               more=", added to the phase lag's SE"),
         _out("average.h5"),
     ),
     "fit": (
@@ -297,6 +310,8 @@ OPTIONS: dict[str, tuple[Option, ...]] = {
         Option("height-only", FLAG, help="only the straight-rod height fit"),
         Option("no-shape", FLAG, help="leave the measured centre line (the average files' shape "
                                       "group) out of the joint fit: flow data only"),
+        Option("no-phase-lag", FLAG, help="leave the measured phase lag (the average files' "
+                                          "phase_lag group) out of the joint fit"),
         _out("fit.h5"),
     ),
     "mixing": (
@@ -345,6 +360,11 @@ OPTIONS: dict[str, tuple[Option, ...]] = {
                default_text="--relative-noise times the tip speed"),
         Option("relative-noise", float, default=0.3, metavar="X",
                help="one frame's vector noise as a fraction of the tip speed 2 pi f L/2"),
+        Option("noise-from", str, metavar="AVERAGE_H5",
+               help="measure one frame's vector noise (relative to the tip speed) and its "
+                    "spatial correlation from the frames of an average already taken (output "
+                    "of 'jaxfil average'; near-filament nodes left out as 'jaxfil fit' does)",
+               default_text="--relative-noise, independent vectors"),
         Option("phase-se", unit="rad", metavar="RAD",
                help="every candidate with its phase lag measured to this",
                default_text="no phase data"),
@@ -635,32 +655,66 @@ def _cmd_average(args):
             raise UserError("--radii are in metres (e.g. 40e-6), got values above 1 m")
     settings = PivSettings(grid=args.grid, radius=args.radius)
     frequency = params.get("frequency")
+    phase = _recorded_phase(args, geometry, frequency)
     res = average_stage(fields, geometry["angles"], geometry["centres"],
                         pixel_size=params["pixel_size"], dt=params["dt"],
                         view=params.get("view", "below"),
                         frequency=frequency if isinstance(frequency, (int, float)) else None,
                         settings=settings, extent=args.extent, radii=args.radii,
                         length=args.length, footprint=geometry.get("footprint"),
-                        centrelines=geometry.get("centrelines"))
+                        centrelines=geometry.get("centrelines"), **phase)
     out_params = dict(params, grid=args.grid, averaging_radius=args.radius, length=args.length)
     path = write_average(args.out, res, out_params)
     print(f"co-rotating average on {res['average'].shape} nodes -> {path}")
+    if res.get("phase_lag") is not None:
+        lag = res["phase_lag"]
+        print(f"phase lag {np.rad2deg(lag.value):.3f} ± {np.rad2deg(lag.stderr):.3f} deg over "
+              f"{lag.n_frames} frames")
     return 0
+
+
+def _recorded_phase(args, geometry, frequency):
+    """average_stage's field-phase arguments from --field-phase / --start-phase ({} without)."""
+    if args.field_phase is not None and args.start_phase is not None:
+        raise UserError("give --field-phase or --start-phase, not both")
+    if args.exposure < 0 or args.angle_accuracy < 0:
+        raise UserError("--exposure and --angle-accuracy must be >= 0")
+    out = dict(angle_accuracy=args.angle_accuracy)
+    used = np.asarray(geometry.get("frame_index", np.arange(len(geometry["angles"]))), int)
+    if args.field_phase is not None:
+        path = args.field_phase
+        try:
+            phase = np.load(path) if path.endswith(".npy") else np.loadtxt(path, ndmin=1)
+        except (OSError, ValueError) as err:
+            raise UserError(f"--field-phase: cannot read {path}: {err}") from None
+        phase = np.asarray(phase, float).ravel()
+        if phase.size <= used.max(initial=-1):
+            raise UserError(f"--field-phase has {phase.size} values; the PIV file's sequence has "
+                            f"at least {used.max() + 1} double frames (one value each)")
+        return dict(out, field_phase=phase[used])
+    if args.start_phase is not None:
+        if not isinstance(frequency, (int, float)) or geometry.get("times") is None:
+            raise UserError("--start-phase needs the field frequency and the frame times in the "
+                            "PIV file (written by 'jaxfil piv --frequency ...')")
+        return dict(out, start_phase=args.start_phase, times=geometry["times"],
+                    exposure=args.exposure)
+    return {}
 
 
 def _cmd_fit(args):
     from ._average import read_average
-    from ._fit import estimate, fit_stage, near_cutoff, read_shape, write_fit
+    from ._fit import estimate, fit_stage, near_cutoff, read_phase_lag, read_shape, write_fit
 
     if not args.averages:
         raise UserError("no averaged fields given (outputs of 'jaxfil average')")
     params = _filament_params(args)
     averages, freqs, distances, cutoffs, file_params = [], [], [], [], []
-    frame_stacks, shapes = [], []
+    frame_stacks, shapes, lags = [], [], []
     for path in args.averages:
         avg, info, p = read_average(path)
         averages.append(avg)
         shapes.append(None if args.no_shape else read_shape(path))
+        lags.append(None if args.no_phase_lag else read_phase_lag(path))
         frame_stacks.append(info.get("frames"))
         file_params.append(p)
         freqs.append(p.get("frequency"))
@@ -709,7 +763,7 @@ def _cmd_fit(args):
     res = fit_stage(averages, freqs, params=params, n_segments=args.n_segments, free=free,
                     joint=not args.height_only, depth_of_correlation=args.depth_of_correlation,
                     distances=distances, near_cutoff=cutoff, frames=frame_stacks,
-                    shapes=shapes, **window)
+                    shapes=shapes, phase_lags=lags, **window)
     path = write_fit(args.out, res, dict(params, n_segments=args.n_segments,
                                          files=list(args.averages)))
     for f, r in zip(freqs, res["height"]):
@@ -726,6 +780,10 @@ def _cmd_fit(args):
         used = [f for f, n in zip(args.averages, res["shape_points"]) if n]
         print("shape data (measured centre line) used from " + ", ".join(used) if used else
               "no shape data in the joint fit" + (" (--no-shape)" if args.no_shape else ""))
+        with_lag = [f for f, lag in zip(args.averages, lags) if lag is not None]
+        print("phase lag fitted from " + ", ".join(with_lag) if with_lag else
+              "no phase lag in the joint fit" + (" (--no-phase-lag)" if args.no_phase_lag
+                                                  else ""))
     print(f"wrote {path}")
     return 0
 
@@ -790,12 +848,16 @@ def _cmd_design(args):
     fil = jaxfil.Filament(args.lengths[0], args.radius, args.bending_modulus,
                           args.magnetization, n_segments=args.n_segments)
 
+    noise = None if args.noise_from is None else _measured_noise(args.noise_from,
+                                                                 args.lengths[0])
+
     def common(length):
         extent = 0.9 * length if args.extent is None else args.extent
         return dict(frames=args.frames, frame_noise=args.frame_noise,
                     relative_noise=args.relative_noise, phase_se=args.phase_se,
                     shape_se=args.shape_se, extent=extent,
-                    spacing=2 * extent / (args.grid_points - 1), piv_window=args.piv_window)
+                    spacing=2 * extent / (args.grid_points - 1), piv_window=args.piv_window,
+                    noise=noise)
 
     cands = [c for length in args.lengths for c in candidates_from(
         args.fields, args.frequencies, [length], args.heights, fil=fil, **common(length))]
@@ -823,6 +885,31 @@ def _cmd_design(args):
         "k": args.k})
     print(f"wrote {path}")
     return 0
+
+
+def _measured_noise(path, length):
+    """inverse.measured_noise of an average file's frames, on the nodes 'jaxfil fit' uses."""
+    import inverse
+
+    from ._average import read_average
+    from ._fit import exclude_near_filament, near_cutoff
+
+    avg, info, p = read_average(path)
+    if info.get("frames") is None:
+        raise UserError(f"--noise-from: {path} has no per-frame stack (/frames); write it with "
+                        "'jaxfil average'")
+    if info.get("distance") is not None and p.get("window") is not None and \
+            isinstance(p.get("pixel_size"), (int, float)):
+        avg = exclude_near_filament(avg, info["distance"],
+                                    near_cutoff(p["window"], p["pixel_size"]))[0]
+    frequency = p.get("frequency") if isinstance(p.get("frequency"), (int, float)) else None
+    length = p.get("length") if isinstance(p.get("length"), (int, float)) else length
+    noise = inverse.measured_noise(info["frames"], avg, frequency=frequency, length=length)
+    rel = (f" = {100 * noise.relative_noise:.3g} % of the tip speed at {frequency:g} Hz"
+           if frequency is not None else " (no frequency in the file: taken as it is)")
+    print(f"measured noise ({path}): one frame's vector {noise.frame_noise:.3g} m/s{rel}, "
+          f"{noise.n_frames} frames, {noise.n_vectors} components")
+    return noise
 
 
 def _cmd_report(args):
