@@ -100,8 +100,10 @@ def test_measured_noise_is_the_frames_noise(measured):
 
 def test_design_with_measured_noise_predicts_the_fitted_stderr(measured, fitted):
     """The design's SEs with the measured noise equal the fit's frames-covariance SEs within
-    25 % for every parameter; the default noise model (30 % of the tip speed per frame) and the
-    measured noise without its correlation are both further off than that."""
+    25 % for every parameter (measured: 3 % for ln A and ln M, 1-10 % for the heights); the
+    default noise model (30 % of the tip speed per frame) and the measured frame noise with the
+    correlation of 2 x 2 windows as a scalar inflation (4: SE(ln A) 0.63 of the fit's) are both
+    further off than that; the measured correlation raises the SEs over independent vectors."""
     _, noises = measured
     assert fitted.converged, fitted.message
     assert fitted.covariance_method == "frames"
@@ -110,14 +112,16 @@ def test_design_with_measured_noise_predicts_the_fitted_stderr(measured, fitted)
     want = _design_stderr(lambda k: {"noise": noises[k]})
     default = _design_stderr(lambda k: {})
     independent = _design_stderr(lambda k: {"frame_noise": noises[k].frame_noise})
+    scalar = _design_stderr(lambda k: {"frame_noise": noises[k].frame_noise,
+                                       "piv_window": 2 * 0.18 * L0})
     print(f"\nfit (frames) {got}\ndesign, measured noise {want}\ndesign, default {default}"
-          f"\ndesign, measured without correlation {independent}")
+          f"\ndesign, measured without correlation {independent}"
+          f"\ndesign, scalar inflation {scalar}")
     for n in FREE:
         np.testing.assert_allclose(got[n], want[n], rtol=0.25, err_msg=n)
-    ratio_default = got["bending_modulus"][0] / default["bending_modulus"]
-    ratio_independent = got["bending_modulus"][0] / independent["bending_modulus"]
-    assert not 0.75 < ratio_default < 1.25
-    assert not 0.75 < ratio_independent < 1.25
+    for other in (default, scalar):
+        assert not 0.75 < got["bending_modulus"][0] / other["bending_modulus"] < 1.25
+    assert want["bending_modulus"] > 1.1 * independent["bending_modulus"]
     # and the fit recovers the truth within 2.5 of those SEs
     for n, truth in (("bending_modulus", A_TRUE), ("magnetization", M_TRUE)):
         assert abs(np.log(float(fitted.params[n]) / truth)) < 2.5 * got[n][0]
@@ -133,3 +137,31 @@ def test_measured_noise_rejects_bad_input(measured):
     with pytest.raises(ValueError, match="noise"):
         inverse.design(FIL0, [Candidate(3.44e-3, 3.0, 11.6e-6, noise=noises[0],
                                         piv_window=1e-5)])
+
+
+def test_design_command_measures_the_noise_from_an_average_file(measured, tmp_path, capsys):
+    """``jaxfil design --noise-from average.h5`` uses the file's frames: the same SEs as the
+    design with that file's measured noise for every candidate, and the file says so."""
+    import h5py
+
+    from jaxfil.app import cli
+    from jaxfil.app._average import write_average
+
+    data, noises = measured
+    avg, stack = data[0]
+    path = write_average(str(tmp_path / "average_3Hz.h5"),
+                         {"average": avg, "average_px": avg, "frames": stack},
+                         {"frequency": CONDITIONS[0][1], "length": L0})
+    out = str(tmp_path / "design.h5")
+    (b0, f0, h0), (b1, f1, h1) = CONDITIONS
+    assert cli.main(["design", "--fields", str(b1), "--frequencies", str(f1), "--heights",
+                     str(h1), "--base-field", str(b0), "--base-frequency", str(f0),
+                     "--base-height", str(h0), "--n-segments", str(N_SEG), "--grid-points", "11",
+                     "--frames", str(FRAMES), "--noise-from", path, "--out", out]) == 0
+    text = capsys.readouterr().out
+    assert "measured noise" in text and "% of the tip speed at 3 Hz" in text
+    want = _design_stderr(lambda k: {"noise": noises[0]})
+    with h5py.File(out, "r") as f:
+        assert bool(f["design/measured_noise"][0])
+        got = float(f["design/stderr_added_bending_modulus"][0])
+    assert got == pytest.approx(want["bending_modulus"], rel=1e-6)

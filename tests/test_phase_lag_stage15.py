@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 
 import piv
-from jaxfil.app import cli
 from jaxfil.app import _fit as fitmod
+from jaxfil.app import cli
 from jaxfil.app._average import average_stage, write_average
 from jaxfil.app._fit import read_phase_lag
 from jaxfil.app._piv import write_piv
@@ -31,7 +31,8 @@ def _sequence(frequency, view, seed=0, angle_noise=0.05):
     rng = np.random.default_rng(seed)
     times = np.arange(N_FRAMES) / FRAME_RATE
     field_phase = 0.3 + 2 * np.pi * frequency * times
-    physical = field_phase - np.sign(frequency) * LAG + np.deg2rad(angle_noise) * rng.normal(size=N_FRAMES)
+    jitter = np.deg2rad(angle_noise) * rng.normal(size=N_FRAMES)
+    physical = field_phase - np.sign(frequency) * LAG + jitter
     image = np.rad2deg(physical if view == "below" else -physical) % 180.0
     xs = np.arange(8.0, 57.0, 8.0)
     gx, gy = np.meshgrid(xs, xs)
@@ -88,6 +89,9 @@ def _piv_file(path, frequency, view):
     return field_phase
 
 
+GRID = ("--grid", "8", "--radius", "6", "--radii", "8e-6")  # the small synthetic grid
+
+
 class _Captured(Exception):
     pass
 
@@ -99,14 +103,14 @@ def test_average_and_fit_commands_pass_the_lag_on(tmp_path, monkeypatch, capsys)
     phase = _piv_file(tmp_path / "piv.h5", 3.0, "above")
     np.savetxt(tmp_path / "phase.txt", phase)
     with_lag = str(tmp_path / "avg_lag.h5")
-    assert cli.main(["average", str(tmp_path / "piv.h5"), "--grid", "8", "--radius", "6",
+    assert cli.main(["average", str(tmp_path / "piv.h5"), *GRID,
                      "--field-phase", str(tmp_path / "phase.txt"), "--out", with_lag]) == 0
     assert "phase lag" in capsys.readouterr().out
     clock = str(tmp_path / "avg_clock.h5")
-    assert cli.main(["average", str(tmp_path / "piv.h5"), "--grid", "8", "--radius", "6",
+    assert cli.main(["average", str(tmp_path / "piv.h5"), *GRID,
                      "--start-phase", "0.3", "--out", clock]) == 0
     plain = str(tmp_path / "avg_plain.h5")
-    assert cli.main(["average", str(tmp_path / "piv.h5"), "--grid", "8", "--radius", "6",
+    assert cli.main(["average", str(tmp_path / "piv.h5"), *GRID,
                      "--out", plain]) == 0
     lag, lag_clock = read_phase_lag(with_lag), read_phase_lag(clock)
     assert abs(lag.value - LAG) < 3 * lag.stderr

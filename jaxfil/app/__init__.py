@@ -50,6 +50,7 @@ _EXPORTS = {
     "height_lines": ("_fit", "height_lines"),
     "near_cutoff": ("_fit", "near_cutoff"),
     "read_fit": ("_fit", "read_fit"),
+    "read_phase_lag": ("_fit", "read_phase_lag"),
     "write_fit": ("_fit", "write_fit"),
     "Imaging": ("_images", "Imaging"),
     "read_images": ("_images", "read_images"),
