@@ -152,10 +152,11 @@ def run_demo(out_dir="jaxfil-demo", *, quick=False, seed=0, progress=True,
     window = np.atleast_1d(settings.window)[-1]
     extent = settings.grid * np.floor((min(imaging.shape) / 2 - window / 2) / settings.grid)
 
-    def acquire(folder, name, f, st, stream, field, truth):
+    def acquire(folder, name, f, st, stream, field, truth, tag=""):
         """Images -> PIV -> co-rotating average of one condition, its files in ``folder``;
-        the acquisition records the field's direction at each frame (a trigger)."""
-        stage(f"images {name}")
+        the acquisition records the field's direction at each frame (a trigger). ``tag``
+        tells its stages' times apart from another condition's at the same frequency."""
+        stage(f"images {name}{tag}")
         seq = synthesize(st, f, imaging, stream, params["length"])
         tif = write_images(os.path.join(folder, f"images_{name}.tif"), seq.frames)
         # The field leads the filament's mid-part (the sequence's +x) by the true phase lag.
@@ -166,9 +167,9 @@ def run_demo(out_dir="jaxfil-demo", *, quick=False, seed=0, progress=True,
                                  "field_phase": "rad"},
                        "attrs": {"dt": seq.dt, "frame_rate": seq.frame_rate, "tiff": tif,
                                  "field": field, "phase_lag": float(st.phase_lag)}}
-        done(f"images {name}", f"{imaging.n_frames} double frames {imaging.shape} -> {tif}")
+        done(f"images {name}{tag}", f"{imaging.n_frames} double frames {imaging.shape} -> {tif}")
 
-        stage(f"piv {name}")
+        stage(f"piv {name}{tag}")
         res = piv_stage(seq.frames, times=seq.times, settings=settings, progress=progress)
         used = res["frame_index"]  # flagged frames are dropped by the stage
         res["times"], res["window"] = seq.times[used], settings.window
@@ -182,10 +183,10 @@ def run_demo(out_dir="jaxfil-demo", *, quick=False, seed=0, progress=True,
         cerr = np.hypot(*(res["centres"] - seq.centres[used]).T)
         truth[name]["attrs"].update(angle_error_max=float(err.max()),
                                     centre_error_max=float(cerr.max()))
-        done(f"piv {name}", f"angle error <= {err.max():.2f} deg, centre error <= "
+        done(f"piv {name}{tag}", f"angle error <= {err.max():.2f} deg, centre error <= "
                             f"{cerr.max():.2f} px -> {piv_path}")
 
-        stage(f"average {name}")
+        stage(f"average {name}{tag}")
         avg = average_stage(res["fields"], res["angles"], res["centres"],
                             pixel_size=imaging.pixel_size, dt=seq.dt, view=imaging.view,
                             frequency=f, settings=settings, length=params["length"],
@@ -199,7 +200,7 @@ def run_demo(out_dir="jaxfil-demo", *, quick=False, seed=0, progress=True,
         avg["phase_lag"] = lag = read_phase_lag(avg_path)
         truth[name]["attrs"].update(measured_phase_lag=lag.value,
                                     measured_phase_lag_stderr=lag.stderr)
-        done(f"average {name}", f"{avg['average'].shape} co-rotating grid, phase lag "
+        done(f"average {name}{tag}", f"{avg['average'].shape} co-rotating grid, phase lag "
                                 f"{np.rad2deg(lag.value):.2f} ± {np.rad2deg(lag.stderr):.2f} deg "
                                 f"(true {np.rad2deg(float(st.phase_lag)):.2f}) -> {avg_path}")
         return avg
@@ -286,7 +287,7 @@ def run_demo(out_dir="jaxfil-demo", *, quick=False, seed=0, progress=True,
                        "magnetization": params["magnetization"]}
         seed_extra = int(np.random.SeedSequence([seed, 1]).generate_state(1)[0])
         extra_case = acquire(folder, name, pick.frequency, st, seed_extra, pick.field,
-                             extra_truth)
+                             extra_truth, tag=" (design)")
         write_hdf5(os.path.join(folder, "truth.h5"), {"truth": extra_truth},
                    params=extra_params)
 
