@@ -3,8 +3,9 @@ next to A, and the start-up transient with h, A and M.
 
 Sizes as in tests/test_transient.py (N = 16, 11 frames, tolerances 1e-10, 17 points per frame
 with 0.2 um noise): the relaxation here is the same problem as there (same schedule, times and
-filament), so it runs the compiled program that module compiles; the start-up (straight at rest,
-no steady state at t = 0) is a second program.
+filament), so in one session it can load the compiled program that module compiles (alone it
+compiles it: 80 s here at a load of 7); the start-up (straight at rest, no steady state at
+t = 0) is a second program (46 s here, its compilation included).
 
 Why the start-up cannot give h, A and M together: the dynamics are ``zeta_perp y_t = -A y'''' +
 (magnetic and tension terms)``, so (h, A, M) enter only as A / zeta_perp, M / zeta_perp and the
