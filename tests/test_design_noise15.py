@@ -5,10 +5,10 @@ stack agree with the SEs a fit of the same data reports (correlation-aware, from
 Sizes as tests/test_design.py (filament 0, N = 16, 11 x 11 grids over +-0.9 L, two conditions:
 3.44 mT at 3 Hz and 1 mT at 1 Hz), so the design and the fit run the two-field fit program that
 module compiles (the same shapes and options: in one session the compilation cache should serve
-it; alone, this module compiles it, ~3 min at a load of 8). Synthetic frames: the model flow at every node plus, per frame, Gaussian noise
-averaged over 2 x 2 nodes (neighbouring vectors share half their windows, as overlapping PIV
-windows do), 0.6 % of the tip speed per frame, 40 frames; nodes within a radius of the centre
-line carry no vector.
+it; alone, this module compiles it, ~3 min at a load of 8). Synthetic frames: the model flow
+at every node plus, per frame, Gaussian noise averaged over 2 x 2 nodes (neighbouring vectors
+share half their windows, as overlapping PIV windows do), 0.6 % of the tip speed per frame, 40
+frames; nodes within a radius of the centre line carry no vector.
 """
 
 import jax.numpy as jnp
