@@ -162,3 +162,63 @@ def frame_meat(jac_fields, devs_list, band: float) -> np.ndarray:
     meat = 0.5 * (meat + meat.T)
     evals, evecs = np.linalg.eigh(meat)
     return (evecs * np.clip(evals, 0.0, None)) @ evecs.T
+
+
+def _near(points, band):
+    spacing = _spacing(points)
+    dist = np.hypot(*(points[:, None, :] - points[None, :, :]).transpose(2, 0, 1)) / spacing
+    return (np.rint(dist) < band).astype(float)
+
+
+def residual_meat(jac_fields, r_fields, devs_list, band: float) -> np.ndarray:
+    """Covariance (p, p) of the score ``J^T r`` from the fit's residuals themselves: the spatial
+    HAC estimate ``sum_ij [|i - j| < band] (J_i r_i)(J_j r_j)^T`` over each field's nodes.
+
+    The frames' meat (:func:`frame_meat`) measures only the part of the error that changes from
+    frame to frame. An error that repeats in every frame (at nearly one orientation per
+    rotation a node is measured by the same vectors, at the same place in the image and the
+    same displacement, in every frame: the PIV's own bias there) is invisible to it but is in
+    the residuals. One field gives one realisation of it, so the estimate pools over the
+    field's nodes (it needs the error's correlation range to be short against the field, as
+    the banded frames estimate does).
+
+    **Arguments:**
+    - `jac_fields`: per field, (P, 2, p) Jacobian rows of its normalised residuals.
+    - `r_fields`: per field, (P, 2) normalised residuals (0 where unused).
+    - `devs_list`: per field, its :class:`FrameDeviations` (for the points).
+    - `band`: as in :func:`frame_meat`.
+    """
+    p = jac_fields[0].shape[-1]
+    meat = np.zeros((p, p))
+    for jac, r, devs in zip(jac_fields, r_fields, devs_list):
+        n_pts = devs.u.shape[1]
+        g = np.einsum("ic,icq->iq", np.asarray(r)[:n_pts], np.asarray(jac)[:n_pts])
+        meat += np.einsum("iq,ij,jr->qr", g, _near(devs.points, band), g)
+    meat = 0.5 * (meat + meat.T)
+    evals, evecs = np.linalg.eigh(meat)
+    return (evecs * np.clip(evals, 0.0, None)) @ evecs.T
+
+
+def repeated_error(r_fields, devs_list) -> float:
+    """Ratio of the residuals' sum of squares to what the frame-to-frame scatter alone
+    predicts for it (``sum_i var(y_i)`` from the frames): about 1 when the frames covariance
+    describes the whole error, larger by the part that repeats in every frame."""
+    rss, expected = 0.0, 0.0
+    for r, devs in zip(r_fields, devs_list):
+        f = max(devs.n_frames, 2)
+        rss += float(np.sum(np.asarray(r)[:devs.u.shape[1]] ** 2))
+        expected += f / (f - 1) * float(np.sum(devs.u ** 2))
+    return rss / expected if expected > 0 else float("nan")
+
+
+def repeated_error_record(jac, jac_fields, r_fields, devs_list, band, meat) -> dict:
+    """``{"repeated_error": ratio, "residual_se_ratio": (p,)}``: :func:`repeated_error` and,
+    per free component, the SE from :func:`residual_meat` over the SE from the frames' ``meat``
+    (both sandwiches with ``H = J^T J`` of all rows; held components' zero columns give NaN)."""
+    jac = np.asarray(jac)
+    h_inv = np.linalg.pinv(jac.T @ jac)
+    m_res = residual_meat(list(jac_fields), list(r_fields), devs_list, band)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ratio = np.sqrt(np.diag(h_inv @ m_res @ h_inv) / np.diag(h_inv @ meat @ h_inv))
+    return {"repeated_error": repeated_error(r_fields, devs_list),
+            "residual_se_ratio": np.where(np.any(jac != 0, axis=0), ratio, np.nan)}

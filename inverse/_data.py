@@ -30,6 +30,9 @@ class FieldData:
     - `shape`: grid shape of the field.
     - `dropped`: counts of components left out, by reason.
     - `has_stderr`: whether the weights are the field's standard errors.
+    - `spread`: (P, 3) second central moments (xx, yy, xy, m^2) of the positions of the
+      vectors averaged at each point, when the field has ``centroid`` and ``spread`` (then
+      `points` are the centroids); None otherwise.
     """
 
     points: np.ndarray
@@ -40,6 +43,7 @@ class FieldData:
     shape: tuple[int, ...]
     dropped: dict
     has_stderr: bool
+    spread: np.ndarray | None = None
 
     @property
     def n_used(self) -> int:
@@ -61,7 +65,9 @@ def field_data(field, components=(0, 1), use_stderr: bool = True, select=None,
     """Extract the usable vectors of ``field``.
 
     **Arguments:**
-    - `field`: a :class:`piv.VectorField` in metres.
+    - `field`: a :class:`piv.VectorField` in metres; with ``centroid`` and ``spread`` (from
+      :func:`piv.corotating_average`) the points are the centroids (the grid node where a
+      node has none) and their moments go into the window model.
     - `components`: which velocity components to fit (0 = u, 1 = v).
     - `use_stderr`: weight by the field's standard errors when it has them.
     - `select`: optional boolean array of the grid's shape restricting the points.
@@ -71,6 +77,14 @@ def field_data(field, components=(0, 1), use_stderr: bool = True, select=None,
     """
     check_field(field, what)
     x, y = (np.asarray(a, dtype=float).ravel() for a in (field.x, field.y))
+    spread = None
+    if field.centroid is not None and field.spread is not None:
+        # The node's value is the mean flow about its vectors' centroid: the data position.
+        c = np.asarray(field.centroid, dtype=float).reshape(2, -1)
+        have = np.isfinite(c).all(axis=0)
+        x, y = np.where(have, c[0], x), np.where(have, c[1], y)
+        m = np.asarray(field.spread, dtype=float).reshape(3, -1).T
+        spread = np.where(np.isfinite(m).all(axis=1)[:, None] & have[:, None], m, 0.0)
     uv = np.stack([np.asarray(field.u, dtype=float).ravel(),
                    np.asarray(field.v, dtype=float).ravel()], axis=-1)
     n = x.size
@@ -113,7 +127,7 @@ def field_data(field, components=(0, 1), use_stderr: bool = True, select=None,
     return FieldData(
         points=np.column_stack([px, py]), values=np.where(mask, uv, 0.0), sigma=sigma,
         mask=mask, index=np.arange(n), shape=field.shape, dropped=dropped,
-        has_stderr=has_stderr)
+        has_stderr=has_stderr, spread=spread)
 
 
 def stack_padded(datas):

@@ -36,6 +36,7 @@ from ._covariance import (
     correlation_range,
     frame_deviations,
     frame_meat,
+    repeated_error_record,
 )
 from ._data import check_field, field_data, stack_padded
 from ._params import (
@@ -51,7 +52,7 @@ from ._params import (
 from ._result import FitResult, ParameterTable, ProfileLikelihood
 from ._shape_data import shape_arrays, shape_residuals
 from ._stats import coordinate_labels, crossings, statistics
-from ._window import check_window, window_points
+from ._window import check_window, point_windows, window_points
 
 PARAMETERS = ("height", "bending_modulus", "magnetization", "field", "viscosity",
               "angle_offset", "centre_offset")
@@ -117,7 +118,9 @@ class JointProblem(eqx.Module):
       (rad, the field ahead of the filament's mid-part, counter-clockwise positive seen from +z,
       :func:`piv.phase_lag`), its standard error (1 where none) and whether it was measured.
     - `window`: (K,) side of the square over which the model is averaged in the plane (m,
-      :func:`inverse._window.effective_window`); used when ``JointModel.window_order > 0``.
+      :func:`inverse._window.effective_window`), or (K, P, 2, 2) one window shape per point
+      when the fields carry their vectors' centroids and moments
+      (:func:`inverse._window.point_windows`); used when ``JointModel.window_order > 0``.
     - `theta_fixed`: full coordinate vector; free components are overwritten by the optimiser.
     - `transform`: the coordinate map of the full vector.
     - `prior_mean`, `prior_weight`: (n,) Gaussian priors on the log of the values: a residual
@@ -664,6 +667,7 @@ def prepare(avgs, fil, field=3.44e-3, frequencies=(1.0,), viscosity=1e-3, *, fre
         if order < 1:
             raise ValueError(f"depth_order must be >= 1, got {depth_order}")
     side, w_order = check_window(window, averaging_radius, window_order, k)
+    side = point_windows(side, window, w_order, datas)  # per node with the vectors' moments
 
     spec = ParameterSpec(names, shapes, tuple(UNITS[n] for n in names), free)
     transform = _transform(spec, init, bnds, lengths)
@@ -774,7 +778,9 @@ def fit(avgs, fil, field=3.44e-3, frequencies=(1.0,), viscosity=1e-3, *, free=DE
       vectors (``piv.corotating_average``'s ``radius`` times the pixel size), one or one per
       field; averaged over as well. The square's side is ``sqrt(window**2 +
       3 averaging_radius**2)``, which has the second moment of the window convolved with the
-      disk (see :mod:`inverse._window`).
+      disk (see :mod:`inverse._window`). When the fields carry ``centroid`` and ``spread``
+      (``piv.corotating_average`` returns them) the data points are the centroids and the
+      measured moments of the node's vectors take the disk's place.
     - `window_order`: Gauss-Legendre nodes per side (the cost of the model grows as its square).
       On the demo's full fields (15.6 um window, 5.85 um disk, nodes >= 23 um from the
       filament) the rules differ from a 10 x 10 one by, in standard errors rms (max): order 1
@@ -1172,9 +1178,11 @@ def _step_out_hint(problem, model, values, ok_fields, freqs):
             " -- the frequency is probably above step-out")
 
 
-def _frames_meat(jac, n_fields, datas, frames):
+def _frames_meat(jac, n_fields, datas, frames, r=None):
     """Score covariance measured from the frames (:mod:`inverse._covariance`) and a record of the
-    measured correlation (lags in grid spacings, pooled correlation, band)."""
+    measured correlation (lags in grid spacings, pooled correlation, band) and, with the
+    residuals ``r``, of the error that repeats in every frame (:func:`repeated_error`, and
+    ``residual_se_ratio``: the SEs of the residuals' own meat over the frames' one)."""
     p = jac.shape[1]
     n_rows = n_fields * 2 * max(len(d.points) for d in datas)
     blocks = np.asarray(jac)[:n_rows].reshape(n_fields, -1, 2, p)
@@ -1184,6 +1192,9 @@ def _frames_meat(jac, n_fields, datas, frames):
     meat = frame_meat(list(blocks), devs, band)
     record = {"band": band, "lags": [pr[0] for pr in profiles], "rho": [pr[1] for pr in profiles],
               "spacing": [pr[2] for pr in profiles], "n_frames": [dv.n_frames for dv in devs]}
+    if r is not None:
+        record.update(repeated_error_record(jac, blocks, np.asarray(r)[:n_rows].reshape(
+            n_fields, -1, 2), devs, band, meat))
     return meat, record
 
 
@@ -1265,7 +1276,7 @@ def _assemble(out, problem, model, options, spec, datas, fields, freqs, absolute
               held=(), profile_ci=None, ridge=None):
     r, jac = out.residuals, out.jacobian
     meat, frame_record = (None, None) if frames is None else _frames_meat(
-        jac, model.n_fields, datas, frames)
+        jac, model.n_fields, datas, frames, r)
     ok_fields = np.asarray(out.aux["ok"])
     free_index = np.asarray(model.free_index, dtype=int)
     theta_full = np.asarray(full_theta(out.theta, problem, model))

@@ -33,7 +33,7 @@ from ._data import field_data
 from ._params import KIND_LOWER, Transform
 from ._result import FitResult, ParameterTable, ProfileLikelihood
 from ._stats import crossings, statistics
-from ._window import check_window, window_points
+from ._window import check_window, shape_matrices, window_points
 
 # Scan for the starting height: h - a from 1e-3 L to 30 L, and h = inf (the unbounded fluid). Every
 # scan (start, lower bound) has _N_SCAN heights, so the vmapped chi-square compiles once.
@@ -54,7 +54,8 @@ class HeightProblem(eqx.Module):
     length: jax.Array
     focal_plane: jax.Array  # m; NaN = the rod's plane
     transform: Transform
-    window: jax.Array  # side of the averaging square (m), inverse._window.effective_window
+    window: jax.Array  # side of the averaging square (m), inverse._window.effective_window, or
+    # (P, 2, 2) per-point shapes (inverse._window.shape_matrices) at the vectors' centroids
     window_order: int = eqx.field(static=True, default=0)  # Gauss-Legendre nodes per side; 0 none
 
 
@@ -182,6 +183,8 @@ def fit_height(avg, length, radius, omega, *, lines=(-0.25, 0.25), focal_plane=N
     # one grid share one compiled fit whatever their masks.
     used = np.flatnonzero(select.ravel())
     points, values, sigma = data.points[used], data.values[used, 1], data.sigma[used, 1]
+    if data.spread is not None and order > 0:  # at the centroids, with their vectors' moments
+        side = shape_matrices(0.0 if window is None else window, data.spread[used])
     weight = data.mask[used, 1].astype(float)
     n = int(weight.sum())
     if n < 2:

@@ -46,6 +46,19 @@ def _radius_mean(points, values, nodes, radius):
     return mean, std, count
 
 
+def _position_moments(points, nodes, radius):
+    """Centroid (M, 2) and second central moments (M, 3: xx, yy, xy) of the ``points`` within
+    ``radius`` of each node (NaN where none; moments with ddof 0, so 0 for one point)."""
+    x, y = points[:, 0], points[:, 1]
+    mean, _, _ = _radius_mean(points, np.column_stack([x, y, x * x, y * y, x * y]), nodes,
+                              radius)
+    cx, cy = mean[:, 0], mean[:, 1]
+    spread = np.column_stack([mean[:, 2] - cx * cx, mean[:, 3] - cy * cy, mean[:, 4] - cx * cy])
+    # Round-off of E[x^2] - E[x]^2 (px-sized coordinates: ~1e-11 px^2) must not go negative.
+    spread[:, :2] = np.maximum(spread[:, :2], 0.0)
+    return mean[:, :2], spread
+
+
 def _rotation(angle_deg):
     t = np.deg2rad(angle_deg)
     return np.array([[np.cos(t), -np.sin(t)], [np.sin(t), np.cos(t)]])
@@ -119,10 +132,12 @@ def _average_points(p, vec, grid, radius, extent, frame=None, n_frames=0):
     with np.errstate(invalid="ignore"):
         se = std / np.sqrt(count)[:, None]
     flags = np.where(count > 0, FLAG_VALID, FLAG_MASKED).reshape(shape)
+    centroid, spread = _position_moments(p, nodes, radius)
     avg = VectorField(
         x=gx, y=gy, u=mean[:, 0].reshape(shape), v=mean[:, 1].reshape(shape),
         stderr=np.stack([se[:, 0].reshape(shape), se[:, 1].reshape(shape)]),
         count=count.reshape(shape), flags=flags, unit="px",
+        centroid=centroid.T.reshape((2,) + shape), spread=spread.T.reshape((3,) + shape),
     )
     if frame is None:
         return avg
@@ -203,7 +218,12 @@ def corotating_average(fields, angles, centres, grid=16, radius=9, *, extent=Non
     -------
     VectorField
         On the co-rotating grid, with ``stderr`` (2, ny, nx), ``count`` and ``flags``
-        (``FLAG_MASKED`` where no vector fell within ``radius``).
+        (``FLAG_MASKED`` where no vector fell within ``radius``), ``centroid`` (2, ny, nx): the
+        mean co-rotating position of the vectors averaged at each node (NaN where none), and
+        ``spread`` (3, ny, nx): their second central moments (xx, yy, xy), px^2. The grid
+        stays as it is (for plots and integrals); the value at a node is the mean flow about
+        its centroid, which :func:`inverse.fit` uses as the data position (the pooled vectors
+        of a few frames at nearly one orientation sit up to a disk radius off the node).
     frames : VectorField, only with ``per_frame=True``
         A stack of n fields on the same grid, arrays (n, ny, nx): ``u``, ``v`` the mean of frame
         k's vectors within ``radius`` of each node (NaN where it has none), ``count`` their

@@ -40,6 +40,13 @@ class VectorField:
     snr : array, shape (ny, nx), optional
         Correlation peak ratio (first / second peak) per vector.
     unit : {"px", "m"}
+    centroid : array, shape (2, ny, nx), optional
+        Mean position (x, y) of the samples averaged into each vector (same unit as x, y; NaN
+        where none), from :func:`piv.corotating_average`; a node's value is the mean of the PIV
+        vectors near it, so it stands for the flow about this point, not about (x, y).
+    spread : array, shape (3, ny, nx), optional
+        Second central moments (xx, yy, xy) of those sample positions about the centroid
+        (unit squared; 0 for a single sample).
     """
 
     x: Any
@@ -51,6 +58,8 @@ class VectorField:
     flags: Any = None
     snr: Any = None
     unit: str = dataclasses.field(default="m", metadata=dict(static=True))
+    centroid: Any = None
+    spread: Any = None
 
     def __post_init__(self):
         if self.unit not in UNITS:
@@ -69,6 +78,11 @@ class VectorField:
                     "stderr=np.stack([s, s]))" if np.shape(self.stderr) == shape else "")
             raise ValueError(f"stderr must have shape (2, *u.shape) = {(2, *shape)}, the standard "
                              f"errors of u and of v, got {np.shape(self.stderr)}{hint}")
+        for name, n_comp in (("centroid", 2), ("spread", 3)):
+            value = getattr(self, name)
+            if np.ndim(value) > 0 and np.size(value) != n_comp * size:
+                raise ValueError(f"{name} must have shape ({n_comp}, *u.shape) = "
+                                 f"{(n_comp, *shape)}, got {np.shape(value)}")
         for name in ("count", "flags", "snr"):
             value = getattr(self, name)
             if np.ndim(value) > 0 and np.size(value) != size:

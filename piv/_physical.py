@@ -47,6 +47,23 @@ def _opt(a, scale):
     return None if a is None else np.asarray(a, dtype=float) * scale
 
 
+def _centroid(field, convert):
+    """The field's centroids (2, ...) through ``convert(x, y) -> (X, Y)``, or None."""
+    if field.centroid is None:
+        return None
+    c = np.asarray(field.centroid, dtype=float)
+    return np.stack(convert(c[0], c[1]))
+
+
+def _spread(field, scale, sign):
+    """Second moments (xx, yy, xy) of the positions scaled by ``scale**2``; the mirror flips
+    the sign of xy."""
+    if field.spread is None:
+        return None
+    m = np.asarray(field.spread, dtype=float) * scale**2
+    return np.stack([m[0], m[1], sign * m[2]])
+
+
 def to_physical(field, pixel_size, dt, view="below", origin=(0.0, 0.0)):
     """Convert a field in pixels (image frame) to metres and m/s (physical frame).
 
@@ -70,7 +87,8 @@ def to_physical(field, pixel_size, dt, view="below", origin=(0.0, 0.0)):
     -------
     VectorField
         ``unit="m"``, in the right-handed frame with z up into the fluid. ``stderr`` is scaled like
-        the velocities (both components positive); ``flags``, ``count`` and ``snr`` are kept.
+        the velocities (both components positive); ``centroid`` is converted like x, y and
+        ``spread`` like their products; ``flags``, ``count`` and ``snr`` are kept.
 
     Examples
     --------
@@ -92,12 +110,17 @@ def to_physical(field, pixel_size, dt, view="below", origin=(0.0, 0.0)):
         raise ValueError(f"to_physical needs a field in pixels (unit='px'), got unit={field.unit!r}")
     s, dt, sign, (x0, y0) = _check(pixel_size, dt, view, origin)
     vel = s / dt
+
+    def convert(x, y):
+        return (np.asarray(x, float) - x0) * s, sign * (np.asarray(y, float) - y0) * s
+
+    x, y = convert(field.x, field.y)
     return field.replace(
-        x=(np.asarray(field.x, float) - x0) * s,
-        y=sign * (np.asarray(field.y, float) - y0) * s,
+        x=x, y=y,
         u=np.asarray(field.u, float) * vel,
         v=sign * np.asarray(field.v, float) * vel,
         stderr=_opt(field.stderr, vel),
+        centroid=_centroid(field, convert), spread=_spread(field, s, sign),
         unit="m",
     )
 
@@ -134,11 +157,16 @@ def to_pixels(field, pixel_size, dt, view="below", origin=(0.0, 0.0)):
         raise ValueError(f"to_pixels needs a field in metres (unit='m'), got unit={field.unit!r}")
     s, dt, sign, (x0, y0) = _check(pixel_size, dt, view, origin)
     vel = dt / s
+
+    def convert(x, y):
+        return np.asarray(x, float) / s + x0, sign * np.asarray(y, float) / s + y0
+
+    x, y = convert(field.x, field.y)
     return field.replace(
-        x=np.asarray(field.x, float) / s + x0,
-        y=sign * np.asarray(field.y, float) / s + y0,
+        x=x, y=y,
         u=np.asarray(field.u, float) * vel,
         v=sign * np.asarray(field.v, float) * vel,
         stderr=_opt(field.stderr, vel),
+        centroid=_centroid(field, convert), spread=_spread(field, 1.0 / s, sign),
         unit="px",
     )

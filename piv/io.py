@@ -510,14 +510,14 @@ def read_openpiv(path, *, transformed=True, unit="px"):
 # HDF5 results
 # --------------------------------------------------------------------------------------------
 
-_FIELD_ARRAYS = ("x", "y", "u", "v", "stderr", "count", "flags", "snr")
+_FIELD_ARRAYS = ("x", "y", "u", "v", "stderr", "count", "flags", "snr", "centroid", "spread")
 _REQUIRED = ("x", "y", "u", "v")
 
 
 def _units(unit):
     vel = "px/frame" if unit == "px" else "m/s"
     return {"x": unit, "y": unit, "u": vel, "v": vel, "stderr": vel, "count": "1", "flags": "1",
-            "snr": "1"}
+            "snr": "1", "centroid": unit, "spread": f"{unit}^2"}
 
 
 def _field_group(field: VectorField) -> dict:

@@ -46,8 +46,9 @@ def _pipeline(app, seed, state, height):
     return data, avg["frames"]
 
 
-@pytest.mark.slow
-def test_image_level_calibration_over_seeds():
+def _setup():
+    """The truth, the true steady state, the demo's start and the fit options (shared by the
+    seeds and by ``benchmarks``-style scripts that run seed chunks)."""
     from jaxfil import app
     from jaxfil.app._shared import model_filament, steady
 
@@ -56,52 +57,81 @@ def test_image_level_calibration_over_seeds():
     height = dict(zip(app.DEMO_FREQUENCIES, app.DEMO_HEIGHTS))[FREQUENCY]
     truth = {"height": height, "bending_modulus": p["bending_modulus"],
              "magnetization": p["magnetization"]}
-    state = steady(model_filament(p, n_seg), p["field"], FREQUENCY, height,
-                       p["viscosity"])
+    state = steady(model_filament(p, n_seg), p["field"], FREQUENCY, height, p["viscosity"])
     # The demo's starting point: A twice, M 0.6 times the truth.
     start = jaxfil.Filament(p["length"], p["radius"], 2 * p["bending_modulus"],
                             0.6 * p["magnetization"], n_segments=n_seg)
-    window = np.atleast_1d(settings.window)[-1] * imaging.pixel_size
-    z = {name: [] for name in FREE}
-    z_independent = {name: [] for name in FREE}
-    held, inside, converged = 0, 0, 0
-    for seed in range(N_SEEDS):
-        data, frames = _pipeline(app, seed, state, height)
-        res = inverse.fit([data], start, p["field"], [FREQUENCY], p["viscosity"], free=FREE,
-                          frames=[frames], window=window,
-                          averaging_radius=settings.radius * imaging.pixel_size,
-                          window_order=options["window_order"])
-        converged += bool(res.converged)
-        se_independent = dict(zip(res.names, res.frame_correlation["stderr_independent"]))
-        line = [f"seed {seed}:"]
-        for name in FREE:
-            component = name + ("[0]" if name == "height" else "")
-            if not np.all(res.determined[name]):
-                held += 1
-                lo, hi = res.profile_ci[component]
-                ok = (lo is None or lo <= truth[name]) and (hi is None or truth[name] <= hi)
-                inside += ok
-                line.append(f"{name} held in [{lo}, {hi}] ({'in' if ok else 'OUT'})")
-                continue
-            est = float(np.ravel(res.params[name])[0])
-            z[name].append((est - truth[name]) / float(np.ravel(res.stderr[name])[0]))
-            z_independent[name].append((est - truth[name]) / se_independent[component])
-            line.append(f"{name} {est:.4g} z {z[name][-1]:+.2f} (independent "
-                        f"{z_independent[name][-1]:+.2f})")  # conditional on a held A
-        print(" ".join(line), flush=True)
-    print(f"\n{N_SEEDS} seeds, {converged} converged; held components {held}, truth inside "
-          f"the profile interval in {inside}")
+    fit_options = dict(window=np.atleast_1d(settings.window)[-1] * imaging.pixel_size,
+                       averaging_radius=settings.radius * imaging.pixel_size,
+                       window_order=options["window_order"])
+    return dict(app=app, p=p, height=height, truth=truth, state=state, start=start,
+                fit_options=fit_options)
+
+
+def seed_result(seed, setup, at_centroids=True):
+    """One seed's fit: ``{"seed", "converged", name: {"estimate", "z", "z_independent",
+    "held", "interval", "inside"}}``. ``at_centroids=False`` drops the average's centroids
+    (the model at the grid nodes with the disk's uniform moments: the fit before issue 14)."""
+    app, p, truth = setup["app"], setup["p"], setup["truth"]
+    data, frames = _pipeline(app, seed, setup["state"], setup["height"])
+    if not at_centroids:
+        data = data.replace(centroid=None, spread=None)
+    res = inverse.fit([data], setup["start"], p["field"], [FREQUENCY], p["viscosity"],
+                      free=FREE, frames=[frames], **setup["fit_options"])
+    se_independent = dict(zip(res.names, res.frame_correlation["stderr_independent"]))
+    record = res.frame_correlation
+    ratio = dict(zip(res.names, np.asarray(record.get("residual_se_ratio", []), float).tolist()))
+    out = {"seed": seed, "converged": bool(res.converged),
+           "repeated_error": float(record.get("repeated_error", np.nan))}
     for name in FREE:
-        for label, values in (("frames", z[name]), ("independent", z_independent[name])):
-            v = np.asarray(values)
+        component = name + ("[0]" if name == "height" else "")
+        if not np.all(res.determined[name]):
+            lo, hi = res.profile_ci[component]
+            ok = (lo is None or lo <= truth[name]) and (hi is None or truth[name] <= hi)
+            out[name] = {"held": True, "interval": (lo, hi), "inside": bool(ok)}
+            continue
+        est = float(np.ravel(res.params[name])[0])
+        out[name] = {"held": False, "estimate": est,
+                     "z": (est - truth[name]) / float(np.ravel(res.stderr[name])[0]),
+                     # conditional on a held A
+                     "z_independent": (est - truth[name]) / se_independent[component],
+                     "se": float(np.ravel(res.stderr[name])[0]),
+                     "residual_se_ratio": ratio.get(component, float("nan"))}
+    return out
+
+
+def summarise(results):
+    """Print the per-parameter figures; return the pooled (coverage, z rms, n estimates)."""
+    held = sum(r[n]["held"] for r in results for n in FREE)
+    inside = sum(r[n].get("inside", False) for r in results for n in FREE)
+    converged = sum(r["converged"] for r in results)
+    print(f"\n{len(results)} seeds, {converged} converged; held components {held}, truth inside "
+          f"the profile interval in {inside}")
+    pooled = []
+    for name in FREE:
+        for key in ("z", "z_independent"):
+            v = np.asarray([r[name][key] for r in results if not r[name]["held"]])
             if v.size:
-                print(f"{name} ({label}): {v.size} determined, 2-SE coverage "
+                print(f"{name} ({key}): {v.size} determined, 2-SE coverage "
                       f"{np.mean(np.abs(v) <= 2):.3f}, z mean {v.mean():+.2f}, "
                       f"rms {np.sqrt(np.mean(v**2)):.2f}")
-    pooled = np.concatenate([np.asarray(v) for v in z.values()])
+                if key == "z":
+                    pooled.append(v)
+    pooled = np.concatenate(pooled) if pooled else np.zeros(0)
     cover, rms = np.mean(np.abs(pooled) <= 2), np.sqrt(np.mean(pooled**2))
     print(f"pooled (frames): {pooled.size} estimates, coverage {cover:.3f}, z rms {rms:.2f}")
+    return cover, rms, pooled.size, converged
+
+
+@pytest.mark.slow
+def test_image_level_calibration_over_seeds():
+    setup = _setup()
+    results = []
+    for seed in range(N_SEEDS):
+        results.append(seed_result(seed, setup))
+        print(results[-1], flush=True)
+    cover, rms, n, converged = summarise(results)
     assert converged == N_SEEDS
-    assert pooled.size >= 120  # the bands below are then >= 2 sd of the estimates
+    assert n >= 120  # h and M per seed: the bands below are then >= 2 sd of the estimates
     assert abs(cover - 0.95) <= 0.04
     assert abs(rms - 1.0) <= 0.15

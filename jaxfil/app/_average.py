@@ -19,10 +19,13 @@ __all__ = ["SCHEMA", "average_stage", "write_average", "read_average", "default_
 
 #: The layout of an ``average_<f>Hz.h5``.
 SCHEMA = {
-    "average": Group({"x": "m", "y": "m", "u": "m/s", "v": "m/s", "stderr": "m/s", "count": "1"},
+    "average": Group({"x": "m", "y": "m", "u": "m/s", "v": "m/s", "stderr": "m/s", "count": "1",
+                      "centroid": "m", "spread": "m^2"},
                      required=("x", "y", "u", "v"),
                      meaning="co-rotating average, centre of rotation at the origin, mid-part "
-                             "along +x"),
+                             "along +x; centroid (2, ny, nx): mean position of the vectors "
+                             "averaged at each node (the fit's data positions), spread (3, ny, "
+                             "nx): their second central moments xx, yy, xy"),
     "average_px": Group({"x": "px", "y": "px", "u": "px/frame", "v": "px/frame"}, optional=True,
                         meaning="the same average in image units"),
     "integrals": Group({"radii": "m", "circulation": "m^2/s", "flux": "m^2/s"}, optional=True,
