@@ -212,13 +212,25 @@ def repeated_error(r_fields, devs_list) -> float:
 
 
 def repeated_error_record(jac, jac_fields, r_fields, devs_list, band, meat) -> dict:
-    """``{"repeated_error": ratio, "residual_se_ratio": (p,)}``: :func:`repeated_error` and,
-    per free component, the SE from :func:`residual_meat` over the SE from the frames' ``meat``
-    (both sandwiches with ``H = J^T J`` of all rows; held components' zero columns give NaN)."""
+    """``{"repeated_error": ratio, "repeated_error_scale": max(1, ratio), "residual_se_ratio":
+    (p,)}``: :func:`repeated_error`, the factor the frames' meat is multiplied by to count the
+    error that repeats in every frame, and, per free component, the SE from
+    :func:`residual_meat` over the SE from the frames' ``meat`` (both sandwiches with
+    ``H = J^T J`` of all rows; held components' zero columns give NaN; a diagnostic, not used:
+    one field's residuals make it too noisy, measured).
+
+    Why a scale: the residuals' sum of squares is 1.0-2.1 times (median 1.4, 16 image-level
+    seeds at 3 Hz) what the frames' scatter predicts, and nodes seen in all frames carry that
+    excess as much as the others, so the repeated part is modelled as the frame-to-frame part
+    times ``ratio - 1`` (same spatial structure, as the classical residual-variance scaling of
+    least squares assumes of the independent part). Never below 1: the frames measure a part
+    of the error with more degrees of freedom than the residuals do."""
     jac = np.asarray(jac)
     h_inv = np.linalg.pinv(jac.T @ jac)
     m_res = residual_meat(list(jac_fields), list(r_fields), devs_list, band)
     with np.errstate(invalid="ignore", divide="ignore"):
         ratio = np.sqrt(np.diag(h_inv @ m_res @ h_inv) / np.diag(h_inv @ meat @ h_inv))
-    return {"repeated_error": repeated_error(r_fields, devs_list),
+    excess = repeated_error(r_fields, devs_list)
+    return {"repeated_error": excess,
+            "repeated_error_scale": float(max(1.0, excess)) if np.isfinite(excess) else 1.0,
             "residual_se_ratio": np.where(np.any(jac != 0, axis=0), ratio, np.nan)}

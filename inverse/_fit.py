@@ -1192,9 +1192,10 @@ def _frames_meat(jac, n_fields, datas, frames, r=None):
     meat = frame_meat(list(blocks), devs, band)
     record = {"band": band, "lags": [pr[0] for pr in profiles], "rho": [pr[1] for pr in profiles],
               "spacing": [pr[2] for pr in profiles], "n_frames": [dv.n_frames for dv in devs]}
-    if r is not None:
+    if r is not None:  # the error that repeats in every frame, from the residuals' excess
         record.update(repeated_error_record(jac, blocks, np.asarray(r)[:n_rows].reshape(
             n_fields, -1, 2), devs, band, meat))
+        meat = meat * record["repeated_error_scale"]
     return meat, record
 
 

@@ -144,7 +144,10 @@ class FitResult:
       of the per-frame deviations per field (``lags`` in grid spacings, ``rho``, ``spacing`` m,
       ``n_frames``), the ``band`` (grid spacings) of the covariance estimate and
       ``stderr_independent`` (per component of `names`, the independent-vector standard errors
-      for comparison).
+      for comparison); ``repeated_error`` (the residuals' sum of squares over what the frames'
+      scatter predicts), ``repeated_error_scale`` (max(1, that): the factor the frames' score
+      covariance was multiplied by, for the error that repeats in every frame) and
+      ``residual_se_ratio`` (a diagnostic, :func:`inverse._covariance.repeated_error_record`).
     - `units`, `free`, `frequencies`, `method`, `loss`, `n_steps`, `confidence`, `kind`.
     """
 

@@ -18,11 +18,14 @@ from inverse._data import field_data
 from inverse._window import shape_matrices
 from jaxfil import app
 
-L, RADIUS = 72.4e-6, 2.13e-6
-A_TRUE, M_TRUE, FIELD, ETA = 2.7e-21, 3.3e-8, 3.44e-3, 1e-3
-FREQ, H_TRUE = 1.0, 2.95e-6  # the demo's 1 Hz case: the flow varies on the window's scale
+_P = app.FILAMENT_0  # the demo's filament 0
+L, RADIUS, A_TRUE, M_TRUE = (_P[k] for k in ("length", "radius", "bending_modulus",
+                                             "magnetization"))
+FIELD, ETA = _P["field"], _P["viscosity"]
+# The demo's 1 Hz case (the flow varies on the window's scale), its 24 px window and 9 px disk
+# at 0.65 um/px.
+FREQ, H_TRUE, WINDOW, DISK = 1.0, app.DEMO_HEIGHTS[0], 24 * 0.65e-6, 9 * 0.65e-6
 N_SEG = 16
-WINDOW, DISK = 15.6e-6, 5.85e-6  # the demo's 24 px window and 9 px disk at 0.65 um/px
 XS = np.linspace(-1.05 * L, 1.05 * L, 8)
 GX, GY = np.meshgrid(XS, XS)
 FAR = (np.abs(GY) > 1.5 * WINDOW) | (np.abs(GX) > L / 2 + 1.5 * WINDOW)
@@ -202,17 +205,22 @@ def test_height_fit_at_the_centroids_removes_a_position_bias():
     v = np.full(gx.shape, np.nan)
     centroid = np.full((2,) + gx.shape, np.nan)
     spread = np.full((3,) + gx.shape, np.nan)
-    for iy, ix in np.argwhere(keep):
+    nodes, positions = np.argwhere(keep), []
+    for iy, ix in nodes:
         n = rng.integers(1, 5)
         r = DISK * np.sqrt(rng.uniform(0.3, 1.0, n))
         phi = rng.uniform(-0.6, 0.6, n) + rng.uniform(0, 2 * np.pi)
         p = np.column_stack([gx[iy, ix] + r * np.cos(phi), gy[iy, ix] + r * np.sin(phi)])
-        q = (p[:, None, :] + sq[None]).reshape(-1, 2)
-        pts = np.column_stack([q, np.full(len(q), H_TRUE)])
-        v[iy, ix] = np.asarray(rod(pts, H_TRUE, omega, RADIUS, L))[:, 1].mean()
+        positions.append(p)
         d = p - p.mean(axis=0)
         centroid[:, iy, ix] = p.mean(axis=0)
         spread[:, iy, ix] = [np.mean(d[:, 0]**2), np.mean(d[:, 1]**2), np.mean(d[:, 0] * d[:, 1])]
+    # One evaluation of the rod's flow at every window sample of every position.
+    q = (np.concatenate(positions)[:, None, :] + sq[None]).reshape(-1, 2)
+    vq = np.asarray(rod(np.column_stack([q, np.full(len(q), H_TRUE)]), H_TRUE, omega, RADIUS,
+                        L))[:, 1].reshape(-1, len(sq)).mean(axis=1)  # per position
+    owner = np.repeat(np.arange(len(nodes)), [len(p) for p in positions])
+    v[tuple(nodes.T)] = np.bincount(owner, vq) / np.bincount(owner)
     sigma = 0.002 * np.nanmax(np.abs(v))
     v = v + rng.normal(0, sigma, v.shape)
     field = piv.VectorField(x=gx, y=gy, u=np.zeros_like(v), v=v,
