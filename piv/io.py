@@ -537,11 +537,11 @@ def save(path, obj, *, group=None, params=None):
 
     Layout: one group per stage, ``/piv`` for raw fields and ``/average`` for averaged ones
     (chosen automatically: a field with ``count`` or ``stderr`` is an average), holding datasets
-    ``x, y, u, v`` (and ``flags, snr, stderr, count`` when present) with their unit in the
-    ``unit`` attribute (``px``, ``px/frame`` or ``m``, ``m/s``); the group's ``kind`` attribute says
-    what it holds. A list of fields is stored as subgroups ``00000``, ``00001``, ... A dict of
-    arrays is stored as datasets of ``group`` (default ``"piv"``); a dict whose values are fields
-    or lists of fields stores each under its key as group name.
+    ``x, y, u, v`` (and ``flags, snr, stderr, count, centroid, spread`` when present) with their
+    unit in the ``unit`` attribute (``px``, ``px/frame`` or ``m``, ``m/s``); the group's ``kind``
+    attribute says what it holds. A list of fields is stored as subgroups ``00000``, ``00001``,
+    ... A dict of arrays is stored as datasets of ``group`` (default ``"piv"``); a dict whose
+    values are fields or lists of fields stores each under its key as group name.
 
     Parameters
     ----------
