@@ -11,10 +11,12 @@ sds or more and a calibrated fit does not fail by chance. The default suite has 
 one seed costs ~15 s of images and PIV and ~30 s of fits (the held A's profile walk), so 10
 seeds would be several minutes.
 
-Measured (README, "Uncertainties of the fits"; 40 seeds, run stopped for time): NOT calibrated,
-h coverage 0.70 and z rms 1.85, M 0.85 and 1.40 (nearly one orientation per rotation at 3 Hz
-with the 6.1 Hz camera: an error that repeats in every frame). This test fails until that is
-modelled.
+Measured (README, "Uncertainties of the fits"): NOT calibrated. Before issue 14's centroids (40
+seeds): h coverage 0.70 and z rms 1.85, M 0.85 and 1.40. With the model at the centroids and the
+frames covariance (60 seeds): h 0.82 and 2.05 (its bias gone: mean error -0.5 % against +1.1 %),
+M 0.88 and 1.69; with the repeated-error scale of the frames covariance (post hoc on those
+seeds) h 0.87 and 1.25, M 0.95 and 1.29, pooled 0.90 and 1.37. Four seeds of 60 have h 13-21 %
+low with residuals 3.5-7.7 times the frames' scatter; untraced. This test fails.
 """
 
 import numpy as np
