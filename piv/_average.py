@@ -150,6 +150,15 @@ def _average_points(p, vec, grid, radius, extent, frame=None, n_frames=0):
     return avg, frames
 
 
+def _mask_few_frames(avg, frame_count, min_frames):
+    """``avg`` with the nodes seen by fewer than ``min_frames`` frames masked."""
+    few = np.sum(np.asarray(frame_count) > 0, axis=0) < min_frames
+    if not few.any():
+        return avg
+    return avg.replace(u=np.where(few, np.nan, avg.u), v=np.where(few, np.nan, avg.v),
+                       flags=np.where(few, FLAG_MASKED, avg.flags))
+
+
 def _convert(avg, out_unit, pixel_size, dt, view):
     if out_unit in (None, "px"):
         return avg
@@ -176,7 +185,7 @@ def checked_angles_and_centres(angles, centres, n, what):
 
 
 def corotating_average(fields, angles, centres, grid=16, radius=9, *, extent=None, out_unit=None,
-                       pixel_size=None, dt=None, view="below", per_frame=False):
+                       pixel_size=None, dt=None, view="below", per_frame=False, min_frames=1):
     """Average µPIV fields in the frame co-rotating with the filament.
 
     Each frame's vectors are moved so that the frame's centre of rotation is the origin, and their
@@ -213,6 +222,13 @@ def corotating_average(fields, angles, centres, grid=16, radius=9, *, extent=Non
         Passed to :func:`piv.to_physical` when ``out_unit="m"``.
     per_frame : bool
         Also return the per-frame node values (see Returns).
+    min_frames : int
+        Nodes whose vectors come from fewer frames are masked (``FLAG_MASKED``, u, v NaN; the
+        grid, counts and centroids are kept). At the field's edge a node is covered by the
+        image in a few frames only; its value then carries the PIV's error at the image
+        border in the same way in each, and its standard error and frame scatter rest on a
+        few vectors (measured at 3 Hz, 8 frames: 6 such nodes took the joint fit's height
+        21 % low).
 
     Returns
     -------
@@ -240,6 +256,8 @@ def corotating_average(fields, angles, centres, grid=16, radius=9, *, extent=Non
     (0.0, -1.0)
     """
     fields, a, c = _check_sequence(fields, angles, centres)
+    if not (np.isfinite(min_frames) and min_frames >= 1):
+        raise ValueError(f"min_frames must be >= 1, got {min_frames!r}")
     p_all, v_all, frame_all = [], [], []
     for k, (f, ang, cen) in enumerate(zip(fields, a, c)):
         x, y, u, v = _valid_points(f)
@@ -250,11 +268,17 @@ def corotating_average(fields, angles, centres, grid=16, radius=9, *, extent=Non
     p, vec = np.concatenate(p_all), np.concatenate(v_all)
     if len(p) == 0:
         raise ValueError("no valid vectors in any field: nothing to average")
-    if not per_frame:
+    if not per_frame and min_frames <= 1:
         return _convert(_average_points(p, vec, grid, radius, extent), out_unit, pixel_size, dt,
                         view)
+    if not per_frame:
+        avg, frames = _average_points(p, vec, grid, radius, extent, np.concatenate(frame_all),
+                                      len(fields))
+        return _convert(_mask_few_frames(avg, frames.count, min_frames), out_unit, pixel_size,
+                        dt, view)
     avg, frames = _average_points(p, vec, grid, radius, extent, np.concatenate(frame_all),
                                   len(fields))
+    avg = _mask_few_frames(avg, frames.count, min_frames)
     return (_convert(avg, out_unit, pixel_size, dt, view),
             _convert(frames, out_unit, pixel_size, dt, view))
 

@@ -90,6 +90,25 @@ def test_centroid_and_spread_of_hand_placed_vectors():
         avg.replace(spread=avg.spread[:2])
 
 
+def test_nodes_seen_by_few_frames_are_masked():
+    # Frame 0 covers x in [0, 40], frame 1 only [0, 20]: nodes beyond 20 are seen by one frame.
+    y, x = np.mgrid[0:41:4, 0:41:4].astype(float)
+    f0 = piv.VectorField(x=x, y=y, u=np.ones_like(x), v=np.zeros_like(x), unit="px")
+    part = x <= 20
+    f1 = piv.VectorField(x=x[part], y=y[part], u=np.ones(part.sum()), v=np.zeros(part.sum()),
+                         unit="px")
+    kw = dict(angles=[0.0, 0.0], centres=[(0.0, 0.0)] * 2, grid=4, radius=2.5)
+    avg, frames = piv.corotating_average([f0, f1], per_frame=True, min_frames=2, **kw)
+    seen = np.sum(frames.count > 0, axis=0)
+    np.testing.assert_array_equal(np.isfinite(avg.u), seen >= 2)
+    assert np.any(seen == 1) and np.all(avg.flags[seen == 1] == piv.FLAG_MASKED)
+    plain = piv.corotating_average([f0, f1], **kw)
+    assert np.all(np.isfinite(plain.u[seen >= 1]))
+    np.testing.assert_array_equal(piv.corotating_average([f0, f1], min_frames=2, **kw).u, avg.u)
+    with pytest.raises(ValueError, match="min_frames"):
+        piv.corotating_average([f0, f1], min_frames=0, **kw)
+
+
 def test_centroid_and_spread_survive_the_average_file(tmp_path):
     f = piv.VectorField(x=np.arange(6.0).reshape(2, 3), y=np.ones((2, 3)), u=np.ones((2, 3)),
                         v=np.zeros((2, 3)), count=np.ones((2, 3)), unit="m",

@@ -65,7 +65,8 @@ def average_stage(fields, angles, centres, *, pixel_size, dt, view="below", freq
       the inter-frame time, during which the filament turns by 360 f dt degrees; its orientation
       at mid-exposure, the frame-a angle plus half that turn, is the one the vectors are rotated
       by (without it the averaged field is turned by 180 f dt degrees against the filament).
-    - `settings`: averaging grid and radius (px).
+    - `settings`: averaging grid and radius (px). Nodes seen by fewer than half the frames
+      (the field's edge) are masked (``piv.corotating_average(..., min_frames=)``).
     - `extent`: half-width of the averaging grid (px); default that of the data.
     - `radii`: circle radii (m) for :func:`piv.line_integrals`; None: :func:`default_radii`
       within the field when `length` (m) is given, else none.
@@ -93,7 +94,8 @@ def average_stage(fields, angles, centres, *, pixel_size, dt, view="below", freq
         angles = angles + sense * 0.5 * 360.0 * float(frequency) * float(dt)
     avg_px, frames_px = piv.corotating_average(fields, angles, centres, grid=settings.grid,
                                                radius=settings.radius, extent=extent,
-                                               per_frame=True)
+                                               per_frame=True,
+                                               min_frames=max(1, (len(fields) + 1) // 2))
     avg = piv.to_physical(avg_px, pixel_size=pixel_size, dt=dt, view=view)
     frames = piv.to_physical(frames_px, pixel_size=pixel_size, dt=dt, view=view)
     out = {"average_px": avg_px, "average": avg, "frames": frames}
