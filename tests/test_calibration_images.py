@@ -16,7 +16,10 @@ seeds): h coverage 0.70 and z rms 1.85, M 0.85 and 1.40. With the model at the c
 frames covariance (60 seeds): h 0.82 and 2.05 (its bias gone: mean error -0.5 % against +1.1 %),
 M 0.88 and 1.69; with the repeated-error scale of the frames covariance (post hoc on those
 seeds) h 0.87 and 1.25, M 0.95 and 1.29, pooled 0.90 and 1.37. Four seeds of 60 have h 13-21 %
-low with residuals 3.5-7.7 times the frames' scatter; untraced. This test fails.
+low with residuals 3.5-7.7 times the frames' scatter, three of seeds 60-76 22-26 % high: traced
+to field-edge nodes seen by 2-3 of the 8 frames, now masked by the average stage (min_frames,
+half the frames); with that, see the README's last row (few seeds, run out of time). This test
+is expected to fail still.
 """
 
 import numpy as np
