@@ -219,10 +219,11 @@ def repeated_error_record(jac, jac_fields, r_fields, devs_list, band, meat) -> d
     ``H = J^T J`` of all rows; held components' zero columns give NaN; a diagnostic, not used:
     one field's residuals make it too noisy, measured).
 
-    Why a scale: the residuals' sum of squares is 0.98-2.1 times (median 1.36; 3.5-7.7 in 4 of
-    60 image-level seeds at 3 Hz, README) what the frames' scatter predicts, and nodes seen in
-    all frames carry that excess as much as the others, so the repeated part is modelled as the frame-to-frame part
-    times ``ratio - 1`` (same spatial structure, as the classical residual-variance scaling of
+    Why a scale: the residuals' sum of squares is 0.98-2.1 times (median 1.36, 56 of 60
+    image-level seeds at 3 Hz, README; 3.5-7.7 in the other 4, field-edge nodes now masked by
+    the average stage) what the frames' scatter predicts, and nodes seen in all frames carry
+    that excess as much as the others, so the repeated part is modelled as the frame-to-frame
+    part times ``ratio - 1`` (same spatial structure, as the classical residual-variance scaling of
     least squares assumes of the independent part). Never below 1: the frames measure a part
     of the error with more degrees of freedom than the residuals do."""
     jac = np.asarray(jac)
