@@ -46,6 +46,19 @@ def _radius_mean(points, values, nodes, radius):
     return mean, std, count
 
 
+def _position_moments(points, nodes, radius):
+    """Centroid (M, 2) and second central moments (M, 3: xx, yy, xy) of the ``points`` within
+    ``radius`` of each node (NaN where none; moments with ddof 0, so 0 for one point)."""
+    x, y = points[:, 0], points[:, 1]
+    mean, _, _ = _radius_mean(points, np.column_stack([x, y, x * x, y * y, x * y]), nodes,
+                              radius)
+    cx, cy = mean[:, 0], mean[:, 1]
+    spread = np.column_stack([mean[:, 2] - cx * cx, mean[:, 3] - cy * cy, mean[:, 4] - cx * cy])
+    # Round-off of E[x^2] - E[x]^2 (px-sized coordinates: ~1e-11 px^2) must not go negative.
+    spread[:, :2] = np.maximum(spread[:, :2], 0.0)
+    return mean[:, :2], spread
+
+
 def _rotation(angle_deg):
     t = np.deg2rad(angle_deg)
     return np.array([[np.cos(t), -np.sin(t)], [np.sin(t), np.cos(t)]])
@@ -119,10 +132,12 @@ def _average_points(p, vec, grid, radius, extent, frame=None, n_frames=0):
     with np.errstate(invalid="ignore"):
         se = std / np.sqrt(count)[:, None]
     flags = np.where(count > 0, FLAG_VALID, FLAG_MASKED).reshape(shape)
+    centroid, spread = _position_moments(p, nodes, radius)
     avg = VectorField(
         x=gx, y=gy, u=mean[:, 0].reshape(shape), v=mean[:, 1].reshape(shape),
         stderr=np.stack([se[:, 0].reshape(shape), se[:, 1].reshape(shape)]),
         count=count.reshape(shape), flags=flags, unit="px",
+        centroid=centroid.T.reshape((2,) + shape), spread=spread.T.reshape((3,) + shape),
     )
     if frame is None:
         return avg
@@ -133,6 +148,15 @@ def _average_points(p, vec, grid, radius, extent, frame=None, n_frames=0):
         u=fm[..., 0].reshape(stack), v=fm[..., 1].reshape(stack), count=fc.reshape(stack),
         flags=np.where(fc > 0, FLAG_VALID, FLAG_MASKED).reshape(stack), unit="px")
     return avg, frames
+
+
+def _mask_few_frames(avg, frame_count, min_frames):
+    """``avg`` with the nodes seen by fewer than ``min_frames`` frames masked."""
+    few = np.sum(np.asarray(frame_count) > 0, axis=0) < min_frames
+    if not few.any():
+        return avg
+    return avg.replace(u=np.where(few, np.nan, avg.u), v=np.where(few, np.nan, avg.v),
+                       flags=np.where(few, FLAG_MASKED, avg.flags))
 
 
 def _convert(avg, out_unit, pixel_size, dt, view):
@@ -161,7 +185,7 @@ def checked_angles_and_centres(angles, centres, n, what):
 
 
 def corotating_average(fields, angles, centres, grid=16, radius=9, *, extent=None, out_unit=None,
-                       pixel_size=None, dt=None, view="below", per_frame=False):
+                       pixel_size=None, dt=None, view="below", per_frame=False, min_frames=1):
     """Average µPIV fields in the frame co-rotating with the filament.
 
     Each frame's vectors are moved so that the frame's centre of rotation is the origin, and their
@@ -198,12 +222,24 @@ def corotating_average(fields, angles, centres, grid=16, radius=9, *, extent=Non
         Passed to :func:`piv.to_physical` when ``out_unit="m"``.
     per_frame : bool
         Also return the per-frame node values (see Returns).
+    min_frames : int
+        Nodes whose vectors come from fewer frames are masked (``FLAG_MASKED``, u, v NaN; the
+        grid, counts and centroids are kept). At the field's edge a node is covered by the
+        image in a few frames only; its value then carries the PIV's error at the image
+        border in the same way in each, and its standard error and frame scatter rest on a
+        few vectors (measured at 3 Hz, 8 frames: 6 such nodes took the joint fit's height
+        21 % low).
 
     Returns
     -------
     VectorField
         On the co-rotating grid, with ``stderr`` (2, ny, nx), ``count`` and ``flags``
-        (``FLAG_MASKED`` where no vector fell within ``radius``).
+        (``FLAG_MASKED`` where no vector fell within ``radius``), ``centroid`` (2, ny, nx): the
+        mean co-rotating position of the vectors averaged at each node (NaN where none), and
+        ``spread`` (3, ny, nx): their second central moments (xx, yy, xy), px^2. The grid
+        stays as it is (for plots and integrals); the value at a node is the mean flow about
+        its centroid, which :func:`inverse.fit` uses as the data position (the pooled vectors
+        of a few frames at nearly one orientation sit up to a disk radius off the node).
     frames : VectorField, only with ``per_frame=True``
         A stack of n fields on the same grid, arrays (n, ny, nx): ``u``, ``v`` the mean of frame
         k's vectors within ``radius`` of each node (NaN where it has none), ``count`` their
@@ -220,6 +256,8 @@ def corotating_average(fields, angles, centres, grid=16, radius=9, *, extent=Non
     (0.0, -1.0)
     """
     fields, a, c = _check_sequence(fields, angles, centres)
+    if not (np.isfinite(min_frames) and min_frames >= 1):
+        raise ValueError(f"min_frames must be >= 1, got {min_frames!r}")
     p_all, v_all, frame_all = [], [], []
     for k, (f, ang, cen) in enumerate(zip(fields, a, c)):
         x, y, u, v = _valid_points(f)
@@ -230,11 +268,17 @@ def corotating_average(fields, angles, centres, grid=16, radius=9, *, extent=Non
     p, vec = np.concatenate(p_all), np.concatenate(v_all)
     if len(p) == 0:
         raise ValueError("no valid vectors in any field: nothing to average")
-    if not per_frame:
+    if not per_frame and min_frames <= 1:
         return _convert(_average_points(p, vec, grid, radius, extent), out_unit, pixel_size, dt,
                         view)
+    if not per_frame:
+        avg, frames = _average_points(p, vec, grid, radius, extent, np.concatenate(frame_all),
+                                      len(fields))
+        return _convert(_mask_few_frames(avg, frames.count, min_frames), out_unit, pixel_size,
+                        dt, view)
     avg, frames = _average_points(p, vec, grid, radius, extent, np.concatenate(frame_all),
                                   len(fields))
+    avg = _mask_few_frames(avg, frames.count, min_frames)
     return (_convert(avg, out_unit, pixel_size, dt, view),
             _convert(frames, out_unit, pixel_size, dt, view))
 
