@@ -53,7 +53,9 @@ def pytest_unconfigure(config):
 LONGEST_FIRST = ("test_demo.py", "test_inverse_fit.py", "test_notebooks.py", "test_flow.py",
                  "test_inverse_conditions.py", "test_inverse_shape.py", "test_inverse_window.py",
                  "test_batch_fit.py", "test_inverse_uncertainty.py", "test_cli.py",
-                 "test_mixing.py", "test_design.py", "test_dynamics.py", "test_transient.py",
+                 "test_mixing.py", "test_design.py", "test_design_noise15.py", "test_dynamics.py",
+                 "test_transient.py", "test_transient_free15.py", "test_fast_paths.py",
+                 "test_centroids.py",
                  "test_sweep.py", "test_sharding.py", "test_mechanics.py",
                  "test_report_uncertainty.py")
 
