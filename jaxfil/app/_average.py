@@ -13,7 +13,7 @@ from scipy.spatial import cKDTree
 import piv
 from jaxfil.io import write_hdf5
 
-from ._shared import Group, PivSettings, group_content, read_hdf5, required
+from ._shared import Group, PivSettings, group_content, read_average_shape, read_hdf5, required
 
 __all__ = ["SCHEMA", "average_stage", "write_average", "read_average", "read_average_shape",
            "default_radii", "average_phase_lag", "write_phase_lag"]
@@ -179,28 +179,6 @@ def read_average(path):
             "distance": groups["filament"]["distance"] if "filament" in groups else None,
             "frames": piv.load(path, group="frames") if "frames" in groups else None}
     return avg, info, params
-
-
-def read_average_shape(path):
-    """The ``/shape`` group of an average file as a :class:`piv.CorotatingShape` in metres (with
-    its ``covariance`` and ``scatter_stderr`` where the file has them), or None without one."""
-    groups, _ = read_hdf5(path)
-    g = groups.get("shape")
-    if not g or "points" not in g or "stderr" not in g:
-        return None
-    points = np.asarray(g["points"], float)
-    count = int(np.asarray(g.get("count", 0)))
-    used = (np.asarray(g["used"]).astype(bool) if "used" in g
-            else np.ones(count, dtype=bool))  # files written before it: every line used
-    covariance = np.asarray(g["covariance"], float) if "covariance" in g else None
-    if covariance is not None and covariance.shape != (2 * len(points),) * 2:
-        raise ValueError(f"{path}: /shape/covariance has shape {covariance.shape}, expected "
-                         f"{(2 * len(points),) * 2} for {len(points)} points")
-    scatter = np.asarray(g["scatter_stderr"], float) if "scatter_stderr" in g else None
-    return piv.CorotatingShape(points, np.asarray(g["stderr"], float),
-                               float(np.asarray(g.get("length", np.nan))),
-                               float(np.asarray(g.get("length_stderr", np.nan))), count, used,
-                               "m", covariance=covariance, scatter_stderr=scatter)
 
 
 # ------------------------------------------------------------------------------ the phase lag

@@ -24,6 +24,7 @@ from ._shared import (
     group_content,
     model_filament,
     progress_bar,
+    read_average_shape,
     read_hdf5,
     required,
     steady,
@@ -82,9 +83,7 @@ def near_cutoff(window, pixel_size):
 def read_shape(path):
     """The measured co-rotating centre line of an average file (its ``shape`` group, written by
     the average stage) as a :class:`piv.CorotatingShape` in metres, or None without one; with
-    its covariance where the file has one (:func:`jaxfil.app._average.read_average_shape`)."""
-    from ._average import read_average_shape
-
+    its covariance where the file has one (:func:`._shared.read_average_shape`)."""
     return read_average_shape(path)
 
 

@@ -237,3 +237,27 @@ def read_optional(path, required_groups=None):
     if not os.path.exists(path):
         return None, {}
     return read_hdf5(path, required=required_groups)
+
+
+def read_average_shape(path):
+    """The ``/shape`` group of an average file as a :class:`piv.CorotatingShape` in metres (with
+    its ``covariance`` and ``scatter_stderr`` where the file has them), or None without one."""
+    import piv
+
+    groups, _ = read_hdf5(path)
+    g = groups.get("shape")
+    if not g or "points" not in g or "stderr" not in g:
+        return None
+    points = np.asarray(g["points"], float)
+    count = int(np.asarray(g.get("count", 0)))
+    used = (np.asarray(g["used"]).astype(bool) if "used" in g
+            else np.ones(count, dtype=bool))  # files written before it: every line used
+    covariance = np.asarray(g["covariance"], float) if "covariance" in g else None
+    if covariance is not None and covariance.shape != (2 * len(points),) * 2:
+        raise ValueError(f"{path}: /shape/covariance has shape {covariance.shape}, expected "
+                         f"{(2 * len(points),) * 2} for {len(points)} points")
+    scatter = np.asarray(g["scatter_stderr"], float) if "scatter_stderr" in g else None
+    return piv.CorotatingShape(points, np.asarray(g["stderr"], float),
+                               float(np.asarray(g.get("length", np.nan))),
+                               float(np.asarray(g.get("length_stderr", np.nan))), count, used,
+                               "m", covariance=covariance, scatter_stderr=scatter)
