@@ -101,7 +101,6 @@ def _value_jacobian_gradient(state_of):
                               jax.grad(lambda t: jnp.sum(outputs(t)**2))(s)))(jnp.ones(3))
 
 
-@pytest.mark.slow  # 32 s; the default suite checks this derivative through the fit's Jacobian against central differences (test_inverse_fit.py)
 def test_differentiable_at_has_the_steady_states_value_and_derivative():
     value, jac, grad = _value_jacobian_gradient(_state)
     value_at, jac_at, grad_at = _value_jacobian_gradient(_attached)
@@ -146,7 +145,6 @@ def test_jit_host_checked_switches_the_traced_checks():
     np.testing.assert_allclose(compiled(jnp.asarray(2.0)), 2.0)
 
 
-@pytest.mark.slow  # 35 s; the non-default vectorize=False path, also compared in test_inverse_shape.py's slow batch test
 def test_fields_one_after_another_match_the_vmapped_fields():
     # vectorize=False evaluates the fields by lax.map (the model traced once); same residuals as
     # the vmapped evaluation. Two fields at 1 and 3 Hz, N = 16, 5 x 5 points each, primal only.

@@ -317,7 +317,6 @@ def test_velocity_scales_with_omega_not_viscosity():
     np.testing.assert_allclose(u2, -2.0 * u1, rtol=1e-12, atol=1e-25)
 
 
-@pytest.mark.slow  # 52 s; the same chain (steady state + flow, reverse and forward mode) is checked against central differences in test_inverse_fit.py and test_inverse_window.py
 def test_gradient_of_field_loss_matches_finite_differences(fil):
     """d/d(log h, log A, log M) of a scalar of the steady flow, central differences, rel < 1e-6."""
     pts = jnp.asarray(plane_grid(5, 0.9 * L, H))

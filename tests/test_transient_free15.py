@@ -69,7 +69,8 @@ def check_recovered(res, free):
     assert res.residual_variance == pytest.approx(1.0, abs=0.25)
 
 
-@pytest.mark.slow  # 55 s of suite time; the default suite keeps the relaxation fit at known h (test_transient.py)
+# 55 s of suite time; the default suite keeps the relaxation fit at known h (test_transient.py)
+@pytest.mark.slow
 def test_relaxation_recovers_height_and_bending_modulus():
     """The relaxation with h free next to A (M known): both within 2.5 SE from starts 30 %
     and 20 % off, and the SE of A with h free is that of the Fisher information of the same
@@ -92,7 +93,9 @@ def test_relaxation_recovers_height_and_bending_modulus():
     assert se_ln_a > 1.0 / np.sqrt(fisher[0, 0])
 
 
-@pytest.mark.slow  # 28 s of suite time; run once, passed (README, Relaxation); fit_transient's Jacobian stays in test_transient.py
+# 28 s of suite time; run once, passed (README, Relaxation); fit_transient's Jacobian through a
+# schedule stays in the default suite (test_transient.py)
+@pytest.mark.slow
 def test_start_up_information_has_the_drag_scaling_degeneracy():
     """Start-up from rest (h, A, M): the weakest direction of the Fisher information is the
     common scaling of zeta_perp, A and M, and it makes h, A and M all but undetermined (SE of
