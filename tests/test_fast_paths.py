@@ -104,7 +104,8 @@ def _value_jacobian_gradient(state_of):
 def test_differentiable_at_has_the_steady_states_value_and_derivative():
     value, jac, grad = _value_jacobian_gradient(_state)
     value_at, jac_at, grad_at = _value_jacobian_gradient(_attached)
-    np.testing.assert_allclose(value_at, value, rtol=0, atol=1e-12)
+    # same root, solved twice: equal to the Newton tolerance, not to round-off
+    np.testing.assert_allclose(value_at, value, rtol=0, atol=1e-9 * np.abs(value).max())
     np.testing.assert_allclose(jac_at, jac, rtol=0, atol=1e-9 * np.abs(jac).max())
     np.testing.assert_allclose(grad_at, grad, rtol=0, atol=1e-9 * np.abs(grad).max())
     # and against central differences of the solved state (relative step 1e-5), through the
@@ -163,5 +164,6 @@ def test_fields_one_after_another_match_the_vmapped_fields():
         residuals[vectorize] = jax.jit(lambda t, p=prep: _fit.joint_residuals(
             t, (p.problem, p.model))[0])(prep.theta0)
     assert np.all(np.isfinite(residuals[True]))
-    np.testing.assert_allclose(residuals[False], residuals[True], rtol=1e-12,
-                               atol=1e-12 * np.abs(residuals[True]).max())
+    # the same arithmetic in another loop form: sums may be reordered, so not to round-off
+    np.testing.assert_allclose(residuals[False], residuals[True], rtol=1e-9,
+                               atol=1e-9 * np.abs(residuals[True]).max())
