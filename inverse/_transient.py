@@ -35,7 +35,7 @@ from scipy.optimize import least_squares
 import jaxfil
 import piv
 from piv._relaxation import points_at_arc
-from jaxfil._checks import check_plausible_length, host_checked, is_traced
+from jaxfil._checks import check_plausible_length, host_checked_call, is_traced
 from jaxfil._schedule import FieldSchedule, PiecewiseField
 
 from . import _lsq
@@ -140,6 +140,7 @@ def _model_nodes(theta, problem: TransientProblem, adjoint):
 
 
 @eqx.filter_jit
+@host_checked_call
 def trajectory_and_jacobian(problem: TransientProblem, theta):
     """Model nodes (T, N+1, 2) m, their Jacobian d nodes / d theta (T, N+1, 2, 3) by forward-mode
     autodiff through the ODE solve (``diffrax.ForwardMode``), and whether the model exists.
@@ -147,12 +148,11 @@ def trajectory_and_jacobian(problem: TransientProblem, theta):
     The one compiled program of a transient fit: the optimiser's loop runs on the host (see
     :func:`fit_transient` for why).
     """
-    with host_checked():
-        def nodes_of(th):
-            nodes, ok = _model_nodes(th, problem, diffrax.ForwardMode())
-            return nodes, (nodes, ok)
+    def nodes_of(th):
+        nodes, ok = _model_nodes(th, problem, diffrax.ForwardMode())
+        return nodes, (nodes, ok)
 
-        jac, (nodes, ok) = jax.jacfwd(nodes_of, has_aux=True)(theta)
+    jac, (nodes, ok) = jax.jacfwd(nodes_of, has_aux=True)(theta)
     return nodes, jac, ok
 
 
