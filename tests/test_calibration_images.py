@@ -18,8 +18,15 @@ M 0.88 and 1.69; with the repeated-error scale of the frames covariance (post ho
 seeds) h 0.87 and 1.25, M 0.95 and 1.29, pooled 0.90 and 1.37. Four seeds of 60 have h 13-21 %
 low with residuals 3.5-7.7 times the frames' scatter, three of seeds 60-76 22-26 % high: traced
 to field-edge nodes seen by 2-3 of the 8 frames, now masked by the average stage (min_frames,
-half the frames); with that, see the README's last row (few seeds, run out of time). This test
-is expected to fail still.
+half the frames). With that (main 925d9ed), over seeds 0-59 (run once, issue 14 session s5-a14;
+`_calibration_chunk.py merge ... --seeds 0 60`): 60 of 60 converged, A held in 59; h coverage
+0.967, z mean +0.17, z rms 1.03 (error +0.9 %, sd 4.1 %, median SE 3.9 %); M 0.90, -0.70, 1.18;
+pooled over the 120 determined estimates 0.925 and 1.148: inside the bands, the z rms by 0.002,
+so the test is expected to pass at its edge (the figures are the chunk runs of seed_result, not
+one run of this test). M alone is not calibrated (the A-M ridge). The h error that the frames
+do not see repeats in every frame at the sequence's orientation and comes from the PIV vectors
+(README "Where h's remaining scatter comes from"; the average and the fit's window model
+reproduce ideal vectors to 0.1 %).
 """
 
 import numpy as np
@@ -122,6 +129,14 @@ def summarise(results):
                       f"rms {np.sqrt(np.mean(v**2)):.2f}")
                 if key == "z":
                     pooled.append(v)
+        d = [r[name] for r in results if not r[name]["held"] and "se" in r[name]]
+        if len(d) > 1:
+            # the truth is estimate - z SE: the error relative to it, against the SEs
+            est, se = (np.asarray([x[k] for x in d]) for k in ("estimate", "se"))
+            truth = est - np.asarray([x["z"] for x in d]) * se
+            err = est / truth - 1
+            print(f"{name}: error mean {100 * err.mean():+.1f} % (sd {100 * err.std(ddof=1):.1f} "
+                  f"%), median SE {100 * np.median(se / truth):.1f} %")
     pooled = np.concatenate(pooled) if pooled else np.zeros(0)
     cover, rms = np.mean(np.abs(pooled) <= 2), np.sqrt(np.mean(pooled**2))
     print(f"pooled (frames): {pooled.size} estimates, coverage {cover:.3f}, z rms {rms:.2f}")
