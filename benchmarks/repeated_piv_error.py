@@ -24,7 +24,11 @@ import sys
 import numpy as np
 import jax
 
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "tests"))
+_here = os.path.dirname(os.path.abspath(__file__))
+# benchmarks/piv.py and inverse.py would shadow the packages
+sys.path[:] = [p for p in sys.path if os.path.abspath(p or ".") != _here]
+sys.path.insert(0, os.path.dirname(_here))
+sys.path.insert(0, os.path.join(os.path.dirname(_here), "tests"))
 
 import piv  # noqa: E402
 import jaxfil  # noqa: E402
