@@ -17,6 +17,7 @@ from skimage.morphology import dilation, disk
 from skimage.registration import phase_cross_correlation
 from skimage.transform import radon
 
+from ._beads import chain_order
 from ._mask import _check_image, _check_priors, _segment
 
 __all__ = ["AngleResult", "filament_angle", "rotation_angles", "frame_shifts", "rotation_centre"]
@@ -281,13 +282,34 @@ def rotation_angles(images, *, reference=0, theta_step=0.5, upsample=16, absolut
     rel = _mod180(-rel)
     if absolute:
         usable = [k for k in range(n) if not reasons[k]] or list(range(n))
-        # the beads' plateaus for the absolute direction: tracers stuck to the filament turn
-        # with it, so they never average out of the composite; they sit on the rims
-        clean = [_plateau_weights(segs[k]) for k in usable]
-        angles = _mod180(rel + _absolute_offset(clean, rel[usable], mid_fraction))
+        beads = [segs[k].beads for k in usable]
+        if all(b is not None and len(b.centres) >= _MIN_BEADS for b in beads):
+            angles = _mod180(rel + _bead_offset(beads, rel[usable], mid_fraction))
+        else:
+            # the beads' plateaus for the absolute direction: tracers stuck to the filament
+            # turn with it, so they never average out of the composite; they sit on the rims
+            clean = [_plateau_weights(segs[k]) for k in usable]
+            angles = _mod180(rel + _absolute_offset(clean, rel[usable], mid_fraction))
     else:
         angles = rel
     return _angle_result(angles, reasons, lines, absolute, angle_tol, full_output)
+
+
+_MIN_BEADS = 5  # fewer fitted beads than this: the mid-part's odd polynomial is not determined
+
+
+def _bead_offset(beads, rel, mid_fraction):
+    """Absolute angle of the reference frame from the fitted bead centres of every frame.
+
+    Each frame's mid-part direction is :func:`piv.centreline`'s odd-polynomial fit through its
+    bead centres in chain order (points on the centre line: no pixel spreads across it, so no
+    regression dilution towards the chord; stuck tracers are outliers of the bead fit, not
+    part of it); the offset is the circular mean of those directions less the relative angles.
+    """
+    from ._centreline import _mid_angle
+
+    own = [_mid_angle(chain_order(b.centres), mid_fraction) for b in beads]
+    return _circmean180(np.asarray(own) - np.asarray(rel))
 
 
 def _plateau_weights(seg, low=0.75, high=0.95):

@@ -25,6 +25,8 @@ from skimage.measure import label
 from skimage.morphology import dilation, disk, h_maxima, opening, reconstruction, white_tophat
 from skimage.restoration import inpaint_biharmonic
 
+from ._beads import BeadChain, fit_bead_chain
+
 __all__ = ["FilamentSegmentation", "filament_mask", "segment_filament"]
 
 _POLARITIES = ("auto", "bright", "dark")
@@ -73,6 +75,9 @@ class FilamentSegmentation:
         False when the frame should not be used (see ``reason``).
     reason : str
         Why the frame is flagged ("" when ok).
+    beads : BeadChain or None
+        The fitted bead model (centres, radius) where the filament is a bead chain and the model
+        holds; ``core`` is then its disks. None for tubes and where the fit was not kept.
     """
 
     core: np.ndarray
@@ -83,6 +88,7 @@ class FilamentSegmentation:
     bead_diameter: float
     ok: bool
     reason: str
+    beads: BeadChain | None = None
 
 
 def _grow(mask, radius):
@@ -272,6 +278,7 @@ def _segment_uncached(img, polarity, bead_diameter, threshold, min_size, opening
     order = np.argsort(group_area)[::-1]
     best = int(order[0])
     core = kept & (groups == best)
+    beads = None
     if threshold is None:
         # The rims from the signal itself (the opening rounds them off by the noise), within one
         # pixel of the tracer-free core, at half-way between the filament's level and the local
@@ -283,7 +290,8 @@ def _segment_uncached(img, polarity, bead_diameter, threshold, min_size, opening
         # the soft rim), so its maximum is low and the rims would lie outside the beads; their
         # interiors give the level (17 beads of 5.8 px: false pixels 9.4 -> 7.0 %). Not on a
         # tube, whose peaked cross-section has no plateau (its mask would narrow).
-        if small_radius > 0.5 * d - _SOFT_EDGE and _has_sharp_rims(signal, core):
+        beaded = _has_sharp_rims(signal, core)
+        if small_radius > 0.5 * d - _SOFT_EDGE and beaded:
             level = np.maximum(level, _plateau_level(signal, core, d))
         core = ((signal - offset > 0.5 * (level - offset))
                 & ndimage.binary_dilation(core, disk(1)))
@@ -299,6 +307,10 @@ def _segment_uncached(img, polarity, bead_diameter, threshold, min_size, opening
                 spots = _grow(stuck, _SPOT_RADIUS)
                 return _segment_uncached(inpaint_biharmonic(img, spots), pol, d, threshold,
                                          min_size, opening_radius, max_gap, _inpainted=True)
+        if beaded:
+            beads = _bead_model(img, sign, core, d)
+            if beads is not None:
+                core = beads.mask
     area = int(core.sum())
     if area < min_size:
         raise ValueError(f"largest filament candidate has {area} px < min_size={min_size}: "
@@ -315,7 +327,24 @@ def _segment_uncached(img, polarity, bead_diameter, threshold, min_size, opening
         if extent < 3.0 * d:
             reason = (f"no elongated object (extent {extent:.1f} px < 3 bead diameters of "
                       f"{d:.1f} px): no filament")
-    return FilamentSegmentation(core, signal, cleaned, level, pol, d, reason == "", reason)
+    return FilamentSegmentation(core, signal, cleaned, level, pol, d, reason == "", reason,
+                                beads)
+
+
+def _bead_model(img, sign, core, d):
+    """The bead chain's fitted model (piv/_beads.py) where it holds, else None.
+
+    It holds where the residuals on the beads are noise (robust scatter within 2 noise sigmas;
+    0 where the beads saturate), the radius is not at a bound of its fit, and the disks cover
+    the thresholded core and stay near it (a piece of filament the model has no bead for, or a
+    bead fitted onto a tracer, would show there).
+    """
+    fit = fit_bead_chain(img, sign, core, d, _noise_sigma(img))
+    if fit is None or not fit.rms <= 2.0 or not 0.26 * d < fit.radius < 0.74 * d:
+        return None
+    covered = (fit.mask & core).sum() / core.sum()
+    outside = (fit.mask & ~_grow(core, 1.5)).sum() / core.sum()
+    return fit if covered >= 0.9 and outside <= 0.02 else None
 
 
 def _length_reason(length_px, n_beads, bead_diameter, length, length_tol):

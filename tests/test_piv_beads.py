@@ -54,18 +54,9 @@ def _angle_error(a, b):
 
 
 # ------------------------------------------------------------------------------ segmentation
-# The issue asks >= 98 % covered and <= 5 % false. NOT met in two cases (measured over seeds
-# 0-5, 4 frames each): dark chains are covered 0.978-1.0 (median 0.990; seed 3: >= 0.980), at
-# the noise floor of classifying the rim pixels one by one (~4 % noise relative to the dark
-# amplitude: ~1.4 % of the area expected missed with an unbiased threshold; the worst frame
-# misses 13 px, 12 of them within 0.1 px of the rim). On 17 small beads (radius 2.9 px) the
-# level now comes from the bead interiors (the cleaning's disk does not fit their plateau),
-# which took the false pixels from <= 0.094 to <= 0.070 (median 0.036; seed 3: <= 0.052); the
-# rest is the 8 stuck tracers (<= 0.043 without them: their tails push the rims out, and on
-# beads this small they are not separable from the rims' noise) and the saturation of the
-# beads at 1. The README lists both.
-MIN_COVERED = {"dark": 0.975}
-MAX_FALSE = {"small_beads": 0.06}
+# The issue's >= 98 % covered and <= 5 % false, in every case: the mask is the fitted bead model
+# (piv/_beads.py), not the pixels above a threshold one by one. Measured over seeds 0-5 (4 frames
+# each): covered >= 0.984 (gaps), 0.985 (dark), 0.990-0.992 (others); false <= 0.018.
 
 
 def _coverage(seq, opts, k):
@@ -79,22 +70,60 @@ def test_segmentation_finds_every_bead(case):
     for k in range(len(seq.frames)):
         covered, false = _coverage(seq, opts, k)
         print(f"\n[{name}] frame {k}: covered {covered:.3f}, false {false:.3f}")
-        assert covered >= MIN_COVERED.get(name, 0.98)
-        assert false <= MAX_FALSE.get(name, 0.05)
+        assert covered >= 0.98
+        assert false <= 0.05
 
 
 @pytest.mark.slow
 def test_segmentation_over_seeds():
-    """Seeds 0-5, 4 frames each (the README's figures): the issue's bounds, except the two
-    cases above (measured: dark covered >= 0.978, small beads false <= 0.070)."""
+    """Seeds 0-5, 4 frames each (the README's figures): the issue's bounds in every case."""
     for name in CASES:
         covered, false = np.array([_coverage(seq, opts, k) for seed in range(6)
                                    for seq, opts in [_sequence(name, seed)]
                                    for k in range(len(seq.frames))]).T
         print(f"\n[{name}] covered >= {covered.min():.3f} (median {np.median(covered):.3f}), "
               f"false <= {false.max():.3f} (median {np.median(false):.3f})")
-        assert covered.min() >= {"dark": 0.975}.get(name, 0.98)
-        assert false.max() <= {"small_beads": 0.075}.get(name, 0.05)
+        assert covered.min() >= 0.98
+        assert false.max() <= 0.05
+
+
+def _chain_image(polarity, noisy, seed=1):
+    """One frame of a wavy chain of 10 beads of radius 3.7 px (1.1 px gaps), its truth."""
+    t = np.linspace(0.0, 1.0, 41)
+    nodes = np.column_stack([20.0 + 80.0 * t, 40.0 + 6.0 * np.sin(2.0 * np.pi * t)])
+    look = (dict(polarity="dark", background=0.6, filament_intensity=0.7) if polarity == "dark"
+            else dict(filament_intensity=0.8))
+    grain = (dict(noise=0.02, density=0.03, intensity=0.33, stuck_tracers=6) if noisy
+             else dict(noise=0.0, bit_depth=None, density=0.0))
+    return piv.synthetic_pair(STILL, (80, 120), filament_nodes=nodes, n_beads=10,
+                              bead_radius=3.7, seed=seed, **look, **grain)
+
+
+@pytest.mark.parametrize("polarity", ["bright", "dark"])
+def test_bead_model_recovers_centres_and_radius(polarity):
+    """The fitted bead model (segment_filament's .beads): exact on a noise-free chain; under 2 %
+    noise with 6 stuck tracers the centres within 0.2 px (measured 0.05 bright, 0.10 dark) and
+    the radius within 0.05 px (measured -0.0004, -0.0055)."""
+    for noisy, centre_tol, radius_tol in [(False, 0.01, 0.01), (True, 0.2, 0.05)]:
+        pair = _chain_image(polarity, noisy)
+        beads = piv.segment_filament(pair.frame_a).beads
+        assert beads is not None and len(beads.centres) == 10
+        off, _ = cKDTree(pair.bead_centres).query(beads.centres)
+        print(f"\n[{polarity}, noisy={noisy}] centres within {off.max():.4f} px, radius "
+              f"{beads.radius - 3.7:+.4f} px, robust rms {beads.rms:.2f} sigma")
+        assert off.max() <= centre_tol
+        assert abs(beads.radius - 3.7) <= radius_tol
+        np.testing.assert_array_equal(beads.mask, _true_mask(beads.centres, beads.radius,
+                                                             pair.frame_a.shape))
+
+
+def test_a_tube_has_no_bead_model():
+    """A Gaussian tube is not a bead chain: no bead model, the threshold mask as before."""
+    nodes = np.column_stack([np.linspace(20.0, 100.0, 41), np.full(41, 40.0)])
+    pair = piv.synthetic_pair(STILL, (80, 120), filament_nodes=nodes, bead_radius=3.0,
+                              density=0.0, noise=0.0, bit_depth=None, seed=0)
+    seg = piv.segment_filament(pair.frame_a)
+    assert seg.ok and seg.beads is None
 
 
 def test_polarity_is_detected(case):

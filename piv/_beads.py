@@ -1,0 +1,227 @@
+"""A bead chain's image model: uniform disks with a soft rim, fitted to the frame.
+
+Classifying a bead's rim pixels one by one against a threshold is a coin toss for every pixel
+whose centre lies within the noise's reach of the rim (under 2 % noise ~0.06 px on a dark chain):
+about 1-2 % of a bead's area, and a stuck tracer's tail on the rim moves it outwards. A model of
+the whole chain instead measures each bead's centre and the common radius from all of its rim
+pixels together: the image is fitted by a background plane plus, per bead, an amplitude times
+``0.5 erfc((|x - c| - r) / (sqrt 2 w))`` (uniform disk of radius ``r``, edge width ``w``;
+overlapping beads take the maximum, one object), with a Cauchy loss so that tracers, free or
+stuck, weigh like a few noise sigmas and not their square. The mask is then the pixels whose
+centres lie within ``r`` of a bead centre, and the centres give the chain's direction without the
+regression dilution of a pixel fit.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+from scipy import ndimage
+from scipy.optimize import least_squares
+from scipy.special import erfc
+from skimage.feature import peak_local_max
+from skimage.morphology import disk
+
+__all__ = ["BeadChain", "fit_bead_chain"]
+
+_WINDOW = 3.0  # px beyond the segmented core that the fit sees (the rim's tail and background)
+_LOSS_SCALE = 2.5  # noise sigmas: residuals beyond this weigh less and less (Cauchy)
+
+
+@dataclasses.dataclass(frozen=True)
+class BeadChain:
+    """The fitted bead model of one frame.
+
+    Attributes
+    ----------
+    centres : ndarray (n, 2)
+        Bead centres (x, y), px, in the order found (not along the chain).
+    radius : float
+        Common bead radius (half-maximum rim), px.
+    edge : float
+        Edge width (the erfc's sigma), px.
+    amplitudes : ndarray (n,)
+        Bead amplitude above the local background (polarity-signed), image units.
+    mask : bool ndarray (H, W)
+        Pixels whose centre lies within ``radius`` of a bead centre.
+    rms : float
+        Robust residual scatter on the beads, in noise sigmas (about 1 when the model holds).
+    """
+
+    centres: np.ndarray
+    radius: float
+    edge: float
+    amplitudes: np.ndarray
+    mask: np.ndarray
+    rms: float
+
+
+def _initial_centres(signal, core, d):
+    """Bead centres from the peaks of the signal correlated with a bead-sized disk, plus one
+    bead in every part of the core farther than a radius from all of them."""
+    r = 0.5 * d
+    template = disk(max(1, int(round(r)))).astype(float)
+    match = ndimage.correlate(np.where(ndimage.binary_dilation(core, disk(1)), signal, 0.0),
+                              template / template.sum(), mode="constant")
+    # neighbours of a touching chain are a diameter apart; the necks between them are shallow
+    # maxima of the match half a diameter from both
+    peaks = peak_local_max(match, min_distance=max(1, int(round(0.75 * d))),
+                           labels=core.astype(int), exclude_border=False)
+    centres = [p[::-1].astype(float) for p in peaks]
+    rows, cols = np.indices(core.shape)
+    for _ in range(8):  # a bead the peaks missed (a neck's shallow maximum, a stuck tracer's)
+        if not centres:
+            far = core
+        else:
+            near = np.zeros(core.shape, dtype=bool)
+            for x, y in centres:
+                near |= (cols - x) ** 2 + (rows - y) ** 2 <= (r + 0.5) ** 2
+            far = core & ~near
+        pieces, n = ndimage.label(far)
+        if n == 0:
+            break
+        sizes = np.bincount(pieces.ravel())[1:]
+        big = np.flatnonzero(sizes >= max(3.0, 0.3 * np.pi * r**2))
+        if len(big) == 0:
+            break
+        for k in big:
+            inside = pieces == k + 1
+            y, x = np.unravel_index(np.argmax(np.where(inside, match, -np.inf)), core.shape)
+            centres.append(np.array([x, y], dtype=float))
+    return np.array(centres).reshape(-1, 2)
+
+
+def _profile(dist, radius, edge):
+    u = (dist - radius) / edge
+    return 0.5 * erfc(u / np.sqrt(2.0)), np.exp(-0.5 * u**2) / (np.sqrt(2.0 * np.pi) * edge), u
+
+
+def fit_bead_chain(img, sign, core, d, noise) -> BeadChain | None:
+    """Fit the bead model to ``img`` near the segmented ``core``; None when it does not hold.
+
+    ``sign`` is +1 for a bright chain, -1 for a dark one; ``d`` the bead diameter estimate, px;
+    ``noise`` the pixel noise sigma, image units.
+    """
+    centres = None
+    for _ in range(3):
+        fit = _fit(img, sign, core, d, noise, centres)
+        if fit is None:
+            return None
+        keep = _real_beads(fit)
+        if keep.all():
+            return fit
+        centres = fit.centres[keep]
+    return None
+
+
+def _real_beads(fit):
+    """Which fitted beads are beads: amplitude at least half the median, and not within a
+    radius of a stronger bead (a second fit of one bead, or a neck taken for a bead)."""
+    amp = fit.amplitudes
+    keep = amp >= 0.5 * np.median(amp)
+    for i in np.argsort(amp)[::-1]:
+        if keep[i]:
+            near = np.hypot(*(fit.centres - fit.centres[i]).T) < fit.radius
+            near[i] = False
+            keep &= ~(near & (amp <= amp[i]))
+    return keep
+
+
+def _fit(img, sign, core, d, noise, centres=None):
+    window = ndimage.distance_transform_edt(~core) <= _WINDOW
+    rows, cols = np.nonzero(window)
+    values = img[rows, cols]
+    background = float(np.median(img[window & ~ndimage.binary_dilation(core, disk(2))]))
+    signal = sign * (img - background)
+    if centres is None:
+        centres = _initial_centres(signal, core, d)
+    n = len(centres)
+    if n < 2:
+        return None
+    top = np.array([signal[int(round(y)), int(round(x))] for x, y in centres])
+    amp0 = np.full(n, max(float(np.median(top)), 1e-6))
+    x0c, y0c = cols.mean(), rows.mean()
+    scale = max(np.ptp(rows), np.ptp(cols), 1.0)
+    xn, yn = (cols - x0c) / scale, (rows - y0c) / scale
+    saturated = float(img.max()) if (img == img.max()).sum() >= 3 else np.inf
+    # a noise-free image: the Cauchy loss needs a scale (1 % of the beads' amplitude)
+    sigma = max(noise, 0.01 * amp0[0])
+
+    def unpack(p):
+        return p[:3], p[3], p[4], p[5:].reshape(n, 3)
+
+    def model(p):
+        plane, radius, edge, beads = unpack(p)
+        dist = np.hypot(cols[None] - beads[:, 0:1], rows[None] - beads[:, 1:2])
+        prof, slope, u = _profile(dist, radius, edge)
+        vals = beads[:, 2:3] * prof
+        owner = np.argmax(vals, axis=0)
+        pick = (owner, np.arange(len(cols)))
+        base = plane[0] + plane[1] * xn + plane[2] * yn
+        out = base + sign * vals[pick]
+        return out, owner, dist[pick], prof[pick], slope[pick], u[pick], beads[owner]
+
+    def residuals(p):
+        out = model(p)[0]
+        return (np.minimum(out, saturated) - values) / sigma
+
+    def jacobian(p):
+        out, owner, dist, prof, slope, u, bead = model(p)
+        live = (out < saturated) / sigma
+        jac = np.zeros((len(cols), len(p)))
+        jac[:, 0], jac[:, 1], jac[:, 2] = live, live * xn, live * yn
+        amp = sign * bead[:, 2] * live
+        safe = np.maximum(dist, 1e-9)
+        jac[:, 3] = amp * slope  # d prof / d radius
+        jac[:, 4] = amp * slope * u  # d prof / d edge
+        idx = np.arange(len(cols))
+        jac[idx, 5 + 3 * owner] = amp * slope * (cols - bead[:, 0]) / safe
+        jac[idx, 6 + 3 * owner] = amp * slope * (rows - bead[:, 1]) / safe
+        jac[idx, 7 + 3 * owner] = sign * prof * live
+        return jac
+
+    p0 = np.concatenate([[background, 0.0, 0.0, 0.5 * d, 0.5],
+                         np.column_stack([centres, amp0]).ravel()])
+    # each bead stays within a third of a diameter of where it was found: a trust-region step
+    # can otherwise carry a bead off onto a tracer, which the robust loss makes cheap
+    reach = 0.35 * d
+    lower = np.concatenate([[-np.inf] * 3, [0.25 * d, 0.1], np.column_stack(
+        [centres - reach, np.zeros(n)]).ravel()])
+    upper = np.concatenate([[np.inf] * 3, [0.75 * d, 0.25 * d], np.column_stack(
+        [centres + reach, np.full(n, np.inf)]).ravel()])
+    p0 = np.clip(p0, lower + 1e-9, upper - 1e-9)
+    try:
+        fit = least_squares(residuals, p0, jac=jacobian, bounds=(lower, upper), loss="cauchy",
+                            f_scale=_LOSS_SCALE, x_scale="jac", max_nfev=200)
+    except (ValueError, np.linalg.LinAlgError):
+        return None
+    _, radius, edge, beads = unpack(fit.x)
+    on_core = core[rows, cols]
+    rms = float(1.4826 * np.median(np.abs(fit.fun[on_core])))
+    r_all, c_all = np.indices(core.shape)
+    mask = np.zeros(core.shape, dtype=bool)
+    for x, y, _ in beads:
+        mask |= (c_all - x) ** 2 + (r_all - y) ** 2 <= radius**2
+    return BeadChain(beads[:, :2].copy(), float(radius), float(edge), beads[:, 2].copy(), mask,
+                     rms)
+
+
+def chain_order(centres) -> np.ndarray:
+    """Bead centres (n, 2) in their order along the chain, from one end.
+
+    Starts at the bead farthest from the others' centroid (an end) and steps to the nearest bead
+    not yet visited: right for chains whose neighbours are closer than any two beads across a
+    bend.
+    """
+    centres = np.asarray(centres, dtype=float)
+    left = list(range(len(centres)))
+    start = int(np.argmax(np.hypot(*(centres - centres.mean(axis=0)).T)))
+    order = [start]
+    left.remove(start)
+    while left:
+        here = centres[order[-1]]
+        step = min(left, key=lambda j: np.hypot(*(centres[j] - here)))
+        order.append(step)
+        left.remove(step)
+    return centres[order]
