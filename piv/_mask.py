@@ -10,6 +10,8 @@ closer than ``max_gap`` are grouped into one filament; the largest group is kept
 then re-measured on the signal itself, at half-way between the local background and that level
 (the half-maximum edge of each bead, whatever the illumination there). Bright tracers stuck on a
 dark filament's rim are found as regional maxima next to it and inpainted before a second pass.
+On a bead chain the mask is finally the disks of a fitted bead model (piv/_beads.py), which
+measures each bead from all of its rim pixels together instead of classifying them one by one.
 """
 
 from __future__ import annotations
@@ -59,7 +61,8 @@ class FilamentSegmentation:
     Attributes
     ----------
     core : bool ndarray (H, W)
-        Filament pixels (half-maximum edge of the beads), not dilated.
+        Filament pixels (half-maximum edge of the beads; on a bead chain the fitted beads'
+        disks, see ``beads``), not dilated.
     signal : ndarray (H, W)
         Background-subtracted, polarity-signed image (filament positive), image units.
     cleaned : ndarray (H, W)
@@ -223,7 +226,10 @@ def _segment(img, polarity="auto", bead_diameter=None, threshold=None, min_size=
         return _CACHE[key]
     seg = _segment_uncached(img, polarity, bead_diameter, threshold, min_size, opening_radius,
                             max_gap)
-    for a in (seg.core, seg.signal, seg.cleaned, seg.level):
+    arrays = [seg.core, seg.signal, seg.cleaned, seg.level]
+    if seg.beads is not None:
+        arrays += [seg.beads.centres, seg.beads.amplitudes, seg.beads.mask]
+    for a in arrays:
         a.setflags(write=False)
     _CACHE[key] = seg
     if len(_CACHE) > _CACHE_SIZE:
