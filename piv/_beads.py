@@ -19,6 +19,8 @@ import dataclasses
 import numpy as np
 from scipy import ndimage
 from scipy.optimize import least_squares
+from scipy.sparse import csr_matrix
+from scipy.spatial import cKDTree
 from scipy.special import erfc
 from skimage.feature import peak_local_max
 from skimage.morphology import disk
@@ -130,9 +132,12 @@ def _real_beads(fit):
 
 def _fit(img, sign, core, d, noise, centres=None):
     window = ndimage.distance_transform_edt(~core) <= _WINDOW
-    rows, cols = np.nonzero(window)
-    values = img[rows, cols]
     background = float(np.median(img[window & ~ndimage.binary_dilation(core, disk(2))]))
+    saturated = float(img.max()) if (img == img.max()).sum() >= 3 else np.inf
+    # saturated pixels well inside the beads say nothing (the model is censored there too)
+    depth = ndimage.distance_transform_edt(np.pad(core, 1))[1:-1, 1:-1]
+    rows, cols = np.nonzero(window & ~((img >= saturated) & (depth > 1.5)))
+    values = img[rows, cols]
     signal = sign * (img - background)
     if centres is None:
         centres = _initial_centres(signal, core, d)
@@ -144,23 +149,33 @@ def _fit(img, sign, core, d, noise, centres=None):
     x0c, y0c = cols.mean(), rows.mean()
     scale = max(np.ptp(rows), np.ptp(cols), 1.0)
     xn, yn = (cols - x0c) / scale, (rows - y0c) / scale
-    saturated = float(img.max()) if (img == img.max()).sum() >= 3 else np.inf
     # a noise-free image: the Cauchy loss needs a scale (1 % of the beads' amplitude)
     sigma = max(noise, 0.01 * amp0[0])
 
     def unpack(p):
         return p[:3], p[3], p[4], p[5:].reshape(n, 3)
 
+    # The beads that may own a pixel (the largest value there): a bead moves less than
+    # ``reach`` (below), so its three nearest starting centres are enough.
+    near = cKDTree(centres).query(np.column_stack([cols, rows]), k=min(3, n))[1].reshape(
+        len(cols), -1).T
+    last = {}
+
     def model(p):
+        if last.get("p") is not None and np.array_equal(last["p"], p):
+            return last["out"]
         plane, radius, edge, beads = unpack(p)
-        dist = np.hypot(cols[None] - beads[:, 0:1], rows[None] - beads[:, 1:2])
+        dist = np.hypot(cols[None] - beads[near, 0], rows[None] - beads[near, 1])
         prof, slope, u = _profile(dist, radius, edge)
-        vals = beads[:, 2:3] * prof
-        owner = np.argmax(vals, axis=0)
-        pick = (owner, np.arange(len(cols)))
+        vals = beads[near, 2] * prof
+        which = np.argmax(vals, axis=0)
+        pick = (which, np.arange(len(cols)))
+        owner = near[pick]
         base = plane[0] + plane[1] * xn + plane[2] * yn
         out = base + sign * vals[pick]
-        return out, owner, dist[pick], prof[pick], slope[pick], u[pick], beads[owner]
+        last["p"], last["out"] = p.copy(), (out, owner, dist[pick], prof[pick], slope[pick],
+                                            u[pick], beads[owner])
+        return last["out"]
 
     def residuals(p):
         out = model(p)[0]
@@ -169,17 +184,18 @@ def _fit(img, sign, core, d, noise, centres=None):
     def jacobian(p):
         out, owner, dist, prof, slope, u, bead = model(p)
         live = (out < saturated) / sigma
-        jac = np.zeros((len(cols), len(p)))
-        jac[:, 0], jac[:, 1], jac[:, 2] = live, live * xn, live * yn
         amp = sign * bead[:, 2] * live
         safe = np.maximum(dist, 1e-9)
-        jac[:, 3] = amp * slope  # d prof / d radius
-        jac[:, 4] = amp * slope * u  # d prof / d edge
-        idx = np.arange(len(cols))
-        jac[idx, 5 + 3 * owner] = amp * slope * (cols - bead[:, 0]) / safe
-        jac[idx, 6 + 3 * owner] = amp * slope * (rows - bead[:, 1]) / safe
-        jac[idx, 7 + 3 * owner] = sign * prof * live
-        return jac
+        # each row: the plane, radius, edge and its owner's centre and amplitude (sparse)
+        entries = [live, live * xn, live * yn, amp * slope, amp * slope * u,
+                   amp * slope * (cols - bead[:, 0]) / safe,
+                   amp * slope * (rows - bead[:, 1]) / safe, sign * prof * live]
+        first = 5 + 3 * owner
+        columns = [np.zeros_like(owner), np.ones_like(owner), np.full_like(owner, 2),
+                   np.full_like(owner, 3), np.full_like(owner, 4), first, first + 1, first + 2]
+        return csr_matrix((np.concatenate(entries), (np.tile(np.arange(len(cols)), 8),
+                                                     np.concatenate(columns))),
+                          shape=(len(cols), len(p))).toarray()
 
     p0 = np.concatenate([[background, 0.0, 0.0, 0.5 * d, 0.5],
                          np.column_stack([centres, amp0]).ravel()])
@@ -193,7 +209,8 @@ def _fit(img, sign, core, d, noise, centres=None):
     p0 = np.clip(p0, lower + 1e-9, upper - 1e-9)
     try:
         fit = least_squares(residuals, p0, jac=jacobian, bounds=(lower, upper), loss="cauchy",
-                            f_scale=_LOSS_SCALE, x_scale="jac", max_nfev=200)
+                            f_scale=_LOSS_SCALE, x_scale="jac", max_nfev=200, xtol=1e-6,
+                            ftol=1e-6)
     except (ValueError, np.linalg.LinAlgError):
         return None
     _, radius, edge, beads = unpack(fit.x)
