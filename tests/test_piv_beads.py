@@ -56,7 +56,7 @@ def _angle_error(a, b):
 # ------------------------------------------------------------------------------ segmentation
 # The issue's >= 98 % covered and <= 5 % false, in every case: the mask is the fitted bead model
 # (piv/_beads.py), not the pixels above a threshold one by one. Measured over seeds 0-5 (4 frames
-# each): covered >= 0.984 (gaps), 0.985 (dark), 0.990-0.992 (others); false <= 0.018.
+# each): covered >= 0.984 (gaps), 0.985 (dark), 0.991-0.992 (others); false <= 0.018
 
 
 def _coverage(seq, opts, k):
@@ -184,7 +184,8 @@ def test_angles_of_a_chain_with_gaps():
     assert np.abs(_angle_error(rel, seq.angles - seq.angles[0])).max() <= 0.05
     err = _angle_error(piv.rotation_angles(seq.frames[:, 0], check_centreline=False), seq.angles)
     print(f"\n[gaps] absolute angle error max {np.abs(err).max():.3f} deg")
-    assert np.abs(err).max() <= 0.2  # measured 0.154 (over seeds 0-4 at 0.5 Hz: <= 0.208)
+    # measured 0.049 (before the bead-centre offset: 0.154); over seeds 0-7 at 0.5 Hz <= 0.080
+    assert np.abs(err).max() <= 0.2
 
 
 # ---------------------------------------------------------------------------- measured shape
@@ -214,7 +215,7 @@ def test_corotating_shape_matches_the_model(shapes):
         print(f"\n[seed {seed}] shape error: max {err.max():.3f} px, "
               f"rms {np.sqrt(np.mean(err**2)):.3f} px, median SE {np.median(shape.stderr):.3f} px")
         assert shape.count == 6 and shape.used.all()
-        assert err.max() <= 0.45 and np.sqrt(np.mean(err**2)) <= 0.25  # measured <= 0.37 / 0.16
+        assert err.max() <= 0.45 and np.sqrt(np.mean(err**2)) <= 0.25  # measured <= 0.29 / 0.15
         assert shape.length == pytest.approx(L_PX * 1.0344, rel=0.02)  # arc length of the S
     _, res, centres, shape = shapes[2]
     metres = piv.corotating_shape(res.centrelines, res.angles, centres, out_unit="m",
@@ -236,7 +237,7 @@ def test_corotating_shape_within_two_standard_errors(shapes):
     """
     within = [_within_two_se(shape) for *_, shape in shapes.values()]
     print(f"\nfraction of coordinates within 2 SE, per seed: {np.round(within, 2)}")
-    assert min(within) >= 0.5  # "at most points"; measured 0.71, 1.0, 1.0
+    assert min(within) >= 0.5  # "at most points"; measured 0.66, 1.0, 1.0
     for *_, shape in shapes.values():  # an honest SE, not an inflated one: below 0.2 px
         assert np.all(shape.stderr >= shape.scatter_stderr) and np.median(shape.stderr) < 0.2
 
