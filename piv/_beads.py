@@ -95,6 +95,7 @@ def _initial_centres(signal, core, d):
 
 
 def _profile(dist, radius, edge):
+    """A bead's profile at distance ``dist`` from its centre, its slope -d/d(dist), and u."""
     u = (dist - radius) / edge
     return 0.5 * erfc(u / np.sqrt(2.0)), np.exp(-0.5 * u**2) / (np.sqrt(2.0 * np.pi) * edge), u
 
@@ -105,14 +106,21 @@ def fit_bead_chain(img, sign, core, d, noise) -> BeadChain | None:
     ``sign`` is +1 for a bright chain, -1 for a dark one; ``d`` the bead diameter estimate, px;
     ``noise`` the pixel noise sigma, image units.
     """
+    # the fit sees the filament's box only (a bead and the window beyond the core)
+    rows, cols = np.nonzero(core)
+    margin = int(np.ceil(d + _WINDOW)) + 2
+    r0, c0 = max(rows.min() - margin, 0), max(cols.min() - margin, 0)
+    box = (slice(r0, rows.max() + margin + 1), slice(c0, cols.max() + margin + 1))
     centres = None
     for _ in range(3):
-        fit = _fit(img, sign, core, d, noise, centres)
+        fit = _fit(img[box], sign, core[box], d, noise, centres)
         if fit is None:
             return None
         keep = _real_beads(fit)
         if keep.all():
-            return fit
+            mask = np.zeros(core.shape, dtype=bool)
+            mask[box] = fit.mask
+            return dataclasses.replace(fit, centres=fit.centres + [c0, r0], mask=mask)
         centres = fit.centres[keep]
     return None
 
@@ -131,6 +139,7 @@ def _real_beads(fit):
 
 
 def _fit(img, sign, core, d, noise, centres=None):
+    """One least-squares fit of the model from ``centres`` (default: found in the image)."""
     window = ndimage.distance_transform_edt(~core) <= _WINDOW
     background = float(np.median(img[window & ~ndimage.binary_dilation(core, disk(2))]))
     saturated = float(img.max()) if (img == img.max()).sum() >= 3 else np.inf
