@@ -14,8 +14,10 @@ u > 0 when the pattern moves right in ``frame_b``, v > 0 when it moves down (inc
 from __future__ import annotations
 
 import functools
+import os
 import warnings
 from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
 
 import jax
 import jax.numpy as jnp
@@ -194,34 +196,85 @@ def _window_rows(n: int, size: int, step: int) -> np.ndarray:
 
 def _cut_window_row(img, first_row, cols, size):
     """The windows of one row of the grid, (nx, size, size): rows ``first_row ...
-    first_row + size - 1`` of ``img``, columns ``cols`` (nx, size)."""
+    first_row + size - 1`` of ``img``, columns ``cols`` (nx, size).
+
+    A gather of the columns: cutting with strided slices instead was cheaper alone, but XLA
+    fuses the slices into every consumer (means, energies, FFT operands) and the whole kernel
+    took ~10 % longer (1024x1024, 48/16, CPU)."""
     strip = lax.dynamic_slice_in_dim(img, first_row, size, axis=0)
     return jnp.transpose(strip[:, cols], (1, 0, 2))
 
 
-def _over_window_rows(per_row, images, size, step):
-    """``per_row(*windows)`` for every row of the window grid, results stacked as (ny, ...).
+def _over_window_rows(per_row, images, size, step, first_row=0, n_rows=None):
+    """``per_row(*windows)`` for rows ``first_row ... first_row + n_rows - 1`` of the window grid
+    (all rows by default), results stacked as (n_rows, ...).
 
     One row of windows at a time (a compiled loop) instead of all windows at once: the working set
     of one row (a few MB) stays in cache and the temporaries are small, where the stack of every
     window (hundreds of MB at 1024x1024) cost more in memory traffic and page faults than the FFTs.
-    ``None`` images are passed through as ``None``.
+    ``None`` images are passed through as ``None``; ``first_row`` may be traced.
     """
     ny, y0 = _grid_1d(images[0].shape[0], size, step)
+    n_rows = ny if n_rows is None else n_rows
     cols = _window_rows(images[0].shape[1], size, step)
 
     def body(i):
-        first = y0 + i * step
+        first = y0 + (first_row + i) * step
         return per_row(*[None if img is None else _cut_window_row(img, first, cols, size)
                          for img in images])
 
-    return lax.map(body, jnp.arange(ny))
+    return lax.map(body, jnp.arange(n_rows))
 
 
 def _row_planes(wa, wb, fa, fb, *, window, linear, normalize):
+    if fa is None and normalize and not linear:
+        return _planes_unmasked(wa, wb, window=window)
     if fa is None:
         fa = fb = jnp.ones((1,) + wa.shape[1:])
     return _planes_core(wa, wb, fa, fb, window=window, linear=linear, normalize=normalize)
+
+
+def _planes_unmasked(wa, wb, *, window):
+    """Normalised circular correlation planes of windows without a mask, as
+    :func:`_planes_core` computes them, with fewer passes over memory.
+
+    - Only ``a`` loses its mean: the correlation of a zero-mean ``a'`` with a constant is zero,
+      so ``corr(a', b) = corr(a', b - mean(b))``, and ``b`` enters the FFT as it is.
+    - The normalisation ``1/sqrt(E_a E_b)`` (a scalar per window) and, for even sizes, the shift
+      of zero displacement to the plane's centre (``(-1)^(k_y + k_x)``: a shift by half the
+      period) are applied to the spectrum product, so the inverse FFT returns the final plane.
+    - Blank windows (see :func:`_planes_core`) get a zero plane.
+
+    Equal to :func:`_planes_core` to ~1e-15 (tests/test_piv_fast_correlation.py).
+    """
+    size = wa.shape[-1]
+    n_b = size * size
+    pad = (size - window) // 2
+    inner = wa[..., pad:size - pad, pad:size - pad]
+    mean_a = jnp.mean(inner, axis=(-2, -1), keepdims=True)
+    dev_a = inner - mean_a
+    energy_a = jnp.sum(dev_a * dev_a, axis=(-2, -1))
+    if pad:
+        dev_a = jnp.pad(dev_a, ((0, 0), (pad, pad), (pad, pad)))
+    mean_b = jnp.mean(wb, axis=(-2, -1))
+    energy_b = jnp.sum(jnp.square(wb - mean_b[..., None, None]), axis=(-2, -1))
+    blank_a = energy_a / (window * window) <= 1e-20 * mean_a[..., 0, 0] ** 2 + 1e-300
+    blank_b = energy_b / n_b <= 1e-20 * mean_b ** 2 + 1e-300
+    blank = blank_a | blank_b
+    # a blank window's plane is zero (not its rounding noise over a tiny norm), so that it adds
+    # nothing to an ensemble sum of planes
+    denom = jnp.sqrt(energy_a * energy_b)
+    scale = jnp.where(blank | (denom <= 0), 0.0, 1.0 / jnp.where(denom > 0, denom, 1.0))
+    spectrum = jnp.conj(jnp.fft.rfft2(dev_a)) * jnp.fft.rfft2(wb)
+    if size % 2 == 0:
+        ky = jnp.arange(size)[:, None]
+        kx = jnp.arange(size // 2 + 1)[None, :]
+        scale = scale[..., None, None] * (1 - 2 * ((ky + kx) % 2))
+        corr = jnp.fft.irfft2(spectrum * scale, s=(size, size))
+    else:
+        corr = jnp.fft.irfft2(spectrum, s=(size, size)) * scale[..., None, None]
+        corr = jnp.fft.fftshift(corr, axes=(-2, -1))
+    return corr, blank
 
 
 @functools.partial(jax.jit, static_argnames=("size", "step", "window", "linear", "normalize"))
@@ -233,18 +286,82 @@ def _planes_from_images(a, b, fluid_a, fluid_b, *, size, step, window, linear, n
 
 
 @functools.partial(jax.jit, static_argnames=("size", "step", "window", "linear", "normalize",
-                                             "gauss", "width"))
-def _displacements_from_images(a, b, fluid_a, fluid_b, *, size, step, window, linear, normalize,
-                               gauss, width):
-    """Peak displacement dx, dy, peak ratio and blank flags (each (ny, nx)) straight from the
-    frames: correlation and peak search fused per row of windows, so no plane leaves the cache."""
+                                             "gauss", "width", "n_rows"))
+def _displacements_from_images(a, b, fluid_a, fluid_b, first_row=0, *, size, step, window, linear,
+                               normalize, gauss, width, n_rows=None):
+    """Peak displacement dx, dy, peak ratio and blank flags (each (n_rows, nx)) straight from the
+    frames, for the rows ``first_row ...`` of the window grid (all by default): correlation and
+    peak search fused per row of windows, so no plane leaves the cache."""
 
     def per_row(wa, wb, fa, fb):
         planes, blank = _row_planes(wa, wb, fa, fb, window=window, linear=linear,
                                     normalize=normalize)
         return _peak_search(planes, gauss=gauss, width=width) + (blank,)
 
-    return _over_window_rows(per_row, (a, b, fluid_a, fluid_b), size, step)
+    return _over_window_rows(per_row, (a, b, fluid_a, fluid_b), size, step, first_row, n_rows)
+
+
+# --------------------------------------------------------------------------------------------
+# both cores: strips of the window grid on threads
+# --------------------------------------------------------------------------------------------
+
+_MAX_STRIPS = 8  # at most this many concurrent strips, however many cores
+_POOL: list[ThreadPoolExecutor] = []
+
+
+def _n_workers() -> int:
+    """Concurrent calls worth making: one per core of this process on the CPU backend (XLA's CPU
+    FFT and the compiled row loop each run on one core, and two executables called from two
+    threads do run at the same time), one elsewhere (a GPU runs a whole pass at once)."""
+    if jax.default_backend() != "cpu":
+        return 1
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        cores = os.cpu_count() or 1
+    return max(1, min(cores, _MAX_STRIPS))
+
+
+def _run_concurrently(calls, while_waiting=None):
+    """Results of the thunks ``calls``, each run on a thread of a shared pool until its arrays
+    are ready; ``while_waiting()`` runs on the calling thread meanwhile."""
+    if not _POOL:
+        _POOL.append(ThreadPoolExecutor(max_workers=_MAX_STRIPS, thread_name_prefix="piv"))
+    futures = [_POOL[0].submit(lambda call=call: jax.block_until_ready(call())) for call in calls]
+    if while_waiting is not None:
+        while_waiting()
+    return [future.result() for future in futures]
+
+
+def _displacements(a, b, fluid_a, fluid_b, *, size, step, while_waiting=None, **options):
+    """:func:`_displacements_from_images` over the whole window grid as numpy arrays (ny, nx),
+    split into equal strips of grid rows computed concurrently, one per core.
+
+    Every strip has the same number of rows (the last one starts early and repeats a few rows of
+    its neighbour), so one compiled kernel serves them all; each row is computed by the same code
+    as in a single call, so the result does not depend on the number of strips.
+    """
+    ny, _ = _grid_1d(a.shape[0], size, step)
+    n_strips = min(_n_workers(), ny)
+    if n_strips == 1:
+        out = _displacements_from_images(a, b, fluid_a, fluid_b, size=size, step=step, **options)
+        if while_waiting is not None:  # the call was dispatched asynchronously
+            while_waiting()
+        return [np.asarray(o) for o in out]
+    rows = -(-ny // n_strips)
+    starts = sorted({min(k * rows, ny - rows) for k in range(n_strips)})
+    images = jax.device_put((a, b, fluid_a, fluid_b))  # once, not once per strip
+
+    def strip(first):
+        return lambda: _displacements_from_images(*images, first, size=size, step=step,
+                                                  n_rows=rows, **options)
+
+    parts = _run_concurrently([strip(first) for first in starts], while_waiting)
+    out = [np.empty((ny,) + part.shape[1:], part.dtype) for part in parts[0]]
+    for first, part in zip(starts, parts):
+        for whole, piece in zip(out, part):
+            whole[first:first + rows] = piece
+    return out
 
 
 def _planes_core(wa, wb, fluid_a, fluid_b, *, window, linear, normalize):
@@ -435,22 +552,29 @@ class _Pair:
         """Frames sampled at p -+ d/2 (a at p - d/2, b at p + d/2), and the deformed masks."""
         order = self.order
         self.prefilter()
-        frames = []
-        for coef, sign in zip(self._coef, (-0.5, 0.5)):
-            if order in _deform.ORDERS:  # dispatched asynchronously; the masks are done meanwhile
-                frames.append(_deform.resample(coef, sign * dv, sign * du, order=order))
-            else:
-                rows, cols = np.indices(self.a.shape, dtype=float)
-                frames.append(ndimage.map_coordinates(
-                    coef, np.stack([rows + sign * dv, cols + sign * du]), order=order,
-                    mode="mirror", prefilter=False))
+        rows, cols = np.indices(self.a.shape, dtype=float)
+        signs = (-0.5, 0.5)
         masks = [None, None]
-        if self.mask is not None:
-            rows, cols = np.indices(self.a.shape, dtype=float)
-            masks = [ndimage.map_coordinates(self.mask.astype(float),
-                                             np.stack([rows + sign * dv, cols + sign * du]),
-                                             order=1, mode="nearest") > 0.5
-                     for sign in (-0.5, 0.5)]
+
+        def deform_masks():
+            if self.mask is not None:
+                masks[:] = [ndimage.map_coordinates(
+                    self.mask.astype(float), np.stack([rows + sign * dv, cols + sign * du]),
+                    order=1, mode="nearest") > 0.5 for sign in signs]
+
+        if order not in _deform.ORDERS:
+            frames = [ndimage.map_coordinates(coef, np.stack([rows + sign * dv, cols + sign * du]),
+                                              order=order, mode="mirror", prefilter=False)
+                      for coef, sign in zip(self._coef, signs)]
+            deform_masks()
+        elif _n_workers() > 1:  # both frames at once, one core each; the masks meanwhile
+            frames = _run_concurrently(
+                [functools.partial(_deform.resample, coef, sign * dv, sign * du, order=order)
+                 for coef, sign in zip(self._coef, signs)], while_waiting=deform_masks)
+        else:  # dispatched asynchronously; the masks meanwhile
+            frames = [_deform.resample(coef, sign * dv, sign * du, order=order)
+                      for coef, sign in zip(self._coef, signs)]
+            deform_masks()
         return frames[0], masks[0], frames[1], masks[1]
 
 
@@ -655,19 +779,13 @@ def _validate_field(u, v, snr, usable, *, median_threshold, median_eps, std_thre
 def _one_pass(pair, window, step, search, predictor, *, correlation, normalize, subpixel,
               mask_fraction, validate, replace, vopts, while_waiting=None):
     a, b, fluid_a, fluid_b, masked = _pass_inputs(pair, window, step, search, predictor)
-    # dispatched asynchronously: the host work of while_waiting overlaps the compiled pass
-    dx, dy, snr, blank = _displacements_from_images(
+    # the host work of while_waiting overlaps the compiled pass
+    u, v, snr, blank = _displacements(
         a, b, fluid_a, fluid_b, size=search, step=step, window=window,
         linear=correlation == "linear", normalize=bool(normalize), gauss=subpixel == "gauss",
-        width=_EXCLUSION)
-    if while_waiting is not None:
-        while_waiting()
+        width=_EXCLUSION, while_waiting=while_waiting)
     xc, yc = _centres(a.shape, search, step)
     shape = xc.shape
-    u = np.array(dx)
-    v = np.array(dy)
-    snr = np.array(snr)
-    blank = np.asarray(blank)
     if predictor is not None:
         pu, pv = _interpolate_predictor(predictor, xc, yc)
         u = u + pu
