@@ -16,6 +16,9 @@ validation and replacement after every pass, its default cubic interpolation of 
 either backend. The distance to the limit: the real-to-complex FFT correlation alone (forward
 transforms of both windows, product, inverse) of the same windows, precut and on the device, in
 one jitted call per pass.
+Ours splits the window grid into strips of rows on threads (one per core left idle by the load
+average) and deforms both frames at once; the "one strip" and "one strip per core" rows force
+either choice (same results).
 Ours runs with its default quintic image interpolation (more work than the peer's cubic, and the
 one that meets the accuracy target) and, for equal settings, with ``deformation_order=3``.
 
@@ -121,6 +124,26 @@ def main(argv=None):
     def ours_multi(order=5):
         return piv.correlate(a, b, window=windows, step=steps, deformation_order=order)
 
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+
+    def with_workers(fn, n):
+        """``fn`` with the window grid in ``n`` strips on threads (frames deformed concurrently
+        when n > 1), instead of piv's choice (one strip per core left idle by the load)."""
+        def run():
+            workers = _correlate._n_workers
+            _correlate._n_workers = lambda: n
+            try:
+                return fn()
+            finally:
+                _correlate._n_workers = workers
+        return run
+
+    def one_core(fn):
+        return with_workers(fn, 1)
+
+    def all_cores(fn):
+        return with_workers(fn, cores)
+
     try:
         import openpiv_rust  # noqa: F401
         backends = ("scipy", "rust")
@@ -175,7 +198,9 @@ def main(argv=None):
     # ---- compile (first calls), then check that warm calls do not compile again ---------
     compile_time = {}
     for name, fn in (("single", ours_single), ("multi", ours_multi),
-                     ("multi3", lambda: ours_multi(3))):
+                     ("multi3", lambda: ours_multi(3)), ("single_1core", one_core(ours_single)),
+                     ("multi_1core", one_core(ours_multi)),
+                     ("single_all", all_cores(ours_single)), ("multi_all", all_cores(ours_multi))):
         t = time.perf_counter()
         fn()
         compile_time[name] = time.perf_counter() - t
@@ -185,10 +210,14 @@ def main(argv=None):
     fft_only(single_windows), fft_only(multi_windows)  # compile
     methods = {
         "ours_single": ours_single,
+        "ours_single_1core": one_core(ours_single),
+        "ours_single_all": all_cores(ours_single),
         "fft_single": lambda: fft_only(single_windows),
         "openpiv_single_loop": lambda: openpiv_single(False),
         "openpiv_single_vec": lambda: openpiv_single(True),
         "ours_multi": ours_multi,
+        "ours_multi_1core": one_core(ours_multi),
+        "ours_multi_all": all_cores(ours_multi),
         "ours_multi3": lambda: ours_multi(3),
         "fft_multi": lambda: fft_only(multi_windows),
         "openpiv_multi": openpiv_multi,
@@ -201,10 +230,19 @@ def main(argv=None):
     after = load()
 
     f, m, m3 = out["ours_single"], out["ours_multi"], out["ours_multi3"]
+    print(f"strips piv chose now: {_correlate._n_workers()} ({cores} cores, {load()})")
+    for fast, serial in (("ours_single_all", "ours_single_1core"),
+                         ("ours_multi_all", "ours_multi_1core")):
+        same = max(np.nanmax(np.abs(out[fast].u - out[serial].u)),
+                   np.nanmax(np.abs(out[fast].v - out[serial].v)))
+        print(f"{fast}: all cores vs one core differ by {same:.1e} px at most")
     xo, yo = pyprocess.get_coordinates(a.shape, 48, 32, center_on_field=False)
     err = {"ours_single": rms(f.x, f.y, f.u, f.v, size),
            "ours_multi": rms(m.x, m.y, m.u, m.v, size),
            "ours_multi3": rms(m3.x, m3.y, m3.u, m3.v, size)}
+    for kind in ("1core", "all"):
+        err[f"ours_single_{kind}"] = err["ours_single"]
+        err[f"ours_multi_{kind}"] = err["ours_multi"]
     for name in ("openpiv_single_loop", "openpiv_single_vec", "openpiv_single_rust"):
         if name in out:
             u, v, _ = out[name]
@@ -221,11 +259,15 @@ def main(argv=None):
     # ---- report ---------------------------------------------------------------------------
     labels = {
         "ours_single": "piv.correlate single pass 48/16",
+        "ours_single_1core": "  same, one strip (one core)",
+        "ours_single_all": "  same, one strip per core (forced)",
         "openpiv_single_loop": "openpiv extended_search_area_piv 48/32 (vectorized=False)",
         "openpiv_single_vec": "openpiv extended_search_area_piv 48/32 (vectorized, scipy)",
         "openpiv_single_rust": "openpiv extended_search_area_piv 48/32 (vectorized, rust)",
         "fft_single": "FFT correlation only, same 48/16 windows (the limit)",
         "ours_multi": "piv.correlate (96,48,48)/(32,16,16), quintic (default)",
+        "ours_multi_1core": "  same, one strip, frames one after the other",
+        "ours_multi_all": "  same, one strip per core, frames at once (forced)",
         "ours_multi3": "piv.correlate (96,48,48)/(32,16,16), deformation_order=3",
         "openpiv_multi": "openpiv windef.simple_multipass, same passes, cubic, scipy",
         "openpiv_multi_rust": "openpiv windef.simple_multipass, same passes, cubic, rust",
@@ -233,7 +275,9 @@ def main(argv=None):
     }
     labels = {name: label for name, label in labels.items() if name in methods}
     first = {"ours_single": compile_time["single"], "ours_multi": compile_time["multi"],
-             "ours_multi3": compile_time["multi3"]}
+             "ours_multi3": compile_time["multi3"],
+             **{f"ours_{k}": compile_time[k] for k in ("single_1core", "multi_1core",
+                                                       "single_all", "multi_all")}}
     print(f"\n{'method':58s} {'best [s]':>9s} {'1st call [s]':>12s} {'RMS [px]':>9s}")
     for name, label in labels.items():
         fc = f"{first[name]:12.2f}" if name in first else f"{'-':>12s}"
@@ -255,7 +299,10 @@ def main(argv=None):
               f"{best['openpiv_multi_rust'] / best['ours_multi']:.2f}x  (target >= 4)")
         print(f"  multi-pass vs windef, rust backend (both cubic):           "
               f"{best['openpiv_multi_rust'] / best['ours_multi3']:.2f}x")
-    print("\ndistance to the limit (ours / FFT correlation of the same windows alone):")
+    print(f"  one strip per core vs one strip (ours, time of one / time of all): single pass "
+          f"{best['ours_single_1core'] / best['ours_single_all']:.2f}x, multi-pass "
+          f"{best['ours_multi_1core'] / best['ours_multi_all']:.2f}x")
+    print("\ndistance to the limit (ours / FFT correlation of the same windows alone, one core):")
     print(f"  single pass: {best['ours_single'] / best['fft_single']:.2f}x; multi-pass (quintic): "
           f"{best['ours_multi'] / best['fft_multi']:.2f}x; (cubic): "
           f"{best['ours_multi3'] / best['fft_multi']:.2f}x")

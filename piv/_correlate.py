@@ -310,16 +310,28 @@ _POOL: list[ThreadPoolExecutor] = []
 
 
 def _n_workers() -> int:
-    """Concurrent calls worth making: one per core of this process on the CPU backend (XLA's CPU
-    FFT and the compiled row loop each run on one core, and two executables called from two
-    threads do run at the same time), one elsewhere (a GPU runs a whole pass at once)."""
+    """Concurrent calls worth making: one per idle core of this process on the CPU backend,
+    one elsewhere (a GPU runs a whole pass at once).
+
+    XLA's CPU FFT and the compiled row loop each run on one core, and two executables called
+    from two threads do run at the same time (both XLA worker threads busy in 90 % of the
+    intervals). On a saturated machine the split lost, though (2 cores at load average 7: 1.17x
+    the time of one strip for a 1024x1024 single pass, 1.34x for the multi-pass; the strips
+    wait for each other's time slices), so only cores left idle by the 1-minute load
+    average (which counts this process's own running thread) are used. The result does not
+    depend on the number of strips.
+    """
     if jax.default_backend() != "cpu":
         return 1
     try:
         cores = len(os.sched_getaffinity(0))
     except AttributeError:  # not on Linux
         cores = os.cpu_count() or 1
-    return max(1, min(cores, _MAX_STRIPS))
+    try:
+        idle = cores - os.getloadavg()[0] + 1.0
+    except (AttributeError, OSError):  # no load average on this system
+        idle = cores
+    return max(1, min(cores, _MAX_STRIPS, int(idle + 0.5)))
 
 
 def _run_concurrently(calls, while_waiting=None):
