@@ -16,9 +16,9 @@ validation and replacement after every pass, its default cubic interpolation of 
 either backend. The distance to the limit: the real-to-complex FFT correlation alone (forward
 transforms of both windows, product, inverse) of the same windows, precut and on the device, in
 one jitted call per pass.
-Ours splits the window grid into strips of rows on threads (one per core left idle by the load
-average) and deforms both frames at once; the "one strip" and "one strip per core" rows force
-either choice (same results).
+Ours splits the window grid into strips of rows, one per core, run on threads (and deforms both
+frames at once) when the load average leaves cores idle, in turn otherwise; the "one strip" and
+"one strip per core" rows force either choice (same results).
 Ours runs with its default quintic image interpolation (more work than the peer's cubic, and the
 one that meets the accuracy target) and, for equal settings, with ``deformation_order=3``.
 
@@ -127,15 +127,16 @@ def main(argv=None):
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
 
     def with_workers(fn, n):
-        """``fn`` with the window grid in ``n`` strips on threads (frames deformed concurrently
-        when n > 1), instead of piv's choice (one strip per core left idle by the load)."""
+        """``fn`` with the window grid in ``n`` strips run concurrently on threads (frames
+        deformed concurrently when n > 1), instead of piv's choice (one strip per core, run
+        concurrently only when the load average leaves cores idle)."""
         def run():
-            workers = _correlate._n_workers
-            _correlate._n_workers = lambda: n
+            saved = _correlate._n_strips, _correlate._in_parallel
+            _correlate._n_strips, _correlate._in_parallel = (lambda: n), (lambda: n > 1)
             try:
                 return fn()
             finally:
-                _correlate._n_workers = workers
+                _correlate._n_strips, _correlate._in_parallel = saved
         return run
 
     def one_core(fn):
@@ -230,7 +231,8 @@ def main(argv=None):
     after = load()
 
     f, m, m3 = out["ours_single"], out["ours_multi"], out["ours_multi3"]
-    print(f"strips piv chose now: {_correlate._n_workers()} ({cores} cores, {load()})")
+    print(f"piv's choice now: {_correlate._n_strips()} strips, concurrently: "
+          f"{_correlate._in_parallel()} ({cores} cores, {load()})")
     for fast, serial in (("ours_single_all", "ours_single_1core"),
                          ("ours_multi_all", "ours_multi_1core")):
         same = max(np.nanmax(np.abs(out[fast].u - out[serial].u)),

@@ -2,10 +2,11 @@
 
 The numeric core is jitted JAX: one compiled call per pass cuts the interrogation windows, FFT
 correlates them and searches the peaks, one row of the window grid at a time (batched ``jnp.fft``
-over the windows of a row), so that no stack of correlation planes is ever materialised. The image
-deformation between passes resamples both frames with B-splines (quintic by default) in jitted JAX
-(:mod:`piv._deform`, equal to :func:`scipy.ndimage.map_coordinates`, which does the even orders),
-and validation is plain numpy (:mod:`piv._validate`).
+over the windows of a row), so that no stack of correlation planes is ever materialised; on the
+CPU the grid is split into strips of rows, one per core, run on threads when cores are idle. The
+image deformation between passes resamples both frames with B-splines (quintic by default) in
+jitted JAX (:mod:`piv._deform`, equal to :func:`scipy.ndimage.map_coordinates`, which does the
+even orders), and validation is plain numpy (:mod:`piv._validate`).
 
 Conventions: x along columns (right), y along rows (down), origin at the centre of pixel (0, 0),
 u > 0 when the pattern moves right in ``frame_b``, v > 0 when it moves down (increasing row).
@@ -309,29 +310,41 @@ _MAX_STRIPS = 8  # at most this many concurrent strips, however many cores
 _POOL: list[ThreadPoolExecutor] = []
 
 
-def _n_workers() -> int:
-    """Concurrent calls worth making: one per idle core of this process on the CPU backend,
-    one elsewhere (a GPU runs a whole pass at once).
+def _cores() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
 
-    XLA's CPU FFT and the compiled row loop each run on one core, and two executables called
-    from two threads do run at the same time (both XLA worker threads busy in 90 % of the
-    intervals). On a saturated machine the split lost, though (2 cores at load average 7: 1.17x
-    the time of one strip for a 1024x1024 single pass, 1.34x for the multi-pass; the strips
-    wait for each other's time slices), so only cores left idle by the 1-minute load
-    average (which counts this process's own running thread) are used. The result does not
-    depend on the number of strips.
-    """
+
+def _n_strips() -> int:
+    """Strips of grid rows per pass: one per core of this process on the CPU backend (at most
+    8), one elsewhere (a GPU runs a whole pass at once). Fixed for the process, so that the
+    compiled kernels do not change with the machine's load."""
     if jax.default_backend() != "cpu":
         return 1
+    return max(1, min(_cores(), _MAX_STRIPS))
+
+
+def _in_parallel() -> bool:
+    """Whether to run the strips (and the two frames of a deformation) concurrently on threads:
+    only when the 1-minute load average (which counts this process's own running thread) leaves
+    at least two cores idle.
+
+    XLA's CPU FFT and the compiled row loop each run on one core, and two executables called
+    from two threads do run at the same time (both XLA worker threads busy in 90 % of 10 ms
+    samples), where two independent loops in one program ran one after the other. On a
+    saturated machine the threads were a lottery, though (2 cores at load average 7, 1024x1024:
+    one run 1.42x faster than one strip, another 1.17x slower for a single pass and 1.34x for the
+    multi-pass: the strips wait for each other's time slices), so busy cores run them in turn.
+    """
+    if _n_strips() < 2:
+        return False
     try:
-        cores = len(os.sched_getaffinity(0))
-    except AttributeError:  # not on Linux
-        cores = os.cpu_count() or 1
-    try:
-        idle = cores - os.getloadavg()[0] + 1.0
+        idle = _cores() - os.getloadavg()[0] + 1.0
     except (AttributeError, OSError):  # no load average on this system
-        idle = cores
-    return max(1, min(cores, _MAX_STRIPS, int(idle + 0.5)))
+        return True
+    return idle >= 1.5
 
 
 def _run_concurrently(calls, while_waiting=None):
@@ -347,14 +360,15 @@ def _run_concurrently(calls, while_waiting=None):
 
 def _displacements(a, b, fluid_a, fluid_b, *, size, step, while_waiting=None, **options):
     """:func:`_displacements_from_images` over the whole window grid as numpy arrays (ny, nx),
-    split into equal strips of grid rows computed concurrently, one per core.
+    split into equal strips of grid rows, one per core, computed concurrently when cores are
+    idle (:func:`_in_parallel`), in turn otherwise.
 
     Every strip has the same number of rows (the last one starts early and repeats a few rows of
     its neighbour), so one compiled kernel serves them all; each row is computed by the same code
     as in a single call, so the result does not depend on the number of strips.
     """
     ny, _ = _grid_1d(a.shape[0], size, step)
-    n_strips = min(_n_workers(), ny)
+    n_strips = min(_n_strips(), ny)
     if n_strips == 1:
         out = _displacements_from_images(a, b, fluid_a, fluid_b, size=size, step=step, **options)
         if while_waiting is not None:  # the call was dispatched asynchronously
@@ -368,7 +382,13 @@ def _displacements(a, b, fluid_a, fluid_b, *, size, step, while_waiting=None, **
         return lambda: _displacements_from_images(*images, first, size=size, step=step,
                                                   n_rows=rows, **options)
 
-    parts = _run_concurrently([strip(first) for first in starts], while_waiting)
+    calls = [strip(first) for first in starts]
+    if _in_parallel():
+        parts = _run_concurrently(calls, while_waiting)
+    else:  # in turn, dispatched asynchronously
+        parts = [call() for call in calls]
+        if while_waiting is not None:
+            while_waiting()
     out = [np.empty((ny,) + part.shape[1:], part.dtype) for part in parts[0]]
     for first, part in zip(starts, parts):
         for whole, piece in zip(out, part):
@@ -579,7 +599,7 @@ class _Pair:
                                               order=order, mode="mirror", prefilter=False)
                       for coef, sign in zip(self._coef, signs)]
             deform_masks()
-        elif _n_workers() > 1:  # both frames at once, one core each; the masks meanwhile
+        elif _in_parallel():  # both frames at once, one core each; the masks meanwhile
             frames = _run_concurrently(
                 [functools.partial(_deform.resample, coef, sign * dv, sign * du, order=order)
                  for coef, sign in zip(self._coef, signs)], while_waiting=deform_masks)

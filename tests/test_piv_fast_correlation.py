@@ -105,7 +105,8 @@ def test_strips_on_threads_equal_one_call(pair, monkeypatch, kwargs):
     mask[56:100, 40:84] = True  # the masked path (fluid weights) is split as well
     fields = {}
     for workers in (1, 3):
-        monkeypatch.setattr(_correlate, "_n_workers", lambda workers=workers: workers)
+        monkeypatch.setattr(_correlate, "_n_strips", lambda workers=workers: workers)
+        monkeypatch.setattr(_correlate, "_in_parallel", lambda workers=workers: workers > 1)
         with warnings.catch_warnings():
             warnings.simplefilter("error")  # no blank windows here
             fields[workers] = (piv.correlate(a, b, **kwargs),
