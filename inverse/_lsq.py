@@ -20,6 +20,7 @@ from __future__ import annotations
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 import optax.tree_utils as otu
 import optimistix as optx
@@ -131,62 +132,39 @@ def _finish(safe, theta, args):
 
 def lm_solve(fn, theta0, args, *, loss="linear", f_scale=1.0, rtol=1e-8, atol=1e-8,
              max_steps=100) -> SolverOutcome:
-    """Levenberg-Marquardt with forward-mode Jacobians, the model traced once.
+    """Levenberg-Marquardt (``optimistix.LevenbergMarquardt``) with forward-mode Jacobians, the
+    model traced once.
 
     **Arguments:**
     - `fn`: ``fn(theta, args) -> (residuals (n,), aux)`` with ``aux["ok"]`` the inner-solve flags.
     - `theta0`: (p,) start.
     - `args`: pytree passed to ``fn``.
     - `loss`, `f_scale`: robust loss (``rho`` applied through :func:`robust_residuals`).
-    - `rtol`, `atol`: termination tolerances on the step and the loss change (see below).
-    - `max_steps`: iteration limit (evaluations after the first, rejected trials included).
+    - `rtol`, `atol`: optimistix's Cauchy termination tolerances (step and residual change).
+    - `max_steps`: iteration limit (optimistix's steps, rejected trials included).
 
     **Returns:** a :class:`SolverOutcome`. A model that fails at ``theta0`` makes every residual
     :data:`FAILED_RESIDUAL` with zero Jacobian, so LM stays at ``theta0`` and reports code 3.
 
-    One ``lax.while_loop`` whose body evaluates the residuals and their forward-mode Jacobian
-    (one ``jax.jacfwd`` pass, primal included) at the trial point, accepts or rejects it by the
-    gain ratio and proposes the next step from the damped normal equations
-    ``(J^T J + lambda diag(J^T J)) d = -J^T g`` (Marquardt's scaling: invariant to the units of
-    the coordinates), solved as the equivalent augmented least-squares problem. The damping
-    follows Nielsen (1999): ``lambda *= max(1/3, 1 - (2 rho - 1)^3)`` after an accepted step,
-    ``lambda *= nu, nu *= 2`` after a rejected one. It stops after a trial step with
-    ``max |d| / (atol + rtol |theta|) < 1`` and ``|loss change| < atol + rtol * loss``.
-    The model appears once in the compiled program and the residuals, Jacobian and aux at the
-    end are those of the last accepted evaluation; ``optimistix.LevenbergMarquardt``
-    (:func:`lm_solve_reference`, the same problem solved by the library, kept as the reference
-    the tests compare with) traces it twice (its step and the final Jacobian), which doubled the
-    compilation time of every fit.
+    optimistix linearises the residual function (``jax.linearize``); the custom JVP below hands
+    it the materialised forward-mode Jacobian (``p`` tangents in one batched pass, primal
+    included) and carries the raw residuals, their Jacobian and the model's aux as outputs
+    without tangents, so the solver's state at the last accepted point already holds everything
+    the outcome needs: the model appears once in the compiled program. (The previous version,
+    :func:`lm_solve_reference`, evaluated the final Jacobian in a second forward-mode pass, a
+    second copy of the model in the program.) Measured against the hand-written LM in one
+    ``lax.while_loop`` that replaced this for a while (``benchmarks/lm_choice.py``, README
+    "Fits: compile and warm time"): the same compile time and warm time within noise, so the
+    library's solver is used.
 
     The model is traced inside :func:`jaxfil._checks.host_checked` (see the module docstring).
-
-    .. cite::
-        Madsen, Nielsen & Tingleff, *Methods for non-linear least squares problems*, 2nd ed.
-        (IMM, DTU, 2004), algorithm 3.16.
     """
     return _lm_solve(fn, theta0, args, loss, f_scale, rtol, atol, max_steps)
-
-
-class _LMState(eqx.Module):
-    theta: jax.Array  # last accepted point
-    residuals: jax.Array  # raw normalised residuals there
-    jacobian: jax.Array  # their Jacobian
-    robust: jax.Array  # robust residuals g there
-    robust_jacobian: jax.Array
-    aux: dict
-    cost: jax.Array  # 0.5 |g|^2
-    trial: jax.Array  # the point evaluated next
-    damping: jax.Array  # lambda
-    growth: jax.Array  # nu
-    step: jax.Array  # iterations taken
-    done: jax.Array
-    stuck: jax.Array  # the damping overflowed: no step reduces the loss
 
 
 @host_checked_call
 def _lm_solve(fn, theta0, args, loss, f_scale, rtol, atol, max_steps):
     safe = guarded(fn)
-    theta0 = jnp.asarray(theta0, dtype=float)
 
     def evaluate(theta):
         def both(th):
@@ -195,72 +173,44 @@ def _lm_solve(fn, theta0, args, loss, f_scale, rtol, atol, max_steps):
             return (g, r), (g, r, aux)
 
         (jg, jr), (g, r, aux) = jax.jacfwd(both, has_aux=True)(theta)
-        return g, jg, r, jr, aux
+        return g, jg, (r, jr, aux)
 
-    def propose(theta, g, jac, damping):
-        # (J^T J + lambda D) d = -J^T g as min |[J; sqrt(lambda D)] d + [g; 0]|: no squared
-        # condition number. D = diag(J^T J), floored so that a zero column (a failed model, a
-        # parameter the data do not touch) gives a zero step rather than a singular system.
-        scale = jnp.sum(jac**2, axis=0)
-        scale = jnp.maximum(scale, 1e-12 * jnp.max(scale) + 1e-300)
-        a = jnp.concatenate([jac, jnp.diag(jnp.sqrt(damping * scale))])
-        b = jnp.concatenate([-g, jnp.zeros_like(theta)])
-        d = jnp.linalg.lstsq(a, b)[0]
-        return d
+    # (See the docstring.) The state's aux is that of its last accepted point.
+    @jax.custom_jvp
+    def residuals(theta):
+        g, _, extra = evaluate(theta)
+        return g, extra
 
-    g0, jg0, r0, jr0, aux0 = jax.eval_shape(evaluate, theta0)
-    zeros = lambda s: jnp.zeros(s.shape, s.dtype)  # noqa: E731
-    init = _LMState(theta0, zeros(r0), zeros(jr0), zeros(g0), zeros(jg0),
-                    jax.tree_util.tree_map(zeros, aux0), jnp.asarray(jnp.inf), theta0,
-                    jnp.asarray(0.0), jnp.asarray(2.0), jnp.asarray(0), jnp.asarray(False),
-                    jnp.asarray(False))
+    @residuals.defjvp
+    def _(primals, tangents):
+        (theta,), (t,) = primals, tangents
+        g, jg, extra = evaluate(theta)
+        return (g, extra), (jg @ t, jax.tree_util.tree_map(_zero_tangent, extra))
 
-    def body(s: _LMState):
-        g, jg, r, jr, aux = evaluate(s.trial)
-        cost = 0.5 * jnp.sum(g**2)
-        first = s.step == 0
-        d_old = s.trial - s.theta
-        # Gain ratio: actual over predicted (by the linear model at the accepted point) decrease.
-        linear = s.robust + s.robust_jacobian @ d_old
-        predicted = 0.5 * (jnp.sum(s.robust**2) - jnp.sum(linear**2))
-        ratio = (s.cost - cost) / jnp.where(predicted > 0, predicted, jnp.inf)
-        accept = first | (jnp.isfinite(cost) & (cost < s.cost) & (ratio > 1e-4))
-        pick = lambda new, old: jnp.where(accept, new, old)  # noqa: E731
-        theta = pick(s.trial, s.theta)
-        g, jg = pick(g, s.robust), pick(jg, s.robust_jacobian)
-        r, jr = pick(r, s.residuals), pick(jr, s.jacobian)
-        aux = jax.tree_util.tree_map(pick, aux, s.aux)
-        new_cost = pick(cost, s.cost)
-        shrink = jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * ratio - 1.0)**3)
-        damping = jnp.where(first, 1e-3, s.damping * jnp.where(accept, shrink, s.growth))
-        growth = jnp.where(accept, 2.0, 2.0 * s.growth)
-        small_step = jnp.max(jnp.abs(d_old) / (atol + rtol * jnp.abs(theta))) < 1.0
-        small_change = jnp.abs(s.cost - cost) < atol + rtol * cost
-        # Judged on the trial whether or not it was accepted: at the optimum a tiny step may
-        # raise the loss by round-off, which is convergence, not a reason to raise the damping.
-        converged = ~first & small_step & small_change
-        d = propose(theta, g, jg, damping)
-        # Nothing left to do: a zero gradient (the optimum, or a failed model with zero Jacobian).
-        flat = jnp.all(jg.T @ g == 0.0)
-        stuck = ~jnp.isfinite(damping) | (damping > 1e16)
-        return _LMState(theta, r, jr, g, jg, aux, new_cost, theta + d, damping, growth,
-                        s.step + 1, converged | flat | stuck, stuck & ~converged & ~flat)
+    solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol)
+    sol = optx.least_squares(lambda theta, _: residuals(theta), solver, theta0, None,
+                             has_aux=True, options={"jac": "fwd"}, max_steps=max_steps,
+                             throw=False)
+    r, jac, aux = sol.state.aux
+    ok = jnp.all(aux["ok"])
+    success = (sol.result == optx.RESULTS.successful) & ok
+    max_reached = sol.result == optx.RESULTS.nonlinear_max_steps_reached
+    code = jnp.where(~ok, 3, jnp.where(success, 0, jnp.where(max_reached, 1, 2)))
+    return SolverOutcome(sol.value, r, jac, aux, success, sol.stats["num_steps"], code)
 
-    def going(s: _LMState):
-        return ~s.done & (s.step <= max_steps)
 
-    s = jax.lax.while_loop(going, body, init)
-    ok = jnp.all(s.aux["ok"])
-    converged = s.done & ~s.stuck
-    success = converged & ok
-    code = jnp.where(~ok, 3, jnp.where(success, 0, jnp.where(s.stuck, 2, 1)))
-    return SolverOutcome(s.theta, s.residuals, s.jacobian, s.aux, success, s.step - 1, code)
+def _zero_tangent(x):
+    x = jnp.asarray(x)
+    if jnp.issubdtype(x.dtype, jnp.inexact):
+        return jnp.zeros_like(x)
+    return np.zeros(x.shape, jax.dtypes.float0)
 
 
 def lm_solve_reference(fn, theta0, args, *, loss="linear", f_scale=1.0, rtol=1e-8, atol=1e-8,
                        max_steps=100) -> SolverOutcome:
-    """:func:`lm_solve` done by ``optimistix.LevenbergMarquardt`` (the earlier implementation;
-    the tests compare the two): same arguments and outcome."""
+    """:func:`lm_solve` with the final residuals, Jacobian and aux from a second forward-mode
+    pass at the solution (the implementation before issue 16; the model traced twice): the
+    reference the tests compare :func:`lm_solve` with. Same arguments and outcome."""
     return _lm_solve_optimistix(fn, theta0, args, loss, f_scale, rtol, atol, max_steps)
 
 
