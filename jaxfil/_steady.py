@@ -27,7 +27,7 @@ from ._checks import (
     jit_host_checked,
     traced_checks_skipped,
 )
-from ._drag import drag_coefficients
+from ._drag import drag_coefficients, drag_law_valid
 from ._filament import (
     Filament,
     inextensible_projection,
@@ -383,8 +383,16 @@ def _check_configuration(fil, height, viscosity, drag):
     if drag is not None and (np.any(~(np.asarray(drag[0]) > 0)) or
                              np.any(~(np.asarray(drag[1]) > 0))):
         raise ValueError(f"drag=(zeta_par, zeta_perp) must be positive, got {drag}")
-    if drag is None:  # the rest of the drag law's conditions (slenderness, L, a): its own errors
+    # The rest of the drag law's conditions (slenderness, L, a): one compiled check (the drag
+    # law evaluated eagerly, op by op, cost ~4 ms of host dispatch, more than the Newton solve);
+    # only when it fails, the eager drag law for its own error message.
+    if drag is None and not bool(_drag_law_holds(fil.length, fil.radius, height)):
         drag_coefficients(fil.length, fil.radius, height, viscosity)
+
+
+@jax.jit
+def _drag_law_holds(length, radius, height):
+    return jnp.all(drag_law_valid(length, radius, height))
 
 
 def steady_state(fil: Filament, field, frequency, height, viscosity, drag=None, *, initial=None,
