@@ -31,7 +31,8 @@ import sys
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 _here = os.path.dirname(os.path.abspath(__file__))
 
-VARIANTS = {"hand": "lm_solve", "optimistix": "lm_solve", "optimistix-refinish": "lm_solve_reference"}
+VARIANTS = {"hand": "lm_solve", "optimistix": "lm_solve",
+            "optimistix-refinish": "lm_solve_reference"}
 
 
 def _previous_lsq(revision):
@@ -49,14 +50,15 @@ def one(variant, n, grid, frequencies, vectorize, hand_revision):
     sys.path[:] = [p for p in sys.path if os.path.abspath(p or ".") != _here]
     sys.path.insert(0, os.path.dirname(_here))
     sys.path.append(_here)
+    import importlib.util
+
     import numpy as np
 
     import inverse
     import jaxfil
     from inverse import _lsq
-
-    import importlib.util
-    spec = importlib.util.spec_from_file_location("_inverse_bench", os.path.join(_here, "inverse.py"))
+    spec = importlib.util.spec_from_file_location("_inverse_bench",
+                                                  os.path.join(_here, "inverse.py"))
     bench = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(bench)
     source = _previous_lsq(hand_revision) if variant == "hand" else _lsq
@@ -108,7 +110,8 @@ def main():
             out = subprocess.run(
                 [sys.executable, __file__, "--one", f"{variant}:{vec}", "--n-segments",
                  str(args.n_segments), "--grid", str(args.grid), "--frequencies",
-                 args.frequencies, "--hand-revision", args.hand_revision], capture_output=True, text=True, check=False)
+                 args.frequencies, "--hand-revision", args.hand_revision],
+                capture_output=True, text=True, check=False)
             line = [x for x in out.stdout.splitlines() if x.startswith("{")]
             if not line:
                 print(f"{variant} vectorize={vec}: failed\n{out.stderr[-2000:]}")

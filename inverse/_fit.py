@@ -28,6 +28,7 @@ from scipy import stats as sps
 
 import jaxfil
 import piv
+from jaxfil._flow import uses_closed_form_near
 from jaxfil._steady import differentiable_at
 
 from . import _lsq
@@ -81,6 +82,9 @@ class JointModel(eqx.Module):
       the model is sampled at the data points).
     - `vectorize`: vmap the model over the fields (True) or evaluate them one after another
       (False: ``lax.map``, the model traced once).
+    - `closed_form_near`: the flow's rule for the segments nearest to a point, known from the
+      filaments (``jaxfil._flow.uses_closed_form_near``): the compiled model holds only that
+      rule (half the compile time of the flow); ``None`` when the filaments differ.
     """
 
     n_segments: tuple = eqx.field(static=True)
@@ -91,6 +95,7 @@ class JointModel(eqx.Module):
     window_order: int = eqx.field(static=True, default=0)
     shapes: tuple = eqx.field(static=True, default=None)
     filament_of: tuple = eqx.field(static=True, default=None)
+    closed_form_near: bool | None = eqx.field(static=True, default=None)
 
 
 class SolveOptions(eqx.Module):
@@ -241,7 +246,8 @@ def _field_velocity(h, angle, centre, frequency, points, focal, window, length, 
     n_q = q.shape[0]
     pts3 = jnp.concatenate([jnp.tile(q, (zz.shape[0], 1)),
                             jnp.repeat(zz, n_q)[:, None]], axis=1)
-    u = jaxfil.velocity_field(state, pts3, eta)[:, :2].reshape(zz.shape[0], n_pts, n_win, 2)
+    u = jaxfil.velocity_field(state, pts3, eta, closed_form_near=model.closed_form_near)
+    u = u[:, :2].reshape(zz.shape[0], n_pts, n_win, 2)
     u = jnp.einsum("z,w,zpwc->pc", w, jnp.asarray(w_window), u)
     if shape is None:
         return _rotate(u, angle), ok, state.phase_lag
@@ -684,8 +690,10 @@ def prepare(avgs, fil, field=3.44e-3, frequencies=(1.0,), viscosity=1e-3, *, fre
     prior_mean, prior_weight, used_priors = _prior_arrays(priors, spec)
     if set(share) == set(SHARED):  # nothing per filament: one compiled program for any list
         filament_of = (0,) * k
+    near_rules = {uses_closed_form_near(f.radius, f.length, f.n_segments) for f in fils}
     model = JointModel(tuple(int(f.n_segments) for f in fils), free_index, k, order,
-                       bool(vectorize), w_order, tuple(shapes), filament_of)
+                       bool(vectorize), w_order, tuple(shapes), filament_of,
+                       near_rules.pop() if len(near_rules) == 1 else None)
     problem = JointProblem(
         jnp.asarray(points), jnp.asarray(values), jnp.asarray(sigma), jnp.asarray(mask),
         jnp.asarray(freqs), jnp.asarray(focal), jnp.asarray(depth), jnp.asarray(lengths),

@@ -119,9 +119,11 @@ def _blend(d):
     return t**3 * (10.0 - 15.0 * t + 6.0 * t * t)
 
 
-def _near_far(points, nearest, dist, start, end, f_start, f_end, eps, wall, radius):
+def _near_far(points, nearest, dist, start, end, f_start, f_end, eps, wall, radius,
+              closest=None):
     """The near/far evaluation, (P, 3) in N/m; ``nearest`` (P,) the nearest segment's index and
-    ``dist`` (P,) the distance to the centre line (m)."""
+    ``dist`` (P,) the distance to the centre line (m). ``closest``: whether the nearest segments
+    are done in closed form (see :func:`uses_closed_form_near`), ``None`` to decide at run time."""
     n_seg = start.shape[0]
     width = 2 * _HALF_WINDOW + 1
     h = start[0, 2]
@@ -132,7 +134,7 @@ def _near_far(points, nearest, dist, start, end, f_start, f_end, eps, wall, radi
 
     # One gather of all the per-segment data (its reverse is one scatter-add, not six).
     segments = jnp.concatenate([start, end, f_start, f_end], axis=-1)
-    coarse = radius < _CLOSED_FORM_BELOW * jnp.max(ell)
+    coarse = radius < _CLOSED_FORM_BELOW * jnp.max(ell) if closest is None else closest
 
     def pick(p, idx):
         rows = segments[idx]
@@ -150,8 +152,8 @@ def _near_far(points, nearest, dist, start, end, f_start, f_end, eps, wall, radi
     def near_tile(p, k):
         idx = window(k)
         ends, weight = pick(p, idx)
-        closest = coarse & (jnp.abs(idx - centre(k)[:, None]) <= 1)
-        fine_weight = jnp.where(closest, 0.0, weight)
+        in_triple = coarse & (jnp.abs(idx - centre(k)[:, None]) <= 1)
+        fine_weight = jnp.where(in_triple, 0.0, weight)
         return window_sum(p, h, eps, wall, *(v[..., :2] for v in ends),
                           {_NEAR_ORDER: fine_weight, _FAR_ORDER: -weight})
 
@@ -166,10 +168,24 @@ def _near_far(points, nearest, dist, start, end, f_start, f_end, eps, wall, radi
         # Same blend weights as the quadrature they replace.
         return jnp.sum(_pair_integrals(points, *triple, eps, wall) * w[..., None], axis=1)
 
-    # Outside the tiles: under vmap over states `coarse` is batched, the cond becomes a select, and
-    # XLA:CPU runs such elementwise work ~3x faster outside a loop body than inside one.
+    if closest is False:
+        return far + near
+    if closest is True:
+        return far + near + closed_form(None)
+    # Decided at run time: both branches are compiled (the closed form was half of the compile
+    # time of the flow and of its forward-mode Jacobian, benchmarks/forward.py). Outside the
+    # tiles: under vmap over states `coarse` is batched, the cond becomes a select, and XLA:CPU
+    # runs such elementwise work ~3x faster outside a loop body than inside one.
     exact = jax.lax.cond(coarse, closed_form, jnp.zeros_like, points)
     return far + near + exact
+
+
+def uses_closed_form_near(radius, length, n_segments) -> bool:
+    """Whether :func:`velocity_field` integrates the segments nearest to a point in closed form
+    (a filament thinner than 1.5 segment lengths) rather than by order-6 Gauss-Legendre, for
+    concrete ``radius`` and ``length`` (m): the static choice that spares a compiled program the
+    branch it does not take (``velocity_field(..., closed_form_near=...)``)."""
+    return bool(np.any(np.asarray(radius) < _CLOSED_FORM_BELOW * np.asarray(length) / n_segments))
 
 
 def _nearest_on_centre_line(points, nodes):
@@ -189,7 +205,7 @@ def _nearest_on_centre_line(points, nodes):
 
 
 def filament_flow(points, nodes, force_density, node_velocity, radius, viscosity, wall,
-                  exact=False):
+                  exact=False, closest=None):
     """Velocity (m/s) at ``points`` (P, 3) around a centre line ``nodes`` (N+1, 3) parallel to the
     wall carrying ``force_density`` (N+1, 3) (N/m, on the fluid), linear between nodes.
 
@@ -197,6 +213,8 @@ def filament_flow(points, nodes, force_density, node_velocity, radius, viscosity
     at z = height > radius). Points within ``radius`` of the centre line get ``node_velocity``
     interpolated to the nearest point of the centre line. ``exact``: every segment in closed form
     (~4x slower) instead of the near/far split, which agrees with it to 3e-10 of the field.
+    ``closest``: static choice of the nearest segments' rule (:func:`uses_closed_form_near`;
+    ``None``: decided at run time, both compiled).
     """
     points = jnp.asarray(points, dtype=float)
     dist, k, s = _nearest_on_centre_line(points, nodes)
@@ -216,7 +234,7 @@ def filament_flow(points, nodes, force_density, node_velocity, radius, viscosity
         u = _closed_form_all(safe, start, end, f_start, f_end, eps, wall)
     else:
         u = _near_far(safe, k, jnp.where(inside, jnp.inf, dist), start, end, f_start, f_end,
-                      eps, wall, radius)
+                      eps, wall, radius, closest)
     u = u / (8.0 * jnp.pi * viscosity)
     v_inside = node_velocity[k] * (1.0 - s[:, None]) + node_velocity[k + 1] * s[:, None]
     return jnp.where(inside[:, None], v_inside, u)
@@ -233,7 +251,8 @@ def _check_points(points, wall):
 
 
 def velocity_field(state: SteadyState, points: Float[Array, "... 3"], viscosity=None, *,
-                   exact: bool = False) -> Float[Array, "... 3"]:
+                   exact: bool = False, closed_form_near: bool | None = None
+                   ) -> Float[Array, "... 3"]:
     """Fluid velocity around a steadily rotating filament.
 
     **Arguments:**
@@ -245,18 +264,31 @@ def velocity_field(state: SteadyState, points: Float[Array, "... 3"], viscosity=
     - `exact`: integrate every segment in closed form (the reference, ~4x slower warm and in
       reverse mode) instead of only those next to each point (the default; 3e-10 of the field
       away from it).
+    - `closed_form_near`: how the segments nearest to a point are integrated, in closed form
+      (filaments thinner than 1.5 segment lengths) or by order-6 Gauss-Legendre (thicker ones);
+      ``None`` (default) chooses by that rule, on the host when called eagerly, at run time under
+      ``jit`` (then both rules are compiled, twice the compile time). Under ``jit`` pass
+      ``jaxfil._flow.uses_closed_form_near(radius, length, n_segments)`` if they are known.
 
     **Returns:** the lab-frame fluid velocity (m/s) at the points, shape (..., 3), expressed in the
     co-rotating axes at the instant the filament has the state's orientation. Points closer than
     the radius to the centre line get the filament's velocity.
     """
     viscosity = None if viscosity is None else jnp.asarray(viscosity, dtype=float)
+    if closed_form_near is not None:
+        closed_form_near = bool(closed_form_near)
     if is_traced(state, points, viscosity):
-        return _velocity(state, points, viscosity, exact)
+        return _velocity(state, points, viscosity, exact, closed_form_near)
     # Eagerly: the checks raise here, and one compiled program without host callbacks (which
     # the persistent compilation cache stores) computes the flow.
     _velocity_inputs(state, points, viscosity)
-    return _velocity_checked_on_host(state, jnp.asarray(points, dtype=float), viscosity, exact)
+    if closed_form_near is None:
+        nodes = np.asarray(state.nodes)
+        ell = np.linalg.norm(np.diff(nodes, axis=-2), axis=-1)
+        closed_form_near = bool(np.any(np.asarray(state.radius)[..., None]
+                                       < _CLOSED_FORM_BELOW * ell))
+    return _velocity_checked_on_host(state, jnp.asarray(points, dtype=float), viscosity, exact,
+                                     closed_form_near)
 
 
 def _velocity_inputs(state, points, viscosity):
@@ -267,11 +299,11 @@ def _velocity_inputs(state, points, viscosity):
     return wall, flat, shape, eta
 
 
-def _velocity(state, points, viscosity, exact):
+def _velocity(state, points, viscosity, exact, closest=None):
     wall, flat, shape, eta = _velocity_inputs(state, points, viscosity)
     force = state.force_density * (eta / state.viscosity)
     u = filament_flow(flat, state.nodes, force, state.velocity, state.radius, eta, wall,
-                      exact=exact)
+                      exact=exact, closest=closest)
     return u.reshape(shape + (3,))
 
 

@@ -69,7 +69,7 @@ def _sum_sources(ux, uy, uz):
     XLA:CPU then fuses every per-pair expression into a single loop over the (points x sources)
     pairs (see the module docstring). JAX differentiates a general variadic reduction only
     through a slow tree of pads, so the tangents are given here: the sum is linear, and ordinary
-    sums of the tangents are what JAX can transpose for reverse mode.
+    sums of the tangents (products with ones) are what JAX can transpose for reverse mode.
     """
     zero = jnp.zeros((), ux.dtype)
     return jax.lax.reduce((ux, uy, uz), (zero, zero, zero),
@@ -79,7 +79,11 @@ def _sum_sources(ux, uy, uz):
 
 @_sum_sources.defjvp
 def _sum_sources_jvp(primals, tangents):
-    return _sum_sources(*primals), tuple(jnp.sum(t, axis=-1) for t in tangents)
+    # The tangents' sums as products with a vector of ones: XLA:CPU then computes the per-pair
+    # tangents in a vectorised elementwise loop and sums them in a matrix-vector product, instead
+    # of a reduction loop with the tangent expression inside (forward-mode Jacobian of the flow
+    # with 3 tangents: 1.9x faster, benchmarks/forward.py). Transposable for reverse mode.
+    return _sum_sources(*primals), tuple(t @ jnp.ones(t.shape[-1], t.dtype) for t in tangents)
 
 
 def _tile_sum(points, h, eps, wall, src, force):
