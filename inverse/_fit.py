@@ -91,7 +91,7 @@ class JointModel(eqx.Module):
     free_index: tuple = eqx.field(static=True)
     n_fields: int = eqx.field(static=True)
     depth_order: int = eqx.field(static=True, default=0)
-    vectorize: bool = eqx.field(static=True, default=True)
+    vectorize: bool = eqx.field(static=True, default=False)
     window_order: int = eqx.field(static=True, default=0)
     shapes: tuple = eqx.field(static=True, default=None)
     filament_of: tuple = eqx.field(static=True, default=None)
@@ -586,7 +586,7 @@ def prepare(avgs, fil, field=3.44e-3, frequencies=(1.0,), viscosity=1e-3, *, fre
             initial=None, bounds=None, priors=None, focal_plane=None, depth_of_correlation=None,
             depth_order: int = 5, window=None, averaging_radius=None, window_order: int = 3,
             components=(0, 1), method: str = "lm", loss: str = "linear",
-            f_scale: float = 1.0, max_steps: int | None = None, vectorize: bool = True,
+            f_scale: float = 1.0, max_steps: int | None = None, vectorize: bool = False,
             height_lines=(-0.25, 0.25), share=SHARED, phase_lags=None,
             shapes=None) -> Prepared:
     """Validate the input of :func:`fit` and build the arrays of its per-item core.
@@ -713,7 +713,7 @@ def fit(avgs, fil, field=3.44e-3, frequencies=(1.0,), viscosity=1e-3, *, free=DE
         depth_order: int = 5, window=None, averaging_radius=None, window_order: int = 3,
         components=(0, 1), method: str = "lm", loss: str = "linear",
         f_scale: float = 1.0, max_steps: int | None = None, absolute_sigma: bool = False,
-        confidence: float = 0.95, profile=None, vectorize: bool = True,
+        confidence: float = 0.95, profile=None, vectorize: bool = False,
         height_lines=(-0.25, 0.25), identifiability_threshold: float = 1.0,
         undetermined: str = "hold", profile_span: float = 6.0,
         profile_step: float = 1.5, share=SHARED, phase_lags=None, shapes=None) -> FitResult:
@@ -813,7 +813,8 @@ def fit(avgs, fil, field=3.44e-3, frequencies=(1.0,), viscosity=1e-3, *, free=DE
     - `profile`: a parameter component (e.g. ``"magnetization"``, ``"height[0]"``) whose profile
       likelihood to compute, or a dict of :func:`profile_likelihood` arguments with ``name``.
     - `vectorize`: vmap the model over the fields (True) or evaluate them one after another
-      (False, ``lax.map``: the model traced once).
+      (False, the default, ``lax.map``: the model traced once; for 1, 3, 5 Hz at N = 80 it
+      compiled in 0.81x the time and ran 2.1x faster per LM step, ``benchmarks/lm_choice.py``).
     - `height_lines`: lines x / L used by the initial height fits.
     - `identifiability_threshold`: sd along a Fisher eigen-direction above which it is reported
       as not determined (in the dimensionless fit coordinates).
