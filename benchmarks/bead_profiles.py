@@ -1,0 +1,175 @@
+"""Robustness of the bead-chain segmentation to bead profiles its model does not assume.
+
+piv/_beads.py fits uniform disks with an erfc rim, and piv/_synthetic.py draws beads with that
+same profile, so the tests cannot say how the model fares on real beads. Here the beads are drawn
+independently of both (supersampled 4 x 4 per pixel, then blurred by a Gaussian PSF):
+
+* ``sphere``: a sphere's projected thickness ``sqrt(r^2 - rho^2)`` (emission from, or absorption
+  through, a sphere), PSF sigma 1 px;
+* ``ring``: a defocused bead, a plateau of 0.6 with a bright ring (1.0) at 0.85 r, PSF sigma 1 px;
+* ``gauss``: a 2-D Gaussian blob per bead, e^-2 radius at the bead's radius (no physical rim).
+
+The truth mask is the pixels whose centre lies within the bead's physical radius ``r``. Chains of
+17 beads of 8 px diameter on an S-shaped centre line, touching or with 3 px gaps, bright or dark,
+2 % noise, tracers of a third of the beads' brightness, 8 stuck to the beads; 4 frames of a
+rotation (59 deg per frame, drifting centre) per seed. Tracers, stuck-tracer positions, noise and
+the dark composition reuse piv/_synthetic.py's helpers; the beads do not.
+
+    PYTHONPATH=$PWD OPENBLAS_NUM_THREADS=1 python benchmarks/bead_profiles.py [n_seeds]
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import time
+
+# benchmarks/piv.py shadows the package when this script's folder is on the path: the repository's
+_here = os.path.dirname(os.path.abspath(__file__))
+sys.path[:] = [p for p in sys.path if os.path.abspath(p or ".") != _here]
+sys.path.insert(0, os.path.dirname(_here))
+
+import numpy as np  # noqa: E402
+from scipy import ndimage  # noqa: E402
+from scipy.spatial import cKDTree  # noqa: E402
+
+import piv  # noqa: E402
+from piv._synthetic import (_bead_centres, _compose, _finish, _render_particles,  # noqa: E402
+                            _stuck_offsets)
+
+SHAPE = (224, 224)
+N_BEADS, RADIUS = 17, 4.0
+SUPER = 4  # sub-pixels per pixel side
+PSF_SIGMA = 1.0  # px
+N_FRAMES, STEP_DEG, INITIAL_DEG = 4, 59.0, 17.0
+DRIFT = np.array([0.25, -0.15])  # px per frame
+
+
+def _centre_line(gap):
+    """S-shaped centre line (mid-part along +x), long enough for the chain with ``gap`` px."""
+    length = N_BEADS * 2 * RADIUS + (N_BEADS - 1) * gap
+    s = np.linspace(-1.0, 1.0, 201)
+    return np.column_stack([s * length / 2, 0.1 * length * s**3])
+
+
+def _bead_profile(kind, rho):
+    """Profile in [0, 1] of one bead at distance ``rho`` px from its centre (before the PSF)."""
+    if kind == "sphere":
+        return np.sqrt(np.clip(RADIUS**2 - rho**2, 0.0, None)) / RADIUS
+    if kind == "ring":
+        inside = rho <= RADIUS
+        return np.where(inside, np.maximum(0.6, np.exp(-0.5 * ((rho - 0.85 * RADIUS) / 0.6)**2)),
+                        0.0)
+    if kind == "gauss":
+        return np.exp(-2.0 * (rho / RADIUS) ** 2)
+    raise ValueError(f"kind must be sphere, ring or gauss, got {kind!r}")
+
+
+def render_beads(kind, centres, shape=SHAPE):
+    """Image in [0, 1] of the beads (overlaps take the maximum), pixel-integrated, PSF-blurred."""
+    h, w = shape
+    sub = (np.arange(w * SUPER) + 0.5) / SUPER - 0.5, (np.arange(h * SUPER) + 0.5) / SUPER - 0.5
+    xs, ys = np.meshgrid(*sub)
+    out = np.zeros_like(xs)
+    for x, y in centres:
+        near = (np.abs(xs[0] - x) < 3 * RADIUS)[None, :] & (np.abs(ys[:, 0] - y) < 3 * RADIUS)[:, None]
+        out[near] = np.maximum(out[near], _bead_profile(kind, np.hypot(xs[near] - x, ys[near] - y)))
+    pixels = out.reshape(h, SUPER, w, SUPER).mean(axis=(1, 3))
+    if kind == "gauss":  # already smooth: its width is the blur
+        return pixels
+    blurred = ndimage.gaussian_filter(pixels, PSF_SIGMA, mode="constant")
+    return blurred / blurred.max() if blurred.max() > 0 else blurred
+
+
+def true_mask(centres, shape=SHAPE):
+    rows, cols = np.indices(shape)
+    inside = np.zeros(shape, dtype=bool)
+    for x, y in centres:
+        inside |= (cols - x) ** 2 + (rows - y) ** 2 <= RADIUS**2
+    return inside
+
+
+def sequence(kind, polarity, gap, seed):
+    """Frames (N_FRAMES, H, W), true bead centres per frame, true centre lines, true angles."""
+    rng = np.random.default_rng([seed, 7])
+    line0 = _centre_line(gap)
+    beads0 = _bead_centres(line0, N_BEADS, RADIUS)
+    stuck0 = _stuck_offsets(rng, 8, N_BEADS, RADIUS, line0, 0.75)
+    bright = polarity == "bright"
+    bead_level, background = (0.8, 0.05) if bright else (0.7, 0.6)  # dark: absorbs 70 %
+    tracer_amp = (bead_level if bright else bead_level * background) / 3.0
+    density = 0.03 if bright else 0.01
+    frames, beads, lines, angles = [], [], [], []
+    for k in range(N_FRAMES):
+        a = np.deg2rad(INITIAL_DEG + STEP_DEG * k)
+        rot = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+        centre = np.array([(SHAPE[1] - 1) / 2, (SHAPE[0] - 1) / 2]) + DRIFT * k
+        place = lambda p: p @ rot.T + centre  # noqa: E731
+        c = place(beads0)
+        n_tracers = rng.poisson(density * SHAPE[0] * SHAPE[1])
+        xy = rng.uniform([0, 0], [SHAPE[1], SHAPE[0]], (n_tracers, 2)) - 0.5
+        peak = _render_particles(np.zeros((1, 2)), np.ones(1), (1, 1), 0.75)[0, 0]
+        particles = _render_particles(xy, tracer_amp / peak * rng.uniform(0.7, 1.0, n_tracers),
+                                      SHAPE, 0.75)
+        stuck = _render_particles(place(stuck0), np.full(len(stuck0), tracer_amp / peak), SHAPE,
+                                  0.75)
+        profile = render_beads(kind, c)
+        img = _compose(particles, bead_level * profile if bright else profile, stuck,
+                       background, polarity, bead_level, 1.0)
+        frames.append(_finish(img, rng, 0.02, 12))
+        beads.append(c)
+        lines.append(place(line0))
+        angles.append(np.mod(np.rad2deg(a), 180.0))
+    return np.array(frames), beads, lines, np.array(angles)
+
+
+def _angle_error(a, b):
+    return np.mod(np.asarray(a) - b + 90.0, 180.0) - 90.0
+
+
+def measure(kind, polarity, gap, seed):
+    frames, beads, lines, angles = sequence(kind, polarity, gap, seed)
+    rows = []
+    for img, c, line in zip(frames, beads, lines):
+        truth = true_mask(c)
+        seg = piv.segment_filament(img)
+        mask = piv.filament_mask(img, dilation_radius=0, strict=False)
+        covered = (mask & truth).sum() / truth.sum()
+        false = (mask & ~truth).sum() / truth.sum()
+        kept = seg.beads is not None
+        centre_off = (cKDTree(c).query(seg.beads.centres)[0].max() if kept else np.nan)
+        radius = seg.beads.radius if kept else np.nan
+        cl = piv.centreline(img)
+        rms = (np.sqrt(np.mean(cKDTree(line).query(cl.points)[0] ** 2)) if cl.ok else np.nan)
+        rows.append((covered, false, kept, centre_off, radius, rms))
+    try:
+        err = np.abs(_angle_error(piv.rotation_angles(frames), angles)).max()
+    except ValueError as exc:
+        print(f"   rotation_angles raised: {exc}")
+        err = np.nan
+    return np.array(rows, dtype=float), err
+
+
+def main(n_seeds=4):
+    print(f"{'profile':7s} {'chain':14s} covered(min) false(max) model kept  centre off(max) "
+          f"radius       cl rms(max)  angle err(max)")
+    t0 = time.perf_counter()
+    for kind in ("sphere", "ring", "gauss"):
+        for polarity in ("bright", "dark"):
+            for gap in (0.0, 3.0):
+                rows, errs = [], []
+                for seed in range(n_seeds):
+                    r, e = measure(kind, polarity, gap, seed)
+                    rows.append(r)
+                    errs.append(e)
+                r = np.vstack(rows)
+                name = f"{polarity}, {'touching' if gap == 0 else 'gap 3 px'}"
+                print(f"{kind:7s} {name:14s} {np.min(r[:, 0]):.3f}        {np.max(r[:, 1]):.3f}"
+                      f"      {int(r[:, 2].sum()):3d}/{len(r):3d}    {np.nanmax(r[:, 3]):.3f} px"
+                      f"       {np.nanmedian(r[:, 4]):.2f} px     {np.nanmax(r[:, 5]):.3f} px"
+                      f"     {np.nanmax(errs):.3f} deg", flush=True)
+    print(f"({time.perf_counter() - t0:.0f} s)")
+
+
+if __name__ == "__main__":
+    main(int(sys.argv[1]) if len(sys.argv) > 1 else 4)
