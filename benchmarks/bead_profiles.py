@@ -7,7 +7,9 @@ independently of both (supersampled 4 x 4 per pixel, then blurred by a Gaussian 
 * ``sphere``: a sphere's projected thickness ``sqrt(r^2 - rho^2)`` (emission from, or absorption
   through, a sphere), PSF sigma 1 px;
 * ``ring``: a defocused bead, a plateau of 0.6 with a bright ring (1.0) at 0.85 r, PSF sigma 1 px;
-* ``gauss``: a 2-D Gaussian blob per bead, e^-2 radius at the bead's radius (no physical rim).
+* ``gauss``: a 2-D Gaussian blob per bead, e^-2 radius at the bead's radius (no physical rim);
+* ``disk`` (the control): a uniform disk, PSF sigma 0.5 px: close to the model's own profile,
+  so that this harness is seen to reproduce the tests' figures.
 
 The truth mask is the pixels whose centre lies within the bead's physical radius ``r``. Chains of
 17 beads of 8 px diameter on an S-shaped centre line, touching or with 3 px gaps, bright or dark,
@@ -23,6 +25,7 @@ from __future__ import annotations
 import os
 import sys
 import time
+import warnings
 
 # benchmarks/piv.py shadows the package when this script's folder is on the path: the repository's
 _here = os.path.dirname(os.path.abspath(__file__))
@@ -54,6 +57,8 @@ def _centre_line(gap):
 
 def _bead_profile(kind, rho):
     """Profile in [0, 1] of one bead at distance ``rho`` px from its centre (before the PSF)."""
+    if kind == "disk":
+        return (rho <= RADIUS).astype(float)
     if kind == "sphere":
         return np.sqrt(np.clip(RADIUS**2 - rho**2, 0.0, None)) / RADIUS
     if kind == "ring":
@@ -62,7 +67,7 @@ def _bead_profile(kind, rho):
                         0.0)
     if kind == "gauss":
         return np.exp(-2.0 * (rho / RADIUS) ** 2)
-    raise ValueError(f"kind must be sphere, ring or gauss, got {kind!r}")
+    raise ValueError(f"kind must be disk, sphere, ring or gauss, got {kind!r}")
 
 
 def render_beads(kind, centres, shape=SHAPE):
@@ -77,7 +82,8 @@ def render_beads(kind, centres, shape=SHAPE):
     pixels = out.reshape(h, SUPER, w, SUPER).mean(axis=(1, 3))
     if kind == "gauss":  # already smooth: its width is the blur
         return pixels
-    blurred = ndimage.gaussian_filter(pixels, PSF_SIGMA, mode="constant")
+    blurred = ndimage.gaussian_filter(pixels, 0.5 if kind == "disk" else PSF_SIGMA,
+                                      mode="constant")
     return blurred / blurred.max() if blurred.max() > 0 else blurred
 
 
@@ -141,20 +147,29 @@ def measure(kind, polarity, gap, seed):
         radius = seg.beads.radius if kept else np.nan
         cl = piv.centreline(img)
         rms = (np.sqrt(np.mean(cKDTree(line).query(cl.points)[0] ** 2)) if cl.ok else np.nan)
-        rows.append((covered, false, kept, centre_off, radius, rms))
+        rows.append((covered, false, kept, centre_off, radius, rms, not seg.ok))
     try:
-        err = np.abs(_angle_error(piv.rotation_angles(frames), angles)).max()
+        with warnings.catch_warnings():  # flagged frames are counted above
+            warnings.simplefilter("ignore", UserWarning)
+            err = np.abs(_angle_error(piv.rotation_angles(frames), angles)).max()
     except ValueError as exc:
         print(f"   rotation_angles raised: {exc}")
         err = np.nan
     return np.array(rows, dtype=float), err
 
 
+def _nan(f, x):
+    return f(x) if np.isfinite(x).any() else np.nan
+
+
 def main(n_seeds=4):
-    print(f"{'profile':7s} {'chain':14s} covered(min) false(max) model kept  centre off(max) "
-          f"radius       cl rms(max)  angle err(max)")
+    print(f"{n_seeds} seeds x {N_FRAMES} frames; covered/false: fraction of the true bead pixels; "
+          "centre: fitted bead centre to the nearest true one (frames with the model); "
+          "centre line: rms to the true one (frames not flagged); angle: rotation_angles, max")
+    print(f"{'profile':7s} {'chain':16s} {'covered min/med':15s} {'false max':9s} {'model':6s} "
+          f"{'flagged':7s} {'centre max':10s} {'radius':6s} {'cl rms max':10s} angle max")
     t0 = time.perf_counter()
-    for kind in ("sphere", "ring", "gauss"):
+    for kind in ("disk", "sphere", "ring", "gauss"):
         for polarity in ("bright", "dark"):
             for gap in (0.0, 3.0):
                 rows, errs = [], []
@@ -163,11 +178,12 @@ def main(n_seeds=4):
                     rows.append(r)
                     errs.append(e)
                 r = np.vstack(rows)
-                name = f"{polarity}, {'touching' if gap == 0 else 'gap 3 px'}"
-                print(f"{kind:7s} {name:14s} {np.min(r[:, 0]):.3f}        {np.max(r[:, 1]):.3f}"
-                      f"      {int(r[:, 2].sum()):3d}/{len(r):3d}    {np.nanmax(r[:, 3]):.3f} px"
-                      f"       {np.nanmedian(r[:, 4]):.2f} px     {np.nanmax(r[:, 5]):.3f} px"
-                      f"     {np.nanmax(errs):.3f} deg", flush=True)
+                name = f"{polarity}, {'touching' if gap == 0 else 'gaps 3 px'}"
+                print(f"{kind:7s} {name:16s} {r[:, 0].min():.3f}/{np.median(r[:, 0]):.3f}"
+                      f"     {r[:, 1].max():.3f}     {int(r[:, 2].sum()):2d}/{len(r):2d}  "
+                      f"{int(r[:, 6].sum()):2d}/{len(r):2d}   {_nan(np.nanmax, r[:, 3]):.3f} px"
+                      f"   {_nan(np.nanmedian, r[:, 4]):.2f}   {_nan(np.nanmax, r[:, 5]):.3f} px"
+                      f"     {_nan(np.nanmax, np.array(errs)):.3f} deg", flush=True)
     print(f"({time.perf_counter() - t0:.0f} s)")
 
 
