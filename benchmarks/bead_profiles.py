@@ -28,6 +28,7 @@ import time
 import warnings
 
 # benchmarks/piv.py shadows the package when this script's folder is on the path: the repository's
+# package instead
 _here = os.path.dirname(os.path.abspath(__file__))
 sys.path[:] = [p for p in sys.path if os.path.abspath(p or ".") != _here]
 sys.path.insert(0, os.path.dirname(_here))
@@ -37,8 +38,13 @@ from scipy import ndimage  # noqa: E402
 from scipy.spatial import cKDTree  # noqa: E402
 
 import piv  # noqa: E402
-from piv._synthetic import (_bead_centres, _compose, _finish, _render_particles,  # noqa: E402
-                            _stuck_offsets)
+from piv._synthetic import (  # noqa: E402
+    _bead_centres,
+    _compose,
+    _finish,
+    _render_particles,
+    _stuck_offsets,
+)
 
 SHAPE = (224, 224)
 N_BEADS, RADIUS = 17, 4.0
@@ -77,7 +83,8 @@ def render_beads(kind, centres, shape=SHAPE):
     xs, ys = np.meshgrid(*sub)
     out = np.zeros_like(xs)
     for x, y in centres:
-        near = (np.abs(xs[0] - x) < 3 * RADIUS)[None, :] & (np.abs(ys[:, 0] - y) < 3 * RADIUS)[:, None]
+        near = ((np.abs(xs[0] - x) < 3 * RADIUS)[None, :]
+                & (np.abs(ys[:, 0] - y) < 3 * RADIUS)[:, None])
         out[near] = np.maximum(out[near], _bead_profile(kind, np.hypot(xs[near] - x, ys[near] - y)))
     pixels = out.reshape(h, SUPER, w, SUPER).mean(axis=(1, 3))
     if kind == "gauss":  # already smooth: its width is the blur
