@@ -136,6 +136,12 @@ def sequence(kind, polarity, gap, seed):
     return np.array(frames), beads, lines, np.array(angles)
 
 
+def _dense(line, per=40):
+    """The polyline resampled ``per`` times finer (nearest-vertex distances ~0.01 px exact)."""
+    t = np.linspace(0.0, len(line) - 1.0, per * (len(line) - 1) + 1)
+    return np.column_stack([np.interp(t, np.arange(len(line)), line[:, j]) for j in (0, 1)])
+
+
 def _angle_error(a, b):
     return np.mod(np.asarray(a) - b + 90.0, 180.0) - 90.0
 
@@ -153,7 +159,8 @@ def measure(kind, polarity, gap, seed):
         centre_off = (cKDTree(c).query(seg.beads.centres)[0].max() if kept else np.nan)
         radius = seg.beads.radius if kept else np.nan
         cl = piv.centreline(img)
-        rms = (np.sqrt(np.mean(cKDTree(line).query(cl.points)[0] ** 2)) if cl.ok else np.nan)
+        rms = (np.sqrt(np.mean(cKDTree(_dense(line)).query(cl.points)[0] ** 2)) if cl.ok
+               else np.nan)
         rows.append((covered, false, kept, centre_off, radius, rms, not seg.ok))
     try:
         with warnings.catch_warnings():  # flagged frames are counted above
