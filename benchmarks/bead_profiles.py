@@ -17,7 +17,10 @@ The truth mask is the pixels whose centre lies within the bead's physical radius
 rotation (59 deg per frame, drifting centre) per seed. Tracers, stuck-tracer positions, noise and
 the dark composition reuse piv/_synthetic.py's helpers; the beads do not.
 
-    PYTHONPATH=$PWD OPENBLAS_NUM_THREADS=1 python benchmarks/bead_profiles.py [n_seeds]
+``--prior``: the user gives the bead diameter (``bead_diameter=8``; mask = disks of that radius
+around the bead centres, grouping distance one diameter).
+
+    PYTHONPATH=$PWD OPENBLAS_NUM_THREADS=1 python benchmarks/bead_profiles.py [n_seeds] [--prior]
 """
 
 from __future__ import annotations
@@ -146,26 +149,27 @@ def _angle_error(a, b):
     return np.mod(np.asarray(a) - b + 90.0, 180.0) - 90.0
 
 
-def measure(kind, polarity, gap, seed):
+def measure(kind, polarity, gap, seed, prior=False):
     frames, beads, lines, angles = sequence(kind, polarity, gap, seed)
+    given = dict(bead_diameter=2 * RADIUS) if prior else {}
     rows = []
     for img, c, line in zip(frames, beads, lines):
         truth = true_mask(c)
-        seg = piv.segment_filament(img)
-        mask = piv.filament_mask(img, dilation_radius=0, strict=False)
+        seg = piv.segment_filament(img, **given)
+        mask = piv.filament_mask(img, dilation_radius=0, strict=False, **given)
         covered = (mask & truth).sum() / truth.sum()
         false = (mask & ~truth).sum() / truth.sum()
         kept = seg.beads is not None
         centre_off = (cKDTree(c).query(seg.beads.centres)[0].max() if kept else np.nan)
         radius = seg.beads.radius if kept else np.nan
-        cl = piv.centreline(img)
+        cl = piv.centreline(img, **given)
         rms = (np.sqrt(np.mean(cKDTree(_dense(line)).query(cl.points)[0] ** 2)) if cl.ok
                else np.nan)
         rows.append((covered, false, kept, centre_off, radius, rms, not seg.ok))
     try:
         with warnings.catch_warnings():  # flagged frames are counted above
             warnings.simplefilter("ignore", UserWarning)
-            err = np.abs(_angle_error(piv.rotation_angles(frames), angles)).max()
+            err = np.abs(_angle_error(piv.rotation_angles(frames, **given), angles)).max()
     except ValueError as exc:
         print(f"   rotation_angles raised: {exc}")
         err = np.nan
@@ -176,8 +180,8 @@ def _nan(f, x):
     return f(x) if np.isfinite(x).any() else np.nan
 
 
-def main(n_seeds=4):
-    print(f"{n_seeds} seeds x {N_FRAMES} frames; covered/false: fraction of the true bead pixels; "
+def main(n_seeds=4, prior=False):
+    print(f"bead_diameter {'given' if prior else 'not given'}; {n_seeds} seeds x {N_FRAMES} frames; covered/false: fraction of the true bead pixels; "
           "centre: fitted bead centre to the nearest true one (frames with the model); "
           "centre line: rms to the true one (frames not flagged); angle: rotation_angles, max")
     print(f"{'profile':7s} {'chain':16s} {'covered min/med':15s} {'false max':9s} {'model':6s} "
@@ -188,7 +192,7 @@ def main(n_seeds=4):
             for gap in (0.0, 3.0):
                 rows, errs = [], []
                 for seed in range(n_seeds):
-                    r, e = measure(kind, polarity, gap, seed)
+                    r, e = measure(kind, polarity, gap, seed, prior)
                     rows.append(r)
                     errs.append(e)
                 r = np.vstack(rows)
@@ -202,4 +206,5 @@ def main(n_seeds=4):
 
 
 if __name__ == "__main__":
-    main(int(sys.argv[1]) if len(sys.argv) > 1 else 4)
+    args = [a for a in sys.argv[1:] if a != "--prior"]
+    main(int(args[0]) if args else 4, "--prior" in sys.argv[1:])

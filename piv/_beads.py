@@ -25,7 +25,7 @@ from scipy.special import erfc
 from skimage.feature import peak_local_max
 from skimage.morphology import disk
 
-__all__ = ["BeadChain", "fit_bead_chain"]
+__all__ = ["BeadChain", "fit_bead_chain", "beads_of_diameter"]
 
 _WINDOW = 3.0  # px beyond the segmented core that the fit sees (the rim's tail and background)
 _LOSS_SCALE = 2.5  # noise sigmas: residuals beyond this weigh less and less (Cauchy)
@@ -225,12 +225,64 @@ def _fit(img, sign, core, d, noise, centres=None):
     _, radius, edge, beads = unpack(fit.x)
     on_core = core[rows, cols]
     rms = float(1.4826 * np.median(np.abs(fit.fun[on_core])))
-    r_all, c_all = np.indices(core.shape)
-    mask = np.zeros(core.shape, dtype=bool)
-    for x, y, _ in beads:
+    return BeadChain(beads[:, :2].copy(), float(radius), float(edge), beads[:, 2].copy(),
+                     _disks(core.shape, beads[:, :2], radius), rms)
+
+
+def _disks(shape, centres, radius):
+    """Pixels whose centre lies within ``radius`` px of one of ``centres`` (x, y)."""
+    r_all, c_all = np.indices(shape)
+    mask = np.zeros(shape, dtype=bool)
+    for x, y in centres:
         mask |= (c_all - x) ** 2 + (r_all - y) ** 2 <= radius**2
-    return BeadChain(beads[:, :2].copy(), float(radius), float(edge), beads[:, 2].copy(), mask,
-                     rms)
+    return mask
+
+
+def _refine_centroid(signal, centres, r, n_iter=3):
+    """Sub-pixel peaks (x, y): centroid of the positive signal within ``r`` px, iterated."""
+    rows, cols = np.indices(signal.shape)
+    weight = np.clip(signal, 0.0, None)
+    out = []
+    for x, y in centres:
+        for _ in range(n_iter):
+            w = weight * ((cols - x) ** 2 + (rows - y) ** 2 <= r**2)
+            if w.sum() <= 0:
+                break
+            x, y = (w * cols).sum() / w.sum(), (w * rows).sum() / w.sum()
+        out.append([x, y])
+    return np.array(out, dtype=float).reshape(-1, 2)
+
+
+def beads_of_diameter(signal, core, d, fitted=None) -> BeadChain | None:
+    """Beads of the user's diameter ``d`` px (a prior): disks of radius d/2 around bead centres.
+
+    The centres are the fitted model's (``fitted``) where it holds, else the peaks of the
+    polarity-signed ``signal`` correlated with a bead-sized disk (as the model's start), each
+    refined to the centroid of the signal within a radius (measured against a parabola through
+    the match's peak, benchmarks/bead_profiles.py seed 0: rms centre error 0.06-0.23 px against
+    0.06-0.41 px on sphere, ring and Gaussian beads). The mask then does not depend on the rim's profile, which the image alone does not
+    reveal. None with fewer than 2 beads.
+    """
+    r = 0.5 * d
+    if fitted is not None:
+        centres, amplitudes = fitted.centres, fitted.amplitudes
+    else:
+        centres = _refine_centroid(signal, _initial_centres(signal, core, d), r)
+        amplitudes = np.array([signal[int(round(y)), int(round(x))] for x, y in centres])
+        # a neck's or a stuck tracer's shallow maximum (under half the median bead), and two
+        # starts that reached one bead (within a radius of a stronger one)
+        keep = amplitudes >= 0.5 * np.median(amplitudes) if len(centres) else np.zeros(0, bool)
+        for i in np.argsort(amplitudes)[::-1]:
+            if keep[i]:
+                near = np.hypot(*(centres - centres[i]).T) < r
+                near[i] = False
+                keep &= ~(near & (amplitudes <= amplitudes[i]))
+        centres, amplitudes = centres[keep], amplitudes[keep]
+    if len(centres) < 2:
+        return None
+    return BeadChain(np.asarray(centres, dtype=float).copy(), r, float("nan"),
+                     np.asarray(amplitudes, dtype=float).copy(), _disks(core.shape, centres, r),
+                     float("nan"))
 
 
 def chain_order(centres) -> np.ndarray:

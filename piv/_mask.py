@@ -27,7 +27,7 @@ from skimage.measure import label
 from skimage.morphology import dilation, disk, h_maxima, opening, reconstruction, white_tophat
 from skimage.restoration import inpaint_biharmonic
 
-from ._beads import BeadChain, fit_bead_chain
+from ._beads import BeadChain, beads_of_diameter, fit_bead_chain
 
 __all__ = ["FilamentSegmentation", "filament_mask", "segment_filament"]
 
@@ -225,7 +225,7 @@ def _segment(img, polarity="auto", bead_diameter=None, threshold=None, min_size=
         _CACHE.move_to_end(key)
         return _CACHE[key]
     seg = _segment_uncached(img, polarity, bead_diameter, threshold, min_size, opening_radius,
-                            max_gap)
+                            max_gap, _prior=bead_diameter is not None)
     arrays = [seg.core, seg.signal, seg.cleaned, seg.level]
     if seg.beads is not None:
         arrays += [seg.beads.centres, seg.beads.amplitudes, seg.beads.mask]
@@ -238,7 +238,7 @@ def _segment(img, polarity="auto", bead_diameter=None, threshold=None, min_size=
 
 
 def _segment_uncached(img, polarity, bead_diameter, threshold, min_size, opening_radius,
-                      max_gap, _inpainted=False):
+                      max_gap, _inpainted=False, _prior=False):
     high = _high_pass(img) if polarity == "auto" or bead_diameter is None else None
     pol = _choose_polarity(img, polarity, high)
     sign = 1.0 if pol == "bright" else -1.0
@@ -277,7 +277,10 @@ def _segment_uncached(img, polarity, bead_diameter, threshold, min_size, opening
     if not keep.any():
         keep = areas == areas.max()
     kept = np.isin(pieces, np.flatnonzero(keep) + 1)
-    gap = 0.75 * d if max_gap is None else float(max_gap)
+    # A given diameter groups pieces up to one diameter apart: a soft bead's half-maximum piece
+    # is narrower than the bead (a Gaussian bead's 0.59 d), so with gaps of half a diameter the
+    # pieces lie ~0.9 d apart. Estimated diameters are of those pieces already.
+    gap = (1.0 if _prior else 0.75) * d if max_gap is None else float(max_gap)
     # pieces closer than the gap join one group: label the pieces grown by half the gap
     groups = label(_grow(kept, max(1.0, gap / 2)), connectivity=2)
     group_area = np.bincount(groups[kept], minlength=groups.max() + 1)
@@ -312,9 +315,15 @@ def _segment_uncached(img, polarity, bead_diameter, threshold, min_size, opening
             if stuck.any():
                 spots = _grow(stuck, _SPOT_RADIUS)
                 return _segment_uncached(inpaint_biharmonic(img, spots), pol, d, threshold,
-                                         min_size, opening_radius, max_gap, _inpainted=True)
+                                         min_size, opening_radius, max_gap, _inpainted=True,
+                                         _prior=_prior)
         if beaded:
             beads = _bead_model(img, sign, core, d)
+            if beads is not None:
+                core = beads.mask
+        if _prior:
+            # the user's diameter: disks around the centres, whatever the rim's profile
+            beads = beads_of_diameter(signal, core, d, beads)
             if beads is not None:
                 core = beads.mask
     area = int(core.sum())
