@@ -181,8 +181,10 @@ def _nan(f, x):
 
 
 def main(n_seeds=4, prior=False):
-    print(f"bead_diameter {'given' if prior else 'not given'}; {n_seeds} seeds x {N_FRAMES} frames; covered/false: fraction of the true bead pixels; "
-          "centre: fitted bead centre to the nearest true one (frames with the model); "
+    print(f"bead_diameter {'given' if prior else 'not given'}")
+    print(f"{n_seeds} seeds x {N_FRAMES} frames; covered/false: fraction of the true bead pixels; "
+          "model: frames with bead centres (the fitted model's; with the prior also the "
+          "match peaks'); centre: bead centre to the nearest true one (those frames); "
           "centre line: rms to the true one (frames not flagged); angle: rotation_angles, max")
     print(f"{'profile':7s} {'chain':16s} {'covered min/med':15s} {'false max':9s} {'model':6s} "
           f"{'flagged':7s} {'centre max':10s} {'radius':6s} {'cl rms max':10s} angle max")

@@ -128,11 +128,15 @@ def fit_bead_chain(img, sign, core, d, noise) -> BeadChain | None:
 def _real_beads(fit):
     """Which fitted beads are beads: amplitude at least half the median, and not within a
     radius of a stronger bead (a second fit of one bead, or a neck taken for a bead)."""
-    amp = fit.amplitudes
+    return _distinct(fit.centres, fit.amplitudes, fit.radius)
+
+
+def _distinct(centres, amp, radius):
+    """Beads of at least half the median amplitude and not within ``radius`` of a stronger one."""
     keep = amp >= 0.5 * np.median(amp)
     for i in np.argsort(amp)[::-1]:
         if keep[i]:
-            near = np.hypot(*(fit.centres - fit.centres[i]).T) < fit.radius
+            near = np.hypot(*(centres - centres[i]).T) < radius
             near[i] = False
             keep &= ~(near & (amp <= amp[i]))
     return keep
@@ -260,8 +264,8 @@ def beads_of_diameter(signal, core, d, fitted=None) -> BeadChain | None:
     polarity-signed ``signal`` correlated with a bead-sized disk (as the model's start), each
     refined to the centroid of the signal within a radius (measured against a parabola through
     the match's peak, benchmarks/bead_profiles.py seed 0: rms centre error 0.06-0.23 px against
-    0.06-0.41 px on sphere, ring and Gaussian beads). The mask then does not depend on the rim's profile, which the image alone does not
-    reveal. None with fewer than 2 beads.
+    0.06-0.41 px on sphere, ring and Gaussian beads). The mask then does not depend on the rim's
+    profile, which the image alone does not reveal. None with fewer than 2 beads.
     """
     r = 0.5 * d
     if fitted is not None:
@@ -271,12 +275,7 @@ def beads_of_diameter(signal, core, d, fitted=None) -> BeadChain | None:
         amplitudes = np.array([signal[int(round(y)), int(round(x))] for x, y in centres])
         # a neck's or a stuck tracer's shallow maximum (under half the median bead), and two
         # starts that reached one bead (within a radius of a stronger one)
-        keep = amplitudes >= 0.5 * np.median(amplitudes) if len(centres) else np.zeros(0, bool)
-        for i in np.argsort(amplitudes)[::-1]:
-            if keep[i]:
-                near = np.hypot(*(centres - centres[i]).T) < r
-                near[i] = False
-                keep &= ~(near & (amplitudes <= amplitudes[i]))
+        keep = _distinct(centres, amplitudes, r) if len(centres) else np.zeros(0, bool)
         centres, amplitudes = centres[keep], amplitudes[keep]
     if len(centres) < 2:
         return None
