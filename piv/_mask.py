@@ -80,7 +80,9 @@ class FilamentSegmentation:
         Why the frame is flagged ("" when ok).
     beads : BeadChain or None
         The fitted bead model (centres, radius) where the filament is a bead chain and the model
-        holds; ``core`` is then its disks. None for tubes and where the fit was not kept.
+        holds; ``core`` is then its disks. None for tubes and where the fit was not kept. With a
+        given ``bead_diameter``: that radius around the model's centres or, without the model,
+        around the bead-sized peaks of the signal (``edge`` and ``rms`` NaN).
     """
 
     core: np.ndarray
@@ -390,10 +392,12 @@ def segment_filament(image, *, polarity="auto", n_beads=None, bead_diameter=None
     polarity : {"auto", "bright", "dark"}
         Filament brighter or darker than the background; "auto" decides per image.
     n_beads, bead_diameter : int, float, optional
-        Prior knowledge: number of beads and their diameter, px. ``bead_diameter`` alone sets the
-        scale of the cleaning (default: estimated from the image); with ``n_beads`` the segmented
-        length is checked against ``n_beads * bead_diameter`` (touching beads) up to gaps of half
-        a diameter.
+        Prior knowledge: number of beads and their diameter, px. ``bead_diameter`` sets the scale
+        of the cleaning (default: estimated from the image), groups pieces up to one diameter
+        apart, and makes the mask the disks of that diameter around the bead centres (``beads``;
+        the half-maximum rim of a soft bead, sphere or Gaussian, lies well inside it); with
+        ``n_beads`` the segmented length is checked against ``n_beads * bead_diameter`` (touching
+        beads) up to gaps of half a diameter.
     length : float, optional
         Prior knowledge: the filament length tip to tip, px (checked within ``length_tol``).
     length_tol : float
@@ -406,7 +410,8 @@ def segment_filament(image, *, polarity="auto", n_beads=None, bead_diameter=None
     opening_radius : int
         Radius of a binary opening that cuts thin bridges to touching tracers (0: none).
     max_gap : float, optional
-        Largest gap between beads of one filament, px; default 0.75 bead diameter.
+        Largest gap between the pieces of one filament, px; default 0.75 of the estimated bead
+        diameter, or one given ``bead_diameter``.
 
     Returns
     -------
