@@ -27,7 +27,7 @@ from skimage.measure import label
 from skimage.morphology import dilation, disk, h_maxima, opening, reconstruction, white_tophat
 from skimage.restoration import inpaint_biharmonic
 
-from ._beads import BeadChain, fit_bead_chain
+from ._beads import BeadChain, beads_of_diameter, fit_bead_chain
 
 __all__ = ["FilamentSegmentation", "filament_mask", "segment_filament"]
 
@@ -80,7 +80,9 @@ class FilamentSegmentation:
         Why the frame is flagged ("" when ok).
     beads : BeadChain or None
         The fitted bead model (centres, radius) where the filament is a bead chain and the model
-        holds; ``core`` is then its disks. None for tubes and where the fit was not kept.
+        holds; ``core`` is then its disks. None for tubes and where the fit was not kept. With a
+        given ``bead_diameter``: that radius around the model's centres or, without the model,
+        around the bead-sized peaks of the signal (``edge`` and ``rms`` NaN).
     """
 
     core: np.ndarray
@@ -225,7 +227,7 @@ def _segment(img, polarity="auto", bead_diameter=None, threshold=None, min_size=
         _CACHE.move_to_end(key)
         return _CACHE[key]
     seg = _segment_uncached(img, polarity, bead_diameter, threshold, min_size, opening_radius,
-                            max_gap)
+                            max_gap, _prior=bead_diameter is not None)
     arrays = [seg.core, seg.signal, seg.cleaned, seg.level]
     if seg.beads is not None:
         arrays += [seg.beads.centres, seg.beads.amplitudes, seg.beads.mask]
@@ -238,7 +240,7 @@ def _segment(img, polarity="auto", bead_diameter=None, threshold=None, min_size=
 
 
 def _segment_uncached(img, polarity, bead_diameter, threshold, min_size, opening_radius,
-                      max_gap, _inpainted=False):
+                      max_gap, _inpainted=False, _prior=False):
     high = _high_pass(img) if polarity == "auto" or bead_diameter is None else None
     pol = _choose_polarity(img, polarity, high)
     sign = 1.0 if pol == "bright" else -1.0
@@ -277,7 +279,10 @@ def _segment_uncached(img, polarity, bead_diameter, threshold, min_size, opening
     if not keep.any():
         keep = areas == areas.max()
     kept = np.isin(pieces, np.flatnonzero(keep) + 1)
-    gap = 0.75 * d if max_gap is None else float(max_gap)
+    # A given diameter groups pieces up to one diameter apart: a soft bead's half-maximum piece
+    # is narrower than the bead (a Gaussian bead's 0.59 d), so with gaps of half a diameter the
+    # pieces lie ~0.9 d apart. Estimated diameters are of those pieces already.
+    gap = (1.0 if _prior else 0.75) * d if max_gap is None else float(max_gap)
     # pieces closer than the gap join one group: label the pieces grown by half the gap
     groups = label(_grow(kept, max(1.0, gap / 2)), connectivity=2)
     group_area = np.bincount(groups[kept], minlength=groups.max() + 1)
@@ -312,9 +317,15 @@ def _segment_uncached(img, polarity, bead_diameter, threshold, min_size, opening
             if stuck.any():
                 spots = _grow(stuck, _SPOT_RADIUS)
                 return _segment_uncached(inpaint_biharmonic(img, spots), pol, d, threshold,
-                                         min_size, opening_radius, max_gap, _inpainted=True)
+                                         min_size, opening_radius, max_gap, _inpainted=True,
+                                         _prior=_prior)
         if beaded:
             beads = _bead_model(img, sign, core, d)
+            if beads is not None:
+                core = beads.mask
+        if _prior:
+            # the user's diameter: disks around the centres, whatever the rim's profile
+            beads = beads_of_diameter(signal, core, d, beads)
             if beads is not None:
                 core = beads.mask
     area = int(core.sum())
@@ -381,10 +392,12 @@ def segment_filament(image, *, polarity="auto", n_beads=None, bead_diameter=None
     polarity : {"auto", "bright", "dark"}
         Filament brighter or darker than the background; "auto" decides per image.
     n_beads, bead_diameter : int, float, optional
-        Prior knowledge: number of beads and their diameter, px. ``bead_diameter`` alone sets the
-        scale of the cleaning (default: estimated from the image); with ``n_beads`` the segmented
-        length is checked against ``n_beads * bead_diameter`` (touching beads) up to gaps of half
-        a diameter.
+        Prior knowledge: number of beads and their diameter, px. ``bead_diameter`` sets the scale
+        of the cleaning (default: estimated from the image), groups pieces up to one diameter
+        apart, and makes the mask the disks of that diameter around the bead centres (``beads``;
+        the half-maximum rim of a soft bead, sphere or Gaussian, lies well inside it); with
+        ``n_beads`` the segmented length is checked against ``n_beads * bead_diameter`` (touching
+        beads) up to gaps of half a diameter.
     length : float, optional
         Prior knowledge: the filament length tip to tip, px (checked within ``length_tol``).
     length_tol : float
@@ -397,7 +410,8 @@ def segment_filament(image, *, polarity="auto", n_beads=None, bead_diameter=None
     opening_radius : int
         Radius of a binary opening that cuts thin bridges to touching tracers (0: none).
     max_gap : float, optional
-        Largest gap between beads of one filament, px; default 0.75 bead diameter.
+        Largest gap between the pieces of one filament, px; default 0.75 of the estimated bead
+        diameter, or one given ``bead_diameter``.
 
     Returns
     -------
