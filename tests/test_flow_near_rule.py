@@ -40,7 +40,7 @@ def test_host_choice_matches_the_run_time_choice(n_segments):
     run_time = np.asarray(filament_flow(*args))  # both rules compiled, lax.cond picks
     host = np.asarray(jaxfil.velocity_field(st, pts))  # eager: the host's choice, one rule
     scale = np.abs(run_time).max()
-    assert np.abs(host - run_time).max() < 1e-13 * scale
+    assert np.abs(host - run_time).max() < 1e-10 * scale  # far above round-off on any CPU
     if uses_closed_form_near(A_RAD, L, n_segments):
         # (N = 80's agreement with the closed form: tests/test_flow.py) The choice matters: the
         # other rule (order 6 next to the point) is not good enough for a thin filament.

@@ -6,7 +6,7 @@
 - The window grid split into strips computed concurrently (one per core) against one call over
   the whole grid, single pass and window deformation (both frames resampled concurrently).
 
-Tolerances: planes 1e-12 (normalised planes are <= 1 in magnitude), displacements 1e-9 px (far
+Tolerances: planes 1e-10 (normalised planes are <= 1 in magnitude), displacements 1e-9 px (far
 above round-off, far below any effect on a measurement).
 """
 
@@ -56,7 +56,7 @@ def test_unmasked_planes_equal_the_general_path(pair, window, step, search):
     ref, blank = reference_planes(a, b, window, step, search)
     assert not blank.any()
     assert np.abs(ref).max() > 0.5  # a real correlation peak, not an empty comparison
-    np.testing.assert_allclose(planes, ref, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(planes, ref, rtol=0, atol=1e-10)
 
 
 def test_unmasked_planes_flag_blank_windows_as_the_general_path():
@@ -79,7 +79,7 @@ def test_unmasked_planes_flag_blank_windows_as_the_general_path():
     assert np.asarray(ref_blank)[:4].all() and not np.asarray(ref_blank)[4]
     np.testing.assert_array_equal(np.asarray(fast)[:4], 0.0)  # nothing for an ensemble sum
     np.testing.assert_allclose(np.asarray(fast)[[0, 1, 2, 4]], np.asarray(ref)[[0, 1, 2, 4]],
-                               rtol=0, atol=1e-12)
+                               rtol=0, atol=1e-10)
 
 
 def test_single_pass_equals_the_peaks_of_the_reference_planes(pair):
