@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import functools
 import os
+import time
 import warnings
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -326,25 +327,46 @@ def _n_strips() -> int:
     return max(1, min(_cores(), _MAX_STRIPS))
 
 
+#: (wall, CPU) times of this process at import and at recent calls of :func:`_in_parallel` (s)
+_OWN_CPU: list[tuple[float, float]] = [(time.monotonic(), time.process_time())]
+_OWN_WINDOW = 60.0  # s, the span of the 1-minute load average
+
+
+def _own_load() -> float:
+    """This process's mean number of busy cores (all its threads) over about the last minute:
+    its own share of the load average, from the process CPU clock between calls."""
+    now, cpu = time.monotonic(), time.process_time()
+    _OWN_CPU.append((now, cpu))
+    while len(_OWN_CPU) > 2 and now - _OWN_CPU[1][0] >= _OWN_WINDOW:
+        _OWN_CPU.pop(0)
+    then, cpu_then = _OWN_CPU[0]
+    return (cpu - cpu_then) / (now - then) if now - then > 1.0 else 0.0
+
+
 def _in_parallel() -> bool:
     """Whether to run the strips (and the two frames of a deformation) concurrently on threads:
-    only when the 1-minute load average (which counts this process's own running thread) leaves
-    at least two cores idle.
+    when the other processes' load (the 1-minute load average less this process's own busy
+    cores, :func:`_own_load`) leaves at least 1.5 cores idle.
 
     XLA's CPU FFT and the compiled row loop each run on one core, and two executables called
     from two threads do run at the same time (both XLA worker threads busy in 90 % of 10 ms
     samples), where two independent loops in one program ran one after the other. On a
     saturated machine the threads were a lottery, though (2 cores at load average 7, 1024x1024:
     one run 1.42x faster than one strip, another 1.17x slower for a single pass and 1.34x for the
-    multi-pass: the strips wait for each other's time slices), so busy cores run them in turn.
+    multi-pass: the strips wait for each other's time slices), so cores busy with other work run
+    them in turn. The load average counts this process's own threads too: a rule on the raw
+    load average turned the threads off against the process's own earlier passes (a 2-core
+    machine with nothing else running, load average 2.3 from the benchmark itself: the
+    multi-pass 1.87x slower in turn than on threads, benchmarks/piv.py).
     """
     if _n_strips() < 2:
         return False
+    own = _own_load()
     try:
-        idle = _cores() - os.getloadavg()[0] + 1.0
+        others = max(0.0, os.getloadavg()[0] - own)
     except (AttributeError, OSError):  # no load average on this system
         return True
-    return idle >= 1.5
+    return _cores() - others >= 1.5
 
 
 def _run_concurrently(calls, while_waiting=None):
