@@ -345,7 +345,9 @@ def run_demo(out_dir="jaxfil-demo", *, quick=False, seed=0, progress=True,
               f"- seed {seed}{' (quick mode)' if quick else ''}", ""]
     # The quick demo (the test suite's size) skips the flow's SE maps: `jaxfil report` on its
     # folder draws them (tests/test_report_uncertainty.py checks them).
-    summary = report_stage(out_dir, extra_lines=design_extra + extra, flow_uncertainty=not quick)
+    # Its figures light too: streamlines and their arrows were most of its report's time.
+    summary = report_stage(out_dir, extra_lines=design_extra + extra, flow_uncertainty=not quick,
+                           light=quick)
     done("report", f"figures and {summary}")
     out = {"out_dir": out_dir, "summary": summary, "timings": timings, "missing": missing}
     if design_result:

@@ -143,7 +143,7 @@ def model_flow_stderr(joint, params, index, frequency, x, y, n_segments):
     return out
 
 
-def report_stage(folder, out_dir=None, *, extra_lines=(), flow_uncertainty=True):
+def report_stage(folder, out_dir=None, *, extra_lines=(), flow_uncertainty=True, light=False):
     """Figures and ``summary.md`` from the result files in ``folder``.
 
     Reads ``average_*.h5`` (measured fields and line integrals), ``fit.h5`` (fits and fitted
@@ -156,9 +156,17 @@ def report_stage(folder, out_dir=None, *, extra_lines=(), flow_uncertainty=True)
     - `extra_lines`: Markdown lines appended to the summary (e.g. stage timings).
     - `flow_uncertainty`: draw the fitted flow's standard-error maps (compiling their Jacobian
       costs about half a minute on 2 cores; the quick demo leaves them to ``jaxfil report``).
+    - `light`: cheaper figures (:func:`plot.light_figures`: fewer streamlines, 60 dpi), as the
+      quick demo draws them.
 
     **Returns:** path of ``summary.md``.
     """
+    with plot.light_figures(light):
+        return _report(folder, out_dir, extra_lines, flow_uncertainty)
+
+
+def _report(folder, out_dir, extra_lines, flow_uncertainty):
+    """:func:`report_stage`'s work (its figures drawn in the caller's style)."""
     out_dir = folder if out_dir is None else out_dir
     if not os.path.isdir(folder):
         raise FileNotFoundError(f"no such folder: {folder}")

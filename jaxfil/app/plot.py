@@ -24,6 +24,8 @@ The figure set:
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import os
 import tempfile
 from collections.abc import Sequence
@@ -40,10 +42,35 @@ __all__ = [
     "plot_field", "plot_fields", "plot_model_vs_measured", "plot_rod_fields", "plot_height_fit",
     "plot_height_vs_frequency", "plot_line_integrals", "plot_tracer_paths", "plot_shapes",
     "plot_profile_likelihood", "plot_mixing_sweep", "plot_meridional_flow", "plot_fitted_flux",
-    "plot_model_uncertainty", "save_figure",
+    "plot_model_uncertainty", "save_figure", "light_figures",
 ]
 
 UM = 1e-6  # metres per micrometre, for axis labels
+
+#: Inside :func:`light_figures`: (streamline density factor, resolution in dpi).
+_LIGHT = contextvars.ContextVar("jaxfil_light_figures", default=None)
+LIGHT_DENSITY, LIGHT_DPI = 0.45, 60
+
+
+@contextlib.contextmanager
+def light_figures(on: bool = True):
+    """Draw cheaper figures inside the block (when ``on``): streamlines at about a quarter of
+    their number and PNGs at 60 dpi instead of 90.
+
+    For the quick demo (the test suite's size), whose report spent ~20 s of its 25 s in
+    matplotlib, mostly integrating streamlines and drawing their arrows; the data drawn are
+    the same.
+    """
+    token = _LIGHT.set((LIGHT_DENSITY, LIGHT_DPI) if on else None)
+    try:
+        yield
+    finally:
+        _LIGHT.reset(token)
+
+
+def _streamline_density(density: float) -> float:
+    light = _LIGHT.get()
+    return density if light is None else density * light[0]
 
 
 def _file_mode() -> int:
@@ -53,16 +80,19 @@ def _file_mode() -> int:
     return 0o666 & ~mask
 
 
-def save_figure(fig: Figure, path: str | os.PathLike, dpi: int = 90) -> str:
+def save_figure(fig: Figure, path: str | os.PathLike, dpi: int | None = None) -> str:
     """Write ``fig`` to ``path`` (PNG, or any format matplotlib knows from the suffix) atomically.
 
     **Arguments:**
     - `fig`: the figure; it is closed afterwards.
     - `path`: destination; a temporary file in the same folder is renamed into place.
-    - `dpi`: resolution.
+    - `dpi`: resolution; default 90 (60 inside :func:`light_figures`).
 
     **Returns:** the path written.
     """
+    if dpi is None:
+        light = _LIGHT.get()
+        dpi = 90 if light is None else light[1]
     path = os.fspath(path)
     folder = os.path.dirname(os.path.abspath(path))
     os.makedirs(folder, exist_ok=True)
@@ -140,7 +170,8 @@ def plot_field(field, ax=None, *, speed_scale=None, nodes=None, title=None, stre
         if streamlines and np.isfinite(u).sum() > 4:
             uu = np.ma.masked_invalid(u)
             vv = np.ma.masked_invalid(v)
-            ax.streamplot(xs, ys, uu, vv, color="w", linewidth=0.6, density=0.9, arrowsize=0.7)
+            ax.streamplot(xs, ys, uu, vv, color="w", linewidth=0.6,
+                          density=_streamline_density(0.9), arrowsize=0.7)
         elif not streamlines:
             # Arrows on a fixed scale: a speed of `scale` is one grid spacing long.
             spacing = float(np.min(np.diff(xs)))
@@ -556,8 +587,8 @@ def plot_meridional_flow(fields: Sequence[dict], titles: Sequence[str], *, heigh
         mesh = ax.pcolormesh(x[0] / UM, z[:, 0] / UM, speed / UM, shading="nearest",
                              cmap="viridis")
         if np.isfinite(speed).sum() > 4 and np.nanmax(speed) > 0:
-            ax.streamplot(x[0] / UM, z[:, 0] / UM, u, w, color="w", linewidth=0.6, density=1.0,
-                          arrowsize=0.7)
+            ax.streamplot(x[0] / UM, z[:, 0] / UM, u, w, color="w", linewidth=0.6,
+                          density=_streamline_density(1.0), arrowsize=0.7)
         if height is not None:
             ax.axhline(height / UM, color="w", ls="--", lw=0.8)
         ax.set_aspect("equal")
