@@ -54,12 +54,13 @@ LIGHT_DENSITY, LIGHT_DPI = 0.45, 60
 
 @contextlib.contextmanager
 def light_figures(on: bool = True):
-    """Draw cheaper figures inside the block (when ``on``): streamlines at about a quarter of
-    their number and PNGs at 60 dpi instead of 90.
+    """Draw cheaper figures inside the block (when ``on``): :func:`plot_field` draws arrows
+    instead of streamlines, :func:`plot_meridional_flow` about a quarter of its streamlines,
+    and PNGs are written at 60 dpi instead of 90.
 
     For the quick demo (the test suite's size), whose report spent ~20 s of its 25 s in
-    matplotlib, mostly integrating streamlines and drawing their arrows; the data drawn are
-    the same.
+    matplotlib, ~40 % of it integrating streamlines and drawing their arrows (2 cores,
+    load ~4: 23 s with fewer streamlines, 16 s with arrows); the data drawn are the same.
     """
     token = _LIGHT.set((LIGHT_DENSITY, LIGHT_DPI) if on else None)
     try:
@@ -145,7 +146,8 @@ def plot_field(field, ax=None, *, speed_scale=None, nodes=None, title=None, stre
       largest speed.
     - `nodes`: optional (n, 2 or 3) filament centre line (m), drawn in white.
     - `title`: axes title.
-    - `streamlines`: streamlines on a regular grid (arrows otherwise).
+    - `streamlines`: streamlines on a regular grid (arrows otherwise, and inside
+      :func:`light_figures`).
     - `vmax`: upper end of the colour scale (normalised speed); default the field's largest.
     - `colorbar`: add a colour bar.
     - `cmap`: matplotlib colour map.
@@ -164,15 +166,23 @@ def plot_field(field, ax=None, *, speed_scale=None, nodes=None, title=None, stre
     norm_speed = np.ma.masked_invalid(speed / scale)
     if vmax is None:
         vmax = float(np.ma.max(norm_speed)) if norm_speed.count() else 1.0
+    light = streamlines and _LIGHT.get() is not None  # light figures: arrows instead
     if axes is not None:
         xs, ys = axes
         mesh = ax.pcolormesh(xs, ys, norm_speed, shading="nearest", cmap=cmap, vmin=0, vmax=vmax)
-        if streamlines and np.isfinite(u).sum() > 4:
-            uu = np.ma.masked_invalid(u)
-            vv = np.ma.masked_invalid(v)
-            ax.streamplot(xs, ys, uu, vv, color="w", linewidth=0.6,
-                          density=_streamline_density(0.9), arrowsize=0.7)
-        elif not streamlines:
+        if streamlines and not light:
+            if np.isfinite(u).sum() > 4:
+                ax.streamplot(xs, ys, np.ma.masked_invalid(u), np.ma.masked_invalid(v),
+                              color="w", linewidth=0.6, density=0.9, arrowsize=0.7)
+        elif light:
+            # At most ~13 arrows a side, the fastest 1.5 of their spacings long (the flow's
+            # pattern, as the streamlines show it).
+            k = max(1, int(np.ceil(max(x.shape) / 13)))
+            spacing = k * float(np.min(np.diff(xs)))
+            top = float(np.nanmax(speed)) if np.isfinite(speed).any() else 1.0
+            ax.quiver(x[::k, ::k], y[::k, ::k], u[::k, ::k], v[::k, ::k], color="w",
+                      angles="xy", scale_units="xy", scale=top / (1.5 * spacing), width=0.005)
+        else:
             # Arrows on a fixed scale: a speed of `scale` is one grid spacing long.
             spacing = float(np.min(np.diff(xs)))
             ax.quiver(x, y, u, v, color="w", angles="xy", scale_units="xy",
