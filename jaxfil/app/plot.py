@@ -24,6 +24,8 @@ The figure set:
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import os
 import tempfile
 from collections.abc import Sequence
@@ -40,10 +42,36 @@ __all__ = [
     "plot_field", "plot_fields", "plot_model_vs_measured", "plot_rod_fields", "plot_height_fit",
     "plot_height_vs_frequency", "plot_line_integrals", "plot_tracer_paths", "plot_shapes",
     "plot_profile_likelihood", "plot_mixing_sweep", "plot_meridional_flow", "plot_fitted_flux",
-    "plot_model_uncertainty", "save_figure",
+    "plot_model_uncertainty", "save_figure", "light_figures",
 ]
 
 UM = 1e-6  # metres per micrometre, for axis labels
+
+#: Inside :func:`light_figures`: (streamline density factor, resolution in dpi).
+_LIGHT = contextvars.ContextVar("jaxfil_light_figures", default=None)
+LIGHT_DENSITY, LIGHT_DPI = 0.45, 60
+
+
+@contextlib.contextmanager
+def light_figures(on: bool = True):
+    """Draw cheaper figures inside the block (when ``on``): :func:`plot_field` draws arrows
+    instead of streamlines, :func:`plot_meridional_flow` about a quarter of its streamlines,
+    and PNGs are written at 60 dpi instead of 90.
+
+    For the quick demo (the test suite's size), whose report spent ~20 s of its 25 s in
+    matplotlib, ~40 % of it integrating streamlines and drawing their arrows (2 cores,
+    load ~4: 23 s with fewer streamlines, 16 s with arrows); the data drawn are the same.
+    """
+    token = _LIGHT.set((LIGHT_DENSITY, LIGHT_DPI) if on else None)
+    try:
+        yield
+    finally:
+        _LIGHT.reset(token)
+
+
+def _streamline_density(density: float) -> float:
+    light = _LIGHT.get()
+    return density if light is None else density * light[0]
 
 
 def _file_mode() -> int:
@@ -53,16 +81,19 @@ def _file_mode() -> int:
     return 0o666 & ~mask
 
 
-def save_figure(fig: Figure, path: str | os.PathLike, dpi: int = 90) -> str:
+def save_figure(fig: Figure, path: str | os.PathLike, dpi: int | None = None) -> str:
     """Write ``fig`` to ``path`` (PNG, or any format matplotlib knows from the suffix) atomically.
 
     **Arguments:**
     - `fig`: the figure; it is closed afterwards.
     - `path`: destination; a temporary file in the same folder is renamed into place.
-    - `dpi`: resolution.
+    - `dpi`: resolution; default 90 (60 inside :func:`light_figures`).
 
     **Returns:** the path written.
     """
+    if dpi is None:
+        light = _LIGHT.get()
+        dpi = 90 if light is None else light[1]
     path = os.fspath(path)
     folder = os.path.dirname(os.path.abspath(path))
     os.makedirs(folder, exist_ok=True)
@@ -115,7 +146,8 @@ def plot_field(field, ax=None, *, speed_scale=None, nodes=None, title=None, stre
       largest speed.
     - `nodes`: optional (n, 2 or 3) filament centre line (m), drawn in white.
     - `title`: axes title.
-    - `streamlines`: streamlines on a regular grid (arrows otherwise).
+    - `streamlines`: streamlines on a regular grid (arrows otherwise, and inside
+      :func:`light_figures`).
     - `vmax`: upper end of the colour scale (normalised speed); default the field's largest.
     - `colorbar`: add a colour bar.
     - `cmap`: matplotlib colour map.
@@ -134,14 +166,23 @@ def plot_field(field, ax=None, *, speed_scale=None, nodes=None, title=None, stre
     norm_speed = np.ma.masked_invalid(speed / scale)
     if vmax is None:
         vmax = float(np.ma.max(norm_speed)) if norm_speed.count() else 1.0
+    light = streamlines and _LIGHT.get() is not None  # light figures: arrows instead
     if axes is not None:
         xs, ys = axes
         mesh = ax.pcolormesh(xs, ys, norm_speed, shading="nearest", cmap=cmap, vmin=0, vmax=vmax)
-        if streamlines and np.isfinite(u).sum() > 4:
-            uu = np.ma.masked_invalid(u)
-            vv = np.ma.masked_invalid(v)
-            ax.streamplot(xs, ys, uu, vv, color="w", linewidth=0.6, density=0.9, arrowsize=0.7)
-        elif not streamlines:
+        if streamlines and not light:
+            if np.isfinite(u).sum() > 4:
+                ax.streamplot(xs, ys, np.ma.masked_invalid(u), np.ma.masked_invalid(v),
+                              color="w", linewidth=0.6, density=0.9, arrowsize=0.7)
+        elif light:
+            # At most ~13 arrows a side, the fastest 1.5 of their spacings long (the flow's
+            # pattern, as the streamlines show it).
+            k = max(1, int(np.ceil(max(x.shape) / 13)))
+            spacing = k * float(np.min(np.diff(xs)))
+            top = float(np.nanmax(speed)) if np.isfinite(speed).any() else 1.0
+            ax.quiver(x[::k, ::k], y[::k, ::k], u[::k, ::k], v[::k, ::k], color="w",
+                      angles="xy", scale_units="xy", scale=top / (1.5 * spacing), width=0.005)
+        else:
             # Arrows on a fixed scale: a speed of `scale` is one grid spacing long.
             spacing = float(np.min(np.diff(xs)))
             ax.quiver(x, y, u, v, color="w", angles="xy", scale_units="xy",
@@ -556,8 +597,8 @@ def plot_meridional_flow(fields: Sequence[dict], titles: Sequence[str], *, heigh
         mesh = ax.pcolormesh(x[0] / UM, z[:, 0] / UM, speed / UM, shading="nearest",
                              cmap="viridis")
         if np.isfinite(speed).sum() > 4 and np.nanmax(speed) > 0:
-            ax.streamplot(x[0] / UM, z[:, 0] / UM, u, w, color="w", linewidth=0.6, density=1.0,
-                          arrowsize=0.7)
+            ax.streamplot(x[0] / UM, z[:, 0] / UM, u, w, color="w", linewidth=0.6,
+                          density=_streamline_density(1.0), arrowsize=0.7)
         if height is not None:
             ax.axhline(height / UM, color="w", ls="--", lw=0.8)
         ax.set_aspect("equal")
