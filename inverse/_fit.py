@@ -853,14 +853,36 @@ def fit(avgs, fil, field=3.44e-3, frequencies=(1.0,), viscosity=1e-3, *, free=DE
     result = _assemble(out, prep.problem, *args, **common)
     weak = weak_components(result.identifiability) if int(out.code) != 3 else []
     scale = _profile_scale(result, weak)
+    problem, profile_ci, profiles, ridge, n_fits = prep.problem, {}, {}, None, 0
     if undetermined == "hold" and weak:
         problem, out, profile_ci, profiles, ridge, n_fits = _hold_weak(
             out, prep, weak, float(profile_span), float(profile_step), confidence,
             absolute_sigma, scale)
         result = _assemble(out, problem, *args, identifiability=result.identifiability,
                            held=weak, profile_ci=profile_ci, ridge=ridge, **common)
+    # A fit that ends where the steady state stops existing (M at step-out) has no Gaussian
+    # standard error there: M is bounded by its own profile, the step-out limit below.
+    bound = None if undetermined != "hold" or int(out.code) == 3 else _step_out_bound(
+        out, problem, prep, tuple(weak), float(profile_span), confidence, absolute_sigma,
+        scale)
+    gaussian = {}
+    if bound is not None:
+        # what a Gaussian reading would have said there (for comparison; the result's is inf)
+        gaussian = {result.names[j]: (float(result.table.estimate[j]),
+                                      float(result.table.stderr[j])) for j in bound[2]}
+        problem, out, at_step_out, m_ci, m_profiles, m_ridge, m_fits = bound
+        profile_ci, profiles = {**profile_ci, **m_ci}, {**profiles, **m_profiles}
+        ridge, n_fits = _join_ridges(ridge, m_ridge), n_fits + m_fits
+        result = _assemble(out, problem, *args, identifiability=result.identifiability,
+                           held=tuple(sorted(set(weak) | set(at_step_out))),
+                           profile_ci=profile_ci, ridge=ridge, at_step_out=at_step_out,
+                           **common)
+    if profiles:
         result = _replace(result, profiles=profiles)
         result.context["profile_fits"] = n_fits
+    result.context["at_step_out"] = () if bound is None else tuple(
+        result.names[j] for j in bound[2])
+    result.context["at_step_out_gaussian"] = gaussian
     result.context["profile_scale"] = scale
     if profile is not None:
         kwargs = {"name": profile} if isinstance(profile, str) else dict(profile)
@@ -1156,12 +1178,181 @@ def _hold_weak(out, prep: Prepared, weak, span, step, confidence, absolute_sigma
             ridge_values.append(values[k_in] + f * (values[k_out] - values[k_in]))
         held_values = np.asarray([float(tr.to_value(jnp.asarray(problem.theta_fixed)
                                                      .at[full_j].set(t))[full_j]) for t in ts])
+        fitted = np.asarray([values[k] if k in values else np.full(len(free_index), np.nan)
+                             for k in range(len(ts))])
         profiles[names[j]] = ProfileLikelihood(
             names[j], held_values, chi2, delta, conv, q,
             tuple(-np.inf if e is None and i == 0 else np.inf if e is None else e
-                  for i, e in enumerate(ends)), confidence)
+                  for i, e in enumerate(ends)), confidence, fitted)
     ridge = (np.asarray(ridge_delta), np.asarray(ridge_values))
     return problem, best, profile_ci, profiles, ridge, n_fits
+
+
+# Relative decrease of M below which a fit counts as ending at step-out: where the steady state
+# no longer exists at (1 - this) M the fit stopped at the existence boundary (LM rejects the
+# steps past it), where the state's shape changes like sqrt(M - M_c) (a saddle-node): the
+# Jacobian diverges there and a Gaussian standard error means nothing.
+STEP_OUT_MARGIN = 0.01
+# Walk of M's own profile from the step-out limit (steps in ln M): the interval spans ~1 in
+# ln M in the image-level seeds (0.39 to ~1.2 x the truth), so ~5 fits.
+STEP_OUT_PROFILE_STEP = 0.25
+
+
+def _states_exist(problem, model, values) -> bool:
+    """Whether every field's steady state exists at the full value vector ``values`` (host)."""
+    h, a_mod, m_mag, field, eta, *_ = (np.asarray(x) for x in _unpack(jnp.asarray(values), model))
+    lengths, radii = np.asarray(problem.length), np.asarray(problem.radius)
+    for i in range(model.n_fields):
+        fil = jaxfil.Filament(lengths[i], radii[i], a_mod[i], m_mag[i],
+                              n_segments=model.n_segments[i])
+        if not (bool(jaxfil.drag_law_valid(lengths[i], radii[i], h[i])) and bool(
+                jaxfil.steady_state(fil, field[i], float(problem.frequencies[i]), h[i], eta,
+                                    throw=False).converged)):
+            return False
+    return True
+
+
+def _join_ridges(a, b):
+    """Two ridges ``(delta (n,), values (n, p))`` as one (either may be None)."""
+    parts = [r for r in (a, b) if r is not None and len(r[0])]
+    if not parts:
+        return a if a is not None else b
+    return (np.concatenate([r[0] for r in parts]), np.concatenate([r[1] for r in parts]))
+
+
+def _step_out_bound(out, problem, prep: Prepared, held, span, confidence, absolute_sigma,
+                    scale):
+    """M's profile likelihood when the fit ended at the step-out limit of the steady state.
+
+    Along the A-M ridge (A not determined) the data may prefer a stiffer filament with an M
+    below what makes the state exist: the fit then stops on that boundary (at M_c, within
+    :data:`STEP_OUT_MARGIN`), whatever its start, with M's Jacobian column diverging. There M
+    has no Gaussian standard error; it is bounded below by step-out and above by its own
+    profile: M held at values walked up from the boundary in steps of
+    :data:`STEP_OUT_PROFILE_STEP` in ln M, every other free component re-fitted (the held ones
+    freed: A moves back along the ridge as M grows), until the profile crosses its threshold.
+    M is then held at its profile's best point, like an undetermined component.
+
+    **Returns:** None when no magnetisation component ended at step-out; else ``(problem,
+    outcome, at_step_out (positions in the free names), profile_ci, profiles, ridge,
+    n_fits)`` as :func:`_hold_weak`, the problem with the held components and M held.
+    """
+    model, options = prep.model, prep.options
+    free_index = np.asarray(model.free_index, dtype=int)
+    names = prep.spec.component_names(free_only=True)
+    tr = problem.transform
+    theta_full = np.asarray(full_theta(out.theta, problem, model))
+    values = np.asarray(tr.to_value(jnp.asarray(theta_full)))
+    candidates = [j for j, n in enumerate(names)
+                  if n.split("[")[0] == "magnetization" and j not in held]
+    at = []
+    for j in candidates:
+        lowered = values.copy()
+        lowered[free_index[j]] *= 1.0 - STEP_OUT_MARGIN
+        if not _states_exist(problem, model, lowered):
+            at.append(j)
+    if not at or not _states_exist(problem, model, values):
+        return None
+    q = float(sps.chi2.ppf(confidence, 1))
+    n_data = int(np.asarray(problem.mask).sum())
+    dof = max(n_data - (len(free_index) - len(held)), 1)
+
+    def residual_variance(outcome):
+        if absolute_sigma:
+            return 1.0
+        z = np.asarray(outcome.residuals)[:problem.mask.size] ** 2  # flow rows only
+        return max(float(np.sum(np.asarray(_lsq.rho_prime(z, options.loss, options.f_scale))
+                                * z)) / dof, 1e-300)
+
+    # the held components freed (their free coordinates set to the held values): along M's
+    # profile they move back along the ridge
+    start_theta = theta_full[free_index]
+    free_problem = eqx.tree_at(lambda p: (p.theta_fixed, p.hold), problem,
+                               (jnp.asarray(theta_full), jnp.asarray(prep.problem.hold)))
+    chi2_stop = q * residual_variance(out) / scale
+    profile_ci, profiles, ridge_delta, ridge_values, n_fits = {}, {}, [], [], 0
+    best_prob, best_out = None, None
+    for j in at:
+        full_j = int(free_index[j])
+        t0 = float(theta_full[full_j])
+        limits = (t0, max(t0 + 2 * STEP_OUT_PROFILE_STEP, span))
+        points, n = _walk_profile(free_problem, model, options, start_theta, full_j, t0, limits,
+                                  STEP_OUT_PROFILE_STEP, chi2_stop,
+                                  np.zeros(len(free_index)), np.asarray(prep.theta0))
+        n_fits += n
+
+        def table():
+            ts = np.asarray(sorted(points))
+            chi2 = np.asarray([points[t][2] for t in ts])
+            conv = np.asarray([bool(points[t][0].success) for t in ts])
+            # A fit that did not converge (A running off to 0 on the flat floppy end) still
+            # bounds the profile from above there.
+            ok = np.isfinite(chi2)
+            if not ok.any():
+                return ts, chi2, conv, ok, 0, chi2
+            k_best = int(np.flatnonzero(ok)[np.argmin(chi2[ok])])
+            s2 = residual_variance(points[ts[k_best]][0])
+            delta = np.where(ok, scale * (chi2 - np.nanmin(np.where(ok, chi2, np.nan))) / s2,
+                             np.nan)
+            return ts, chi2, conv, ok, k_best, delta
+
+        # The profile is far from quadratic in ln M (flat next to step-out, steep where A has
+        # run back to 0): the crossing is refined by fits at the signed-root interpolate.
+        for _ in range(3):
+            ts, chi2, conv, ok, k_best, delta = table()
+            up = [k for k in range(k_best, len(ts)) if ok[k]]
+            pair = next(((a, b) for a, b in zip(up[:-1], up[1:]) if delta[a] <= q < delta[b]),
+                        None)
+            if pair is None:
+                break
+            k_in, k_out = pair
+            t_c = ts[k_in] + _signed_root_cross(delta[k_in], delta[k_out], q) * (
+                ts[k_out] - ts[k_in])
+            if min(abs(t_c - ts[k_in]), abs(t_c - ts[k_out])) <= 0.01:
+                break
+            o, prob, n = _held_fit(free_problem, model, options, full_j, t_c,
+                                   [points[ts[k_in]][0].theta, start_theta])
+            n_fits += n
+            points[float(t_c)] = (o, prob, _objective(o.residuals, options)
+                                  if int(o.code) != 3 else np.nan)
+        ts, chi2, conv, ok, k_best, delta = table()
+        if not ok.any():
+            continue
+        lo_t, hi_t = crossings(ts, delta, q, ts[k_best])
+        to_value = lambda t: float(tr.to_value(  # noqa: E731
+            jnp.asarray(theta_full).at[full_j].set(t))[full_j])
+        lower = to_value(lo_t) if np.isfinite(lo_t) else to_value(ts[0])  # step-out below
+        profile_ci[names[j]] = (lower, to_value(hi_t) if np.isfinite(hi_t) else None)
+        free_vals = {k: np.asarray(tr.to_value(full_theta(points[ts[k]][0].theta,
+                                                          points[ts[k]][1], model)))[free_index]
+                     for k in np.flatnonzero(ok)}
+        for k in np.flatnonzero(ok & (delta <= q)):
+            ridge_delta.append(float(delta[k]))
+            ridge_values.append(free_vals[k])
+        inside = [k for k in np.flatnonzero(ok) if delta[k] <= q]
+        if np.isfinite(hi_t) and inside and inside[-1] + 1 < len(ts) and ok[inside[-1] + 1]:
+            k_in = inside[-1]
+            f = _signed_root_cross(delta[k_in], delta[k_in + 1], q)
+            ridge_delta.append(q)
+            ridge_values.append(free_vals[k_in] + f * (free_vals[k_in + 1] - free_vals[k_in]))
+        held_values = np.asarray([to_value(t) for t in ts])
+        fitted = np.asarray([free_vals[k] if k in free_vals else np.full(len(free_index), np.nan)
+                             for k in range(len(ts))])
+        profiles[names[j]] = ProfileLikelihood(
+            names[j], held_values, chi2, delta, conv, q,
+            (lower, to_value(hi_t) if np.isfinite(hi_t) else np.inf), confidence, fitted)
+        best_out, best_prob = points[ts[k_best]][:2]
+    if best_out is None:
+        return None
+    # Hold M (and the components held before) at M's best profile point and re-fit the rest.
+    best_full = np.asarray(full_theta(best_out.theta, best_prob, model))
+    hold = jnp.asarray(prep.problem.hold).at[free_index[sorted(set(held) | set(at))]].set(True)
+    final_problem = eqx.tree_at(lambda p: (p.theta_fixed, p.hold), problem,
+                                (jnp.asarray(best_full), hold))
+    final = fit_core(jnp.asarray(best_full[free_index]), final_problem, model, options)
+    n_fits += 1
+    ridge = (np.asarray(ridge_delta), np.asarray(ridge_values).reshape(len(ridge_delta), -1))
+    return final_problem, final, tuple(at), profile_ci, profiles, ridge, n_fits
 
 
 def _replace(result, **changes):
@@ -1293,7 +1484,7 @@ def _determined(spec, weak):
 
 def _assemble(out, problem, model, options, spec, datas, fields, freqs, absolute_sigma,
               confidence, threshold, notes, *, frames=None, priors=None, identifiability=None,
-              held=(), profile_ci=None, ridge=None):
+              held=(), profile_ci=None, ridge=None, at_step_out=()):
     r, jac = out.residuals, out.jacobian
     meat, frame_record = (None, None) if frames is None else _frames_meat(
         jac, model.n_fields, datas, frames, r)
@@ -1390,12 +1581,20 @@ def _assemble(out, problem, model, options, spec, datas, fields, freqs, absolute
         msg += "; not determined by the data: " + "; ".join(undetermined)
     if held:
         bounds_txt = []
-        for j in held:
+        for j in (j for j in held if j not in at_step_out):
             lo_j, hi_j = profile_ci.get(comp_names[j], (None, None))
             bounds_txt.append(f"{comp_names[j]} in [{'-' if lo_j is None else f'{lo_j:.3g}'}, "
                               f"{'-' if hi_j is None else f'{hi_j:.3g}'}] {units[j]}")
-        msg += (f"; held at its profile-likelihood optimum, {100 * confidence:g}% profile "
-                "interval: " + "; ".join(bounds_txt))
+        if bounds_txt:
+            msg += (f"; held at its profile-likelihood optimum, {100 * confidence:g}% profile "
+                    "interval: " + "; ".join(bounds_txt))
+        for j in at_step_out:
+            lo_j, hi_j = profile_ci.get(comp_names[j], (None, None))
+            msg += (f"; {comp_names[j]} at the step-out limit of the fitted state (no steady "
+                    f"state {100 * STEP_OUT_MARGIN:g}% below; no Gaussian standard error there): "
+                    f"{100 * confidence:g}% profile interval [{lo_j:.3g} (step-out), "
+                    f"{'-' if hi_j is None else f'{hi_j:.3g}'}] {units[j]}, held at its best "
+                    "point")
     if notes:
         msg += "; initial heights: " + "; ".join(notes)
     shape = _shape_summary(r, problem, out.aux)

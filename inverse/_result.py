@@ -94,6 +94,9 @@ class ProfileLikelihood:
     - `ci`: (lower, upper) where `delta` crosses `threshold` (linear interpolation); +-inf when the
       profile stays below the threshold on that side of the scanned range.
     - `confidence`.
+    - `fitted`: (n, p) every free component's value at each point (SI, in the order of the
+      fit's ``names``; NaN where the model could not be evaluated): where the others go along
+      the profile (e.g. M along the A-M ridge); None where not recorded.
     """
 
     name: str
@@ -104,6 +107,7 @@ class ProfileLikelihood:
     threshold: float
     ci: tuple[float, float]
     confidence: float
+    fitted: np.ndarray | None = None
 
 
 @dataclasses.dataclass(frozen=True)

@@ -100,7 +100,12 @@ def seed_result(seed, setup, at_centroids=True):
         if not np.all(res.determined[name]):
             lo, hi = res.profile_ci[component]
             ok = (lo is None or lo <= truth[name]) and (hi is None or truth[name] <= hi)
-            out[name] = {"held": True, "interval": (lo, hi), "inside": bool(ok)}
+            out[name] = {"held": True, "interval": (lo, hi), "inside": bool(ok),
+                         "estimate": float(np.ravel(res.params[name])[0]),
+                         "at_step_out": component in res.context.get("at_step_out", ())}
+            if out[name]["at_step_out"]:  # the Gaussian reading the fit no longer gives
+                est, se = res.context["at_step_out_gaussian"][component]
+                out[name]["z_gaussian"] = (est - truth[name]) / se
             continue
         est = float(np.ravel(res.params[name])[0])
         out[name] = {"held": False, "estimate": est,
