@@ -980,7 +980,7 @@ def _scan(problem, model, options, theta_start, full_j, thetas, centre):
 
 
 def _walk_profile(problem, model, options, theta_start, full_j, start, limits, step, chi2_stop,
-                  slope, fallback):
+                  slope, fallback, max_step=None):
     """Profile of full component ``full_j`` by held fits walking outward from ``start`` (fit
     coordinate, where the unconstrained fit ended) in steps of ``step`` on each side, until the
     objective exceeds its running minimum by ``chi2_stop`` (that point is kept: it brackets the
@@ -993,8 +993,8 @@ def _walk_profile(problem, model, options, theta_start, full_j, start, limits, s
     then the previous one itself, ``theta_start`` and ``fallback``. Where the model cannot be
     evaluated from any of them the step is halved (down to ``step / 8``) before the side ends;
     where the objective rose by less than a quarter of ``chi2_stop`` over a step (a flat, open
-    side) the next step is doubled (up to ``2 step``): a crossing it overshoots is still
-    bracketed, and refined by the caller.
+    side) the next step is doubled (up to ``max_step``, default ``2 step``): a crossing it
+    overshoots is still bracketed, and refined by the caller.
 
     **Returns:** ``(points, n_fits)``; points ``{t: (outcome, problem, objective)}``, objective
     NaN where the model could not be evaluated.
@@ -1035,7 +1035,7 @@ def _walk_profile(problem, model, options, theta_start, full_j, start, limits, s
             if chi2 - chi2_min > chi2_stop:
                 break
             if chi2 - chi2_prev < chi2_stop / 4:  # a flat stretch (an open side): longer steps
-                h = min(2 * h, 2 * step)
+                h = min(2 * h, 2 * step if max_step is None else max_step)
             t = t_next
     return points, n_fits
 
@@ -1278,7 +1278,8 @@ def _step_out_bound(out, problem, prep: Prepared, held, span, confidence, absolu
         limits = (t0, max(t0 + 2 * STEP_OUT_PROFILE_STEP, span))
         points, n = _walk_profile(free_problem, model, options, start_theta, full_j, t0, limits,
                                   STEP_OUT_PROFILE_STEP, chi2_stop,
-                                  np.zeros(len(free_index)), np.asarray(prep.theta0))
+                                  np.zeros(len(free_index)), np.asarray(prep.theta0),
+                                  max_step=STEP_OUT_PROFILE_STEP)
         n_fits += n
 
         def table():
@@ -1297,19 +1298,19 @@ def _step_out_bound(out, problem, prep: Prepared, held, span, confidence, absolu
             return ts, chi2, conv, ok, k_best, delta
 
         # The profile is far from quadratic in ln M (flat next to step-out, steep where A has
-        # run back to 0): the crossing is refined by fits at the signed-root interpolate.
-        for _ in range(3):
+        # run back to 0): the crossing is refined by fits at the signed-root interpolate, or
+        # at the midpoint where the outside fit did not converge (A run off towards 0: its
+        # objective only bounds the profile from above, often far above).
+        for _ in range(5):
             ts, chi2, conv, ok, k_best, delta = table()
             up = [k for k in range(k_best, len(ts)) if ok[k]]
             pair = next(((a, b) for a, b in zip(up[:-1], up[1:]) if delta[a] <= q < delta[b]),
                         None)
-            if pair is None:
+            if pair is None or ts[pair[1]] - ts[pair[0]] <= 0.02:
                 break
             k_in, k_out = pair
-            t_c = ts[k_in] + _signed_root_cross(delta[k_in], delta[k_out], q) * (
-                ts[k_out] - ts[k_in])
-            if min(abs(t_c - ts[k_in]), abs(t_c - ts[k_out])) <= 0.01:
-                break
+            f = _signed_root_cross(delta[k_in], delta[k_out], q) if conv[k_out] else 0.5
+            t_c = ts[k_in] + min(max(f, 0.1), 0.9) * (ts[k_out] - ts[k_in])
             o, prob, n = _held_fit(free_problem, model, options, full_j, t_c,
                                    [points[ts[k_in]][0].theta, start_theta])
             n_fits += n
