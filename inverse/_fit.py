@@ -870,18 +870,20 @@ def fit(avgs, fil, field=3.44e-3, frequencies=(1.0,), viscosity=1e-3, *, free=DE
         # what a Gaussian reading would have said there (for comparison; the result's is inf)
         gaussian = {result.names[j]: (float(result.table.estimate[j]),
                                       float(result.table.stderr[j])) for j in bound[2]}
-        problem, out, at_step_out, m_ci, m_profiles, m_ridge, m_fits = bound
+        problem, out, at_step_out, m_ci, m_profiles, m_ridge, _ = bound
         profile_ci, profiles = {**profile_ci, **m_ci}, {**profiles, **m_profiles}
-        ridge, n_fits = _join_ridges(ridge, m_ridge), n_fits + m_fits
+        ridge = _join_ridges(ridge, m_ridge)
         result = _assemble(out, problem, *args, identifiability=result.identifiability,
                            held=tuple(sorted(set(weak) | set(at_step_out))),
                            profile_ci=profile_ci, ridge=ridge, at_step_out=at_step_out,
                            **common)
     if profiles:
         result = _replace(result, profiles=profiles)
-        result.context["profile_fits"] = n_fits
+    if weak and undetermined == "hold":
+        result.context["profile_fits"] = n_fits  # the held components' profile walks
     result.context["at_step_out"] = () if bound is None else tuple(
         result.names[j] for j in bound[2])
+    result.context["step_out_fits"] = 0 if bound is None else bound[-1]  # M's profile walk
     result.context["at_step_out_gaussian"] = gaussian
     result.context["profile_scale"] = scale
     if profile is not None:

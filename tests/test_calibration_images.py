@@ -118,14 +118,30 @@ def seed_result(seed, setup, at_centroids=True):
 
 
 def summarise(results):
-    """Print the per-parameter figures; return the pooled (coverage, z rms, n estimates)."""
-    held = sum(r[n]["held"] for r in results for n in FREE)
-    inside = sum(r[n].get("inside", False) for r in results for n in FREE)
+    """Print the per-parameter figures; return the pooled (coverage, z rms, n estimates,
+    n converged, coverage of every 95 % statement, their number).
+
+    Per parameter: the determined estimates' 2-SE coverage and z; the held ones' (A not
+    determined, M at the step-out limit) profile intervals and how often they hold the truth;
+    for M at step-out also the Gaussian reading the fit used to give there (``z_gaussian``).
+    The last pooled figure counts each determined estimate's 2-SE interval and each held
+    component's 95 % profile interval as one statement that holds the truth or not."""
     converged = sum(r["converged"] for r in results)
-    print(f"\n{len(results)} seeds, {converged} converged; held components {held}, truth inside "
-          f"the profile interval in {inside}")
-    pooled = []
+    print(f"\n{len(results)} seeds, {converged} converged")
+    pooled, statements = [], []
     for name in FREE:
+        held = [r[name] for r in results if r[name]["held"]]
+        inside = [x["inside"] for x in held]
+        step_out = [x for x in held if x.get("at_step_out")]
+        if held:
+            print(f"{name}: held in {len(held)} ({len(step_out)} at the step-out limit), truth "
+                  f"inside the profile interval in {sum(inside)}")
+            statements += inside
+        z_gauss = np.asarray([x["z_gaussian"] for x in step_out if "z_gaussian" in x])
+        if z_gauss.size:
+            print(f"{name} at step-out, the Gaussian reading replaced: 2-SE coverage "
+                  f"{np.mean(np.abs(z_gauss) <= 2):.3f}, z mean {z_gauss.mean():+.2f}, rms "
+                  f"{np.sqrt(np.mean(z_gauss**2)):.2f} over {z_gauss.size}")
         for key in ("z", "z_independent"):
             v = np.asarray([r[name][key] for r in results if not r[name]["held"]])
             if v.size:
@@ -134,6 +150,7 @@ def summarise(results):
                       f"rms {np.sqrt(np.mean(v**2)):.2f}")
                 if key == "z":
                     pooled.append(v)
+                    statements += list(np.abs(v) <= 2)
         d = [r[name] for r in results if not r[name]["held"] and "se" in r[name]]
         if len(d) > 1:
             # the truth is estimate - z SE: the error relative to it, against the SEs
@@ -144,8 +161,10 @@ def summarise(results):
                   f"%), median SE {100 * np.median(se / truth):.1f} %")
     pooled = np.concatenate(pooled) if pooled else np.zeros(0)
     cover, rms = np.mean(np.abs(pooled) <= 2), np.sqrt(np.mean(pooled**2))
-    print(f"pooled (frames): {pooled.size} estimates, coverage {cover:.3f}, z rms {rms:.2f}")
-    return cover, rms, pooled.size, converged
+    print(f"pooled (frames): {pooled.size} determined estimates, coverage {cover:.3f}, z rms "
+          f"{rms:.2f}; all {len(statements)} 95 % statements (2-SE and profile intervals): "
+          f"{np.mean(statements):.3f} hold the truth")
+    return cover, rms, pooled.size, converged, float(np.mean(statements)), len(statements)
 
 
 @pytest.mark.slow
@@ -155,7 +174,7 @@ def test_image_level_calibration_over_seeds():
     for seed in range(N_SEEDS):
         results.append(seed_result(seed, setup))
         print(results[-1], flush=True)
-    cover, rms, n, converged = summarise(results)
+    cover, rms, n, converged, statements, n_statements = summarise(results)
     assert converged == N_SEEDS
     assert n >= 120  # h and M per seed: the bands below are then >= 2 sd of the estimates
     assert abs(cover - 0.95) <= 0.04
