@@ -958,6 +958,15 @@ def _held_fit(problem, model, options, full_j, t, starts):
     return out, prob, len(tried)
 
 
+def _add_held_point(points, problem, model, options, full_j, t, starts) -> int:
+    """:func:`_held_fit` at ``t``, stored as ``points[t] = (outcome, problem, objective)``
+    (objective NaN where the model could not be evaluated); returns the fits run."""
+    out, prob, n = _held_fit(problem, model, options, full_j, t, starts)
+    points[float(t)] = (out, prob, _objective(out.residuals, options)
+                        if int(out.code) != 3 else np.nan)
+    return n
+
+
 def _scan(problem, model, options, theta_start, full_j, thetas, centre):
     """Fits with component ``full_j`` held at each of ``thetas`` (fit coordinates), walking
     outward from ``centre`` on each side, each warm-started from the previous converged one
@@ -1153,11 +1162,8 @@ def _hold_weak(out, prep: Prepared, weak, span, step, confidence, absolute_sigma
             t_c = ts[k_in] + _signed_root_cross(delta[k_in], delta[k_out], q) * (
                 ts[k_out] - ts[k_in])
             if min(abs(t_c - ts[k_in]), abs(t_c - ts[k_out])) > 0.05 * step:
-                o, prob, n = _held_fit(problem, model, options, full_j, t_c,
-                                       [points[ts[k_in]][0].theta, theta])
-                n_fits += n
-                points[float(t_c)] = (o, prob, _objective(o.residuals, options)
-                                      if int(o.code) != 3 else np.nan)
+                n_fits += _add_held_point(points, problem, model, options, full_j, t_c,
+                                          [points[ts[k_in]][0].theta, theta])
         ts, chi2, conv, ok, k_best, delta = table()
         best, problem = points[ts[k_best]][:2]
         theta = np.asarray(best.theta)
@@ -1313,11 +1319,8 @@ def _step_out_bound(out, problem, prep: Prepared, held, span, confidence, absolu
             k_in, k_out = pair
             f = _signed_root_cross(delta[k_in], delta[k_out], q) if conv[k_out] else 0.5
             t_c = ts[k_in] + min(max(f, 0.1), 0.9) * (ts[k_out] - ts[k_in])
-            o, prob, n = _held_fit(free_problem, model, options, full_j, t_c,
-                                   [points[ts[k_in]][0].theta, start_theta])
-            n_fits += n
-            points[float(t_c)] = (o, prob, _objective(o.residuals, options)
-                                  if int(o.code) != 3 else np.nan)
+            n_fits += _add_held_point(points, free_problem, model, options, full_j, t_c,
+                                      [points[ts[k_in]][0].theta, start_theta])
         ts, chi2, conv, ok, k_best, delta = table()
         if not ok.any():
             continue
