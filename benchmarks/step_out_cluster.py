@@ -27,6 +27,7 @@ _here = os.path.dirname(os.path.abspath(__file__))
 sys.path[:] = [p for p in sys.path if os.path.abspath(p or ".") != _here]
 sys.path.insert(0, os.path.dirname(_here))
 sys.path.insert(0, os.path.join(os.path.dirname(_here), "tests"))
+sys.path.append(_here)  # for _common, after the packages
 
 import test_calibration_images as cal  # noqa: E402
 from _common import machine  # noqa: E402

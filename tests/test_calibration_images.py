@@ -4,10 +4,12 @@ correlation-aware covariance) at quick settings, repeated over seeds with known 
 
 One frequency, 3 Hz at the paper's 11.6 um: one fit shape, so the whole run compiles one fit
 program. A is not determined there by the in-plane flow (it is held and bounded by its profile),
-so each seed gives two determined estimates (h and M, their SEs marginal over A's profile); 60
-seeds give 120: the sd of a calibrated 2-SE coverage is then sqrt(0.95 * 0.05 / 120) = 0.020 and
-of the z rms about 1 / sqrt(2 * 120) = 0.065, so the bands (0.95 +- 0.04, 1.0 +- 0.15) are two
-sds or more and a calibrated fit does not fail by chance. The default suite has no fast version:
+and in ~45 % of the seeds M ends at the step-out limit, where it is reported by its own profile
+interval (tests/test_inverse_step_out.py). Each seed gives three 95 % statements (h's and a
+determined M's 2-SE intervals, A's and a held M's profile intervals): 60 seeds give 180, the sd
+of a calibrated coverage sqrt(0.95 * 0.05 / 180) = 0.016, so the band 0.95 +- 0.04 is 2.5 sd;
+the ~95 determined estimates give a z rms with sd ~1 / sqrt(2 * 95) = 0.073 (band 1.0 +- 0.15:
+2 sd) and a 2-SE coverage with sd 0.022 (1.8 sd). The default suite has no fast version:
 one seed costs ~15 s of images and PIV and ~30 s of fits (the held A's profile walk), so 10
 seeds would be several minutes.
 
@@ -27,6 +29,21 @@ one run of this test). M alone is not calibrated (the A-M ridge). The h error th
 do not see repeats in every frame at the sequence's orientation and comes from the PIV vectors
 (README "Where h's remaining scatter comes from"; the average and the fit's window model
 reproduce ideal vectors to 0.1 %).
+
+M's cluster at 0.376-0.399 x the truth (23 of those 59 seeds, z -1.4 ... -2.3) is the step-out
+limit of the fitted state (README "M at the step-out limit"); the fit now reports M there by its
+profile, bounded below by step-out (session s6-a14, main 57bdaba + this branch, run once by
+chunks of seed_result: seeds 21-59 without 28, 30, 37, 48 from their stored PIV output, average
+and fit re-run, and 0-14 through the whole pipeline; 50 seeds, not one pytest run, not the
+test's 60): 50 of 50 converged; h 2-SE coverage 0.980, z mean +0.05, z rms 1.08 (error +0.5 %,
+sd 3.9 %, median SE 3.6 %); A held in 49 (truth inside its profile interval in 49), seed 10's A
+"determined" at 7 x (z +3.3, M held, unbounded); M at step-out in 22, its profile interval
+holds the truth in 22 of 22 (the Gaussian reading it replaced: coverage 0.77, z mean -1.75,
+rms 1.77); M determined in 27: coverage 1.000, z mean +0.11, z rms 0.51 (error +6.9 %, sd
+14.2 %, median SE 28.7 %: its SE, marginal over A's profile, is too wide: conservative, not
+calibrated). Pooled: the 78 determined estimates 0.974 / 0.99, all 150 statements 0.987: inside
+the bands, the statements at the conservative edge (0.99). The same seeds read as before
+(the Gaussian M at step-out): M 0.898 / -0.72 / 1.24, pooled 100 estimates 0.930 / 1.20.
 """
 
 import numpy as np
@@ -176,6 +193,11 @@ def test_image_level_calibration_over_seeds():
         print(results[-1], flush=True)
     cover, rms, n, converged, statements, n_statements = summarise(results)
     assert converged == N_SEEDS
-    assert n >= 120  # h and M per seed: the bands below are then >= 2 sd of the estimates
+    # h, A and M per seed each give one 95 % statement (a 2-SE interval where determined, the
+    # profile interval where held): 180, the sd of a calibrated coverage 0.016
+    assert n_statements == 3 * N_SEEDS
+    assert abs(statements - 0.95) <= 0.04
+    # the determined estimates (h, and M where not at step-out: ~95): sd of the z rms ~0.07
+    assert n >= N_SEEDS
     assert abs(cover - 0.95) <= 0.04
     assert abs(rms - 1.0) <= 0.15
