@@ -170,7 +170,8 @@ def test_undetermined_bending_modulus_is_held_and_bounded():
     avg, frames = _noisy(0)
     res = _fit(avg, 3.0, frames=[frames])
     assert res.determined["bending_modulus"] is False
-    assert bool(res.determined["height"][0]) and res.determined["magnetization"]
+    # M ends at the step-out limit there: bounded by its own profile (tests/test_inverse_step_out.py)
+    assert bool(res.determined["height"][0]) and res.determined["magnetization"] is False
     assert res.converged, res.message
     assert "not determined" in res.message
     assert np.isinf(res.stderr["bending_modulus"])
@@ -181,12 +182,8 @@ def test_undetermined_bending_modulus_is_held_and_bounded():
     assert np.nanmin(pr.delta) == 0.0 and np.nanmax(pr.delta) > pr.threshold
     # cheap: the walk stops a side one step past the threshold (the fixed grid took 13 fits)
     assert res.context["profile_fits"] <= 10
-    assert all(_within_2se(res))
-    # M's marginal SE covers its travel along the ridge, far beyond the conditional one
-    k = res.names.index("magnetization")
-    se_m = res.stderr["magnetization"]
-    assert se_m > 5 * res.frame_correlation["stderr_independent"][k]
-    lo_m, hi_m = res.ci["magnetization"]
+    assert _within_2se(res)[0]  # h
+    lo_m, hi_m = res.profile_ci["magnetization"]
     assert lo_m <= res.params["magnetization"] <= hi_m and lo_m <= M_TRUE <= hi_m
     assert "profile likelihood" in str(res)
 
