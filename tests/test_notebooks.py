@@ -25,9 +25,12 @@ def test_notebook_is_stored_without_outputs(path):
             assert cell.outputs == [] and cell.execution_count is None, path.name
 
 
-# The design notebook compiles a two-condition fit (~1 min on 2 cores): it runs with `-m slow`;
-# the default suite checks inverse.design and `jaxfil design` in tests/test_design.py.
-SLOW_NOTEBOOKS = {"06_design"}
+# With `-m slow` only, for the default suite's time (25 minutes on CI's 2 cores): the design
+# notebook compiles a two-condition fit (~1 min; tests/test_design.py checks inverse.design and
+# `jaxfil design`), the inference notebook its fits (~80 s; tests/test_inverse_*.py and
+# test_cli.py's chain run the same calls), the mixing notebook its sweeps (~90-120 s;
+# tests/test_mixing.py and test_cli.py's mixing command).
+SLOW_NOTEBOOKS = {"03_inference", "05_mixing", "06_design"}
 
 
 @pytest.mark.parametrize("path", [pytest.param(p, marks=pytest.mark.slow)
