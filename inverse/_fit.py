@@ -19,6 +19,7 @@ The least-squares problem is solved in the dimensionless unconstrained coordinat
 from __future__ import annotations
 
 import dataclasses
+from typing import NamedTuple
 
 import equinox as eqx
 import jax
@@ -1083,9 +1084,10 @@ def _hold_weak(out, prep: Prepared, weak, span, step, confidence, absolute_sigma
 
     **Returns:** ``(problem, outcome, profile_ci, profiles, ridge, n_fits)``: the problem with
     them held, the fit of the others there, per held component ``(lower, upper)`` (SI, None on
-    an open side) and its :class:`ProfileLikelihood`, the ridge ``(delta (n,), values (n, p))``:
-    the re-fitted free values (SI) at the profile points inside the interval and at its ends,
-    for the others' marginal uncertainty (:func:`_marginal`), and the number of fits run.
+    an open side) and its :class:`ProfileLikelihood`, the ridge ``(delta (n,), values (n, p),
+    profiles)``: the re-fitted free values (SI) at the profile points inside the interval and at
+    its ends, and per held component its whole walked profile (:class:`RidgeProfile`), for the
+    others' marginal uncertainty (:func:`_marginal`), and the number of fits run.
     """
     problem, model, options = prep.problem, prep.model, prep.options
     free_index = np.asarray(model.free_index, dtype=int)
@@ -1120,7 +1122,7 @@ def _hold_weak(out, prep: Prepared, weak, span, step, confidence, absolute_sigma
     chi2_stop = q * residual_variance(out) / scale
     jac = np.asarray(out.jacobian)
     best, profile_ci, profiles = None, {}, {}
-    ridge_delta, ridge_values, n_fits = [], [], 0
+    ridge_delta, ridge_values, ridge_profiles, n_fits = [], [], [], 0
     for j in weak:
         full_j = int(free_index[j])
         # the others' shift along the ridge per unit of the held coordinate (regression of
@@ -1184,6 +1186,13 @@ def _hold_weak(out, prep: Prepared, weak, span, step, confidence, absolute_sigma
             f = _signed_root_cross(delta[k_in], delta[k_out], q)
             ridge_delta.append(q)
             ridge_values.append(values[k_in] + f * (values[k_out] - values[k_in]))
+        # the whole walked profile, for the others' likelihood-weighted marginal: a side walked
+        # past the threshold continues beyond its last point, a side that ended at the span
+        # limit (an open side) ends there
+        k_ok = np.flatnonzero(ok)
+        ridge_profiles.append(RidgeProfile(
+            ts[k_ok], delta[k_ok], np.asarray([values[k] for k in k_ok]),
+            bool(delta[k_ok[0]] > q), bool(delta[k_ok[-1]] > q)))
         held_values = np.asarray([float(tr.to_value(jnp.asarray(problem.theta_fixed)
                                                      .at[full_j].set(t))[full_j]) for t in ts])
         fitted = np.asarray([values[k] if k in values else np.full(len(free_index), np.nan)
@@ -1192,7 +1201,7 @@ def _hold_weak(out, prep: Prepared, weak, span, step, confidence, absolute_sigma
             names[j], held_values, chi2, delta, conv, q,
             tuple(-np.inf if e is None and i == 0 else np.inf if e is None else e
                   for i, e in enumerate(ends)), confidence, fitted)
-    ridge = (np.asarray(ridge_delta), np.asarray(ridge_values))
+    ridge = (np.asarray(ridge_delta), np.asarray(ridge_values), ridge_profiles)
     return problem, best, profile_ci, profiles, ridge, n_fits
 
 
@@ -1221,11 +1230,14 @@ def _states_exist(problem, model, values) -> bool:
 
 
 def _join_ridges(a, b):
-    """Two ridges ``(delta (n,), values (n, p))`` as one (either may be None)."""
-    parts = [r for r in (a, b) if r is not None and len(r[0])]
-    if not parts:
-        return a if a is not None else b
-    return (np.concatenate([r[0] for r in parts]), np.concatenate([r[1] for r in parts]))
+    """Two ridges ``(delta (n,), values (n, p), profiles)`` as one (either may be None)."""
+    parts = [r for r in (a, b) if r is not None]
+    if len(parts) < 2:
+        return parts[0] if parts else None
+    points = [r for r in parts if len(r[0])]
+    delta = np.concatenate([r[0] for r in points]) if points else parts[0][0]
+    values = np.concatenate([r[1] for r in points]) if points else parts[0][1]
+    return (delta, values, [p for r in parts for p in r[2]])
 
 
 def _step_out_bound(out, problem, prep: Prepared, held, span, confidence, absolute_sigma,
@@ -1279,6 +1291,7 @@ def _step_out_bound(out, problem, prep: Prepared, held, span, confidence, absolu
                                (jnp.asarray(theta_full), jnp.asarray(prep.problem.hold)))
     chi2_stop = q * residual_variance(out) / scale
     profile_ci, profiles, ridge_delta, ridge_values, n_fits = {}, {}, [], [], 0
+    ridge_profiles = []
     best_prob, best_out = None, None
     for j in at:
         full_j = int(free_index[j])
@@ -1341,6 +1354,11 @@ def _step_out_bound(out, problem, prep: Prepared, held, span, confidence, absolu
             f = _signed_root_cross(delta[k_in], delta[k_in + 1], q)
             ridge_delta.append(q)
             ridge_values.append(free_vals[k_in] + f * (free_vals[k_in + 1] - free_vals[k_in]))
+        # the whole profile for the weighted marginal: below M_c no state (the side ends)
+        k_ok = np.flatnonzero(ok)
+        ridge_profiles.append(RidgeProfile(ts[k_ok], delta[k_ok],
+                                           np.asarray([free_vals[k] for k in k_ok]), False,
+                                           bool(delta[k_ok[-1]] > q)))
         held_values = np.asarray([to_value(t) for t in ts])
         fitted = np.asarray([free_vals[k] if k in free_vals else np.full(len(free_index), np.nan)
                              for k in range(len(ts))])
@@ -1357,7 +1375,8 @@ def _step_out_bound(out, problem, prep: Prepared, held, span, confidence, absolu
                                 (jnp.asarray(best_full), hold))
     final = fit_core(jnp.asarray(best_full[free_index]), final_problem, model, options)
     n_fits += 1
-    ridge = (np.asarray(ridge_delta), np.asarray(ridge_values).reshape(len(ridge_delta), -1))
+    ridge = (np.asarray(ridge_delta), np.asarray(ridge_values).reshape(len(ridge_delta), -1),
+             ridge_profiles)
     return final_problem, final, tuple(at), profile_ci, profiles, ridge, n_fits
 
 
@@ -1415,49 +1434,115 @@ def _frames_meat(jac, n_fields, datas, frames, r=None):
     return meat, record
 
 
-def _marginal(st, ridge, held, bounds, confidence):
-    """Statistics of the others when components are held: their marginal uncertainty over the
-    held ones' profile intervals, not the one conditional on the held values.
+class RidgeProfile(NamedTuple):
+    """One held component's walked profile, for the others' marginal uncertainty.
 
-    Each other component's interval is the union over the ridge points (the profile points
-    inside the interval and its ends) of its conditional interval shrunk to the profile's
-    budget, ``value_k -+ sqrt(q - delta_k) se``: for a profile quadratic in that component
-    given the held ones this is its own profile-likelihood interval. Its standard error is the
-    larger half-width over ``sqrt(q)`` (so that ``estimate +- 2 SE`` contains the interval),
-    and the covariance adds the ridge's spread scaled to those standard errors (it keeps the
-    spread's correlations: the others move together along the ridge).
+    ``t`` (n,) the held fit coordinate (e.g. ln A), ``delta`` (n,) its profile (chi-square,
+    frames-scaled), ``values`` (n, p) every free component re-fitted there (SI);
+    ``extend_lower`` / ``extend_upper``: whether the side was walked past the threshold (the
+    profile goes on beyond its last point) rather than ending at the span limit or at step-out.
     """
-    deltas, values = ridge
+
+    t: np.ndarray
+    delta: np.ndarray
+    values: np.ndarray
+    extend_lower: bool
+    extend_upper: bool
+
+
+# The weighted marginal integrates a profile out to this signed root of delta (5: e^-12.5).
+RIDGE_ROOT_MAX = 5.0
+RIDGE_GRID = 801
+
+
+def _linear(x, xp, fp):
+    """Piecewise-linear ``fp(xp)`` at ``x``, continued linearly past both ends (fp (n,) or
+    (n, p))."""
+    fp = np.asarray(fp, dtype=float)
+    flat = fp.reshape(len(xp), -1)
+    out = np.stack([np.interp(x, xp, col) for col in flat.T], axis=-1)
+    for side, (i, j) in ((x < xp[0], (0, 1)), (x > xp[-1], (-1, -2))):
+        if side.any():
+            slope = (flat[i] - flat[j]) / (xp[i] - xp[j])
+            out[side] = flat[i] + (x[side, None] - xp[i]) * slope
+    return out.reshape((len(x),) + fp.shape[1:])
+
+
+def _ridge_second_moment(profile: RidgeProfile, estimate):
+    """``E_w[(v - estimate)(v - estimate)^T]`` of the re-fitted values ``v`` along one held
+    component's profile, weighted by its likelihood ``exp(-delta / 2)`` and uniform in its fit
+    coordinate over the walked range (the walk's span is the prior's support); a side walked past
+    the threshold is continued (signed root and values linear in ``t`` from its last two points)
+    to the signed root :data:`RIDGE_ROOT_MAX`. None with fewer than two usable points."""
+    t, delta, values = (np.asarray(x, dtype=float) for x in profile[:3])
+    keep = np.isfinite(t) & np.isfinite(delta) & np.all(np.isfinite(values), axis=1)
+    t, delta, values = t[keep], delta[keep], values[keep]
+    order = np.argsort(t)
+    t, root, values = t[order], np.sqrt(np.clip(delta[order], 0.0, None)), values[order]
+    if len(t) < 2 or t[-1] <= t[0]:
+        return None
+    lo, hi = t[0], t[-1]
+    if profile.extend_lower and root[0] > root[1]:
+        lo = t[0] - max(RIDGE_ROOT_MAX - root[0], 0.0) * (t[1] - t[0]) / (root[0] - root[1])
+    if profile.extend_upper and root[-1] > root[-2]:
+        hi = t[-1] + max(RIDGE_ROOT_MAX - root[-1], 0.0) * (t[-1] - t[-2]) / (root[-1]
+                                                                             - root[-2])
+    grid = np.linspace(lo, hi, RIDGE_GRID)
+    w = np.exp(-0.5 * _linear(grid, t, root) ** 2)
+    w /= w.sum()
+    d = _linear(grid, t, values) - np.asarray(estimate, dtype=float)[None]
+    return (w[:, None] * d).T @ d
+
+
+def _marginal(st, ridge, held, bounds, confidence):
+    """Statistics of the others when components are held: their uncertainty marginal over the
+    held ones, not the one conditional on the held values.
+
+    Covariance (law of total variance): the conditional one at the held values plus the
+    likelihood-weighted second moment of the re-fitted values about the estimates along each
+    held component's profile (:func:`_ridge_second_moment`; a flat prior in the held fit
+    coordinate over the walked span, several profiles averaged): the posterior mean square
+    distance of the estimate from the parameter. Where the data prefer one end of a ridge the
+    far end, reached only at the edge of the profile interval, gets the weight its likelihood
+    gives it, not the whole budget.
+
+    The interval stays the union over the ridge points (the profile points inside the
+    interval and its ends) of each conditional interval shrunk to the profile's budget,
+    ``value_k -+ sqrt(q - delta_k) se``: for a profile quadratic in that component given the
+    held ones this is its own profile-likelihood interval (it may be asymmetric and wider than
+    ``estimate -+ sqrt(q) SE``).
+    """
+    deltas, values, profiles = ridge
     q = float(sps.chi2.ppf(confidence, 1))
     se_c = np.asarray(st.stderr, dtype=float)
     free = np.ones(len(se_c), dtype=bool)
     free[list(held)] = False
     free &= np.isfinite(se_c)
-    if len(deltas) < 2 or not free.any():
-        return st
-    half = np.sqrt(np.clip(q - deltas, 0.0, None))[:, None] * np.where(free, se_c, 0.0)[None]
     est = np.asarray(st.estimate, dtype=float)
-    lo = np.minimum(np.min(values - half, axis=0), est - np.sqrt(q) * se_c)
-    hi = np.maximum(np.max(values + half, axis=0), est + np.sqrt(q) * se_c)
-    se = np.where(free, np.maximum(hi - est, est - lo) / np.sqrt(q), se_c)
-    widened = free & (se > se_c * (1 + 1e-9))
-    spread = np.cov(values.T, ddof=0).reshape(len(se), len(se))
+    moments = [m for m in (_ridge_second_moment(p, est) for p in profiles) if m is not None]
+    if not moments or not free.any():
+        return st, None
+    spread = np.mean(moments, axis=0) * np.outer(free, free)
     cov_c = np.where(np.isfinite(st.covariance), st.covariance, 0.0)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        gain = np.where(widened & (np.diag(spread) > 0),
-                        np.sqrt(np.clip(se**2 - np.diag(cov_c), 0.0, None) / np.diag(spread)),
-                        0.0)
-    cov = cov_c + gain[:, None] * spread * gain[None]
-    cov = np.where(np.isfinite(st.covariance), cov, st.covariance)
+    cov = np.where(np.isfinite(st.covariance), cov_c + spread, st.covariance)
     se = np.where(free, np.sqrt(np.abs(np.diag(cov))), se_c)
-    lo = np.where(widened, np.maximum(lo, bounds[0]), st.ci_lower)
-    hi = np.where(widened, np.minimum(hi, bounds[1]), st.ci_upper)
+    lo, hi = np.array(st.ci_lower, dtype=float), np.array(st.ci_upper, dtype=float)
+    if len(deltas) >= 2:
+        half = np.sqrt(np.clip(q - deltas, 0.0, None))[:, None] * np.where(free, se_c, 0.0)[None]
+        lo = np.where(free, np.maximum(np.minimum(np.min(values - half, axis=0), lo),
+                                       bounds[0]), lo)
+        hi = np.where(free, np.minimum(np.maximum(np.max(values + half, axis=0), hi),
+                                       bounds[1]), hi)
     with np.errstate(divide="ignore", invalid="ignore"):
         corr = cov / np.sqrt(np.outer(np.diag(cov), np.diag(cov)))
         t = est / se
     pval = 2.0 * sps.t.sf(np.abs(t), st.dof) if st.dof > 0 else np.full(len(se), np.nan)
+    # for comparison: the SE conditional on the held values, and the union's larger half-width
+    # over sqrt(q) (the SE reported before, conservative where a ridge is curved)
+    record = {"stderr_conditional": se_c,
+              "stderr_union": np.where(free, np.maximum(hi - est, est - lo) / np.sqrt(q), se_c)}
     return dataclasses.replace(st, stderr=se, covariance=cov, correlation=corr, t_value=t,
-                               p_value=pval, ci_lower=lo, ci_upper=hi)
+                               p_value=pval, ci_lower=lo, ci_upper=hi), record
 
 
 def _shape_summary(residuals, problem, aux):
@@ -1528,8 +1613,9 @@ def _assemble(out, problem, model, options, spec, datas, fields, freqs, absolute
     ident = st.identifiability if identifiability is None else identifiability
     profile_ci = dict(profile_ci or {})
     ci_lower, ci_upper = np.array(st.ci_lower), np.array(st.ci_upper)
+    marginal_record = None
     if ridge is not None and held:
-        st = _marginal(st, ridge, held, (lower, upper), confidence)
+        st, marginal_record = _marginal(st, ridge, held, (lower, upper), confidence)
         ci_lower, ci_upper = np.array(st.ci_lower), np.array(st.ci_upper)
     for j in held:  # a held component: its interval is that of its profile likelihood
         lo_j, hi_j = profile_ci.get(comp_names[j], (None, None))
@@ -1611,7 +1697,8 @@ def _assemble(out, problem, model, options, spec, datas, fields, freqs, absolute
                    theta=np.asarray(out.theta), theta_full=theta_full,
                    absolute_sigma=absolute_sigma, covariance_theta=st.covariance_theta,
                    objective=_objective(r, options), held=tuple(held),
-                   phase_lag=np.asarray(out.aux["phase_lag"]), shape=shape)
+                   phase_lag=np.asarray(out.aux["phase_lag"]), shape=shape,
+                   marginal=marginal_record)
     return FitResult(
         kind="joint", params=params, stderr=stderr, ci=ci, table=table, names=tuple(comp_names),
         covariance=st.covariance, correlation=st.correlation, residuals=residual_maps,

@@ -112,6 +112,11 @@ def seed_result(seed, setup, at_centroids=True):
     ratio = dict(zip(res.names, np.asarray(record.get("residual_se_ratio", []), float).tolist()))
     out = {"seed": seed, "converged": bool(res.converged),
            "repeated_error": float(record.get("repeated_error", np.nan))}
+    # with a held component: the SE conditional on the held values and the union's (reported
+    # before issue 14's s7), next to the likelihood-weighted marginal one the fit reports
+    marginal = res.context.get("marginal") or {}
+    compare = {k: dict(zip(res.names, np.asarray(v, float).tolist()))
+               for k, v in marginal.items()}
     for name in FREE:
         component = name + ("[0]" if name == "height" else "")
         if not np.all(res.determined[name]):
@@ -130,6 +135,7 @@ def seed_result(seed, setup, at_centroids=True):
                      # conditional on a held A
                      "z_independent": (est - truth[name]) / se_independent[component],
                      "se": float(np.ravel(res.stderr[name])[0]),
+                     **{k.replace("stderr", "se"): v[component] for k, v in compare.items()},
                      "residual_se_ratio": ratio.get(component, float("nan"))}
     return out
 
