@@ -826,9 +826,12 @@ def fit(avgs, fil, field=3.44e-3, frequencies=(1.0,), viscosity=1e-3, *, free=DE
       profile is walked from where the unconstrained fit ended in steps of `profile_step` in
       the fit coordinate (e.g. ln A), at most `profile_span` from the initial value, each side
       stopping one step past the interval's end, which one more fit then refines (typically
-      5-9 fits). The others' intervals and standard errors are marginal over the held one's
-      interval (the union of their conditional intervals along it), not conditional on the
-      held value. ``"report"``: only say so (the earlier behaviour).
+      5-9 fits). The others' standard errors and covariance are marginal over the held one
+      (the conditional covariance plus the likelihood-weighted second moment of their re-fitted
+      values along its profile, flat in its fit coordinate over the walked span), their
+      intervals the union of their conditional intervals along its profile interval; neither
+      is conditional on the held value (``result.context["marginal"]`` keeps the conditional
+      SEs and the union's). ``"report"``: only say so (the earlier behaviour).
 
     **Returns:** a :class:`FitResult`. A failed inner solve never aborts the fit: the trial step
     is rejected; if the model cannot be evaluated at the initial values the result says so
