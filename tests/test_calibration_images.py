@@ -44,6 +44,16 @@ rms 1.77); M determined in 27: coverage 1.000, z mean +0.11, z rms 0.51 (error +
 calibrated). Pooled: the 78 determined estimates 0.974 / 0.99, all 150 statements 0.987: inside
 the bands, the statements at the conservative edge (0.99). The same seeds read as before
 (the Gaussian M at step-out): M 0.898 / -0.72 / 1.24, pooled 100 estimates 0.930 / 1.20.
+
+The others' SE next to a held component is now the likelihood-weighted marginal along its
+profile, not the union's larger half-width (session s7-a14, the same 50 seeds run again, 21-59
+from their stored PIV output and 0-14 whole, by chunks of seed_result; the same fits: 50 of 50
+converged, h's and M's errors as above): h 0.980 / +0.06 / 1.12; M determined in 27: coverage
+1.000, z mean +0.25, z rms 0.68 (median SE 18.0 %, was 28.7 %; error sd 14.2 %): still
+conservative, ~1.5x, not calibrated; its SE conditional on the held A would give 0.926 / 1.40
+(too small). Seed 10's A ("determined") z +4.2. Pooled: the 78 determined estimates 0.974 /
+1.09, all 150 statements 0.987: inside the bands. ``seed_result`` records the conditional and
+the union SEs too (``se_conditional``, ``se_union``).
 """
 
 import numpy as np
