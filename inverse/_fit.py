@@ -1193,9 +1193,10 @@ def _hold_weak(out, prep: Prepared, weak, span, step, confidence, absolute_sigma
         # past the threshold continues beyond its last point, a side that ended at the span
         # limit (an open side) ends there
         k_ok = np.flatnonzero(ok)
-        ridge_profiles.append(RidgeProfile(
-            ts[k_ok], delta[k_ok], np.asarray([values[k] for k in k_ok]),
-            bool(delta[k_ok[0]] > q), bool(delta[k_ok[-1]] > q)))
+        if len(k_ok) >= 2:
+            ridge_profiles.append(RidgeProfile(
+                ts[k_ok], delta[k_ok], np.asarray([values[k] for k in k_ok]),
+                bool(delta[k_ok[0]] > q), bool(delta[k_ok[-1]] > q)))
         held_values = np.asarray([float(tr.to_value(jnp.asarray(problem.theta_fixed)
                                                      .at[full_j].set(t))[full_j]) for t in ts])
         fitted = np.asarray([values[k] if k in values else np.full(len(free_index), np.nan)
@@ -1359,9 +1360,10 @@ def _step_out_bound(out, problem, prep: Prepared, held, span, confidence, absolu
             ridge_values.append(free_vals[k_in] + f * (free_vals[k_in + 1] - free_vals[k_in]))
         # the whole profile for the weighted marginal: below M_c no state (the side ends)
         k_ok = np.flatnonzero(ok)
-        ridge_profiles.append(RidgeProfile(ts[k_ok], delta[k_ok],
-                                           np.asarray([free_vals[k] for k in k_ok]), False,
-                                           bool(delta[k_ok[-1]] > q)))
+        if len(k_ok) >= 2:
+            ridge_profiles.append(RidgeProfile(ts[k_ok], delta[k_ok],
+                                               np.asarray([free_vals[k] for k in k_ok]), False,
+                                               bool(delta[k_ok[-1]] > q)))
         held_values = np.asarray([to_value(t) for t in ts])
         fitted = np.asarray([free_vals[k] if k in free_vals else np.full(len(free_index), np.nan)
                              for k in range(len(ts))])
