@@ -2,15 +2,34 @@
 
 Nothing here runs at import: the library leaves a caller's JAX configuration alone unless
 :func:`enable_compilation_cache` is called (the command line, the demo and the notebooks do).
+
+The cache stores compiled programs, but a new process still traces and lowers every function
+before it can look one up (for a joint fit that is most of a second `jaxfil fit`). So the fit's
+largest programs are also stored *exported* (:func:`exported_jit`, ``jax.export``): the traced
+and lowered StableHLO, serialised next to the cache and keyed by everything the trace depended
+on (the argument shapes and dtypes, the static configuration, jax and jaxlib versions, the
+backend, a hash of the package sources). The next process deserialises it instead of tracing;
+its compilation is then one lookup in the compilation cache. Any mismatch or failure falls back
+to the normal ``eqx.filter_jit`` path.
 """
 
 from __future__ import annotations
 
+import collections
+import functools
+import hashlib
+import logging
 import os
+import tempfile
 import warnings
 
+import equinox as eqx
 import jax
 from jax.experimental.compilation_cache import compilation_cache as _jax_cache
+
+from ._checks import is_traced
+
+_log = logging.getLogger(__name__)
 
 
 def default_cache_dir() -> str:
@@ -67,4 +86,139 @@ def enable_compilation_cache(path: str | os.PathLike | None = None, *,
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
     # JAX decides once per process, at the first compilation, whether a cache is in use.
     _jax_cache.reset_cache()
+    _export_state["folder"] = os.path.join(folder, "exported")
     return folder
+
+
+#: Where :func:`exported_jit` stores its programs (set by :func:`enable_compilation_cache`; None:
+#: exporting off), and its counts in this process: ``loaded`` (deserialised from the folder),
+#: ``written`` (exported and stored), ``fallback`` (the normal path after a failure).
+_export_state = {"folder": None}
+export_counts = collections.Counter()
+_exported_calls = {}  # key -> jitted call of the exported program, in this process
+
+
+@functools.lru_cache(maxsize=1)
+def _source_hash() -> str:
+    """SHA-256 of the sources of the packages a fit traces (jaxfil, inverse, piv): an export is
+    only reused by the code that wrote it."""
+    digest = hashlib.sha256()
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    for package in ("jaxfil", "inverse", "piv"):
+        top = os.path.join(root, package)
+        for folder, dirs, files in sorted(os.walk(top)):
+            dirs.sort()
+            for name in sorted(files):
+                if name.endswith(".py"):
+                    path = os.path.join(folder, name)
+                    digest.update(os.path.relpath(path, root).encode())
+                    with open(path, "rb") as f:
+                        digest.update(f.read())
+    return digest.hexdigest()
+
+
+def _export_key(name, dynamic_treedef, static, specs):
+    """The file name of an export, or None when the static part has no stable text (an object's
+    address in its repr would give a new key in every process)."""
+    import jaxlib
+
+    static_leaves, static_treedef = jax.tree_util.tree_flatten(static)
+    text = "\n".join([
+        name, jax.__version__, jaxlib.__version__, jax.default_backend(),
+        str(jax.devices()[0].device_kind), str(jax.config.jax_enable_x64), _source_hash(),
+        str(dynamic_treedef), str(static_treedef), repr(static_leaves),
+        repr([(s.shape, str(s.dtype), s.weak_type) for s in specs])])
+    if " at 0x" in text:
+        return None
+    return f"{name}-{hashlib.sha256(text.encode()).hexdigest()[:32]}.jaxexport"
+
+
+def _exported_call(name, fn, args, to_builtin, folder):
+    """The jitted call of ``fn``'s exported program for ``args``' shapes: from this process,
+    from the folder, or exported now (and stored); None when there is no stable key."""
+    dynamic, static = eqx.partition(args, eqx.is_array)
+    leaves, treedef = jax.tree_util.tree_flatten(dynamic)
+    specs = [jax.ShapeDtypeStruct(x.shape, x.dtype, weak_type=getattr(x, "weak_type", False))
+             for x in leaves]
+    key = _export_key(name, treedef, static, specs)
+    if key is None:
+        return None, leaves
+    if key in _exported_calls:
+        return _exported_calls[key], leaves
+    path = os.path.join(folder, key)
+    exported = None
+    if os.path.exists(path):
+        with open(path, "rb") as f:
+            exported = jax.export.deserialize(bytearray(f.read()))
+        export_counts["loaded"] += 1
+    else:
+        def flat(*flat_leaves):
+            out = fn(*eqx.combine(jax.tree_util.tree_unflatten(treedef, flat_leaves), static))
+            return to_builtin(out)
+
+        # Any custom call (LAPACK's) may be exported: the key holds the jaxlib version, so the
+        # program is only reused by the code and library that wrote it. A host callback refers
+        # to this process's Python functions: never stored.
+        exported = jax.export.export(jax.jit(flat), disabled_checks=[
+            jax.export.DisabledSafetyCheck.custom_call("ALL")])(*specs)
+        if "callback" in exported.mlir_module():
+            raise ValueError("the program holds a host callback")
+        _write_atomically(path, exported.serialize())
+        export_counts["written"] += 1
+    call = jax.jit(exported.call)
+    _exported_calls[key] = call
+    return call, leaves
+
+
+def _write_atomically(path, data):
+    """Write ``data`` to ``path`` through a temporary file: a concurrent reader (another process
+    of the same fit) never sees half a file."""
+    folder = os.path.dirname(path)
+    os.makedirs(folder, mode=0o700, exist_ok=True)
+    handle, tmp = tempfile.mkstemp(dir=folder, suffix=".tmp")
+    try:
+        with os.fdopen(handle, "wb") as f:
+            f.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        os.unlink(tmp)
+        raise
+
+
+def exported_jit(name: str, *, to_builtin, from_builtin):
+    """``eqx.filter_jit`` of a pure function, whose compiled program a later process reuses
+    without tracing it again (a decorator; see the module's docstring).
+
+    Eager calls with :func:`enable_compilation_cache` in effect go through the exported program
+    (the same trace, so the same numbers as the normal path); calls under a trace (``jit``,
+    ``vmap``, ``grad``), with keywords, with the cache off, or when exporting fails (a warning in
+    the log, counted as ``export_counts["fallback"]``) take the normal ``eqx.filter_jit`` path.
+
+    **Arguments:**
+    - `name`: the program's name in the cache folder.
+    - `to_builtin`, `from_builtin`: the output as tuples / lists / dicts of arrays and back
+      (``jax.export`` serialises only those containers).
+    """
+    def decorate(fn):
+        jitted = eqx.filter_jit(fn)
+
+        @functools.wraps(fn)
+        def wrapper(*args, **kwargs):
+            folder = _export_state["folder"]
+            if folder is None or kwargs or is_traced(args):
+                return jitted(*args, **kwargs)
+            try:
+                call, leaves = _exported_call(name, fn, args, to_builtin, folder)
+                if call is not None:
+                    return from_builtin(call(*leaves))
+            except Exception as err:  # any mismatch or failure: the normal path, which re-raises
+                export_counts["fallback"] += 1  # what is the caller's own error
+                _log.warning("jaxfil: exported %s not used (%s: %s); tracing it instead", name,
+                             type(err).__name__, err)
+            return jitted(*args)
+
+        wrapper.jitted = jitted
+        wrapper.lower = jitted.lower  # as eqx.filter_jit's, for inspecting the program
+        return wrapper
+
+    return decorate

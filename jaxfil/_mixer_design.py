@@ -31,11 +31,11 @@ import numpy as np
 import optimistix as optx
 from jaxtyping import Array, Bool, Float
 
-from ._checks import is_traced
+from ._checks import check_steady_state_inputs, is_traced, jit_host_checked
 from ._filament import Filament
 from ._mixing import N_ANGULAR, N_RADIAL, axial_flux, dissipated_power
 from ._model import model_scales, rigid_step_out_frequency
-from ._steady import SteadyState, steady_state
+from ._steady import SteadyState, SteppedOutError, _check_configuration, steady_state
 
 VARIABLES = ("frequency", "field", "length", "height")
 MEASURES = ("axial_flux", "flux_per_power")
@@ -78,41 +78,105 @@ def mixing_measure(fil: Filament, field, frequency, height, viscosity, *,
 
 def axial_flux_of_parameters(params: dict, fil: Filament, field, frequencies, viscosity, *,
                              disk_offset: float = 0.25, disk_radius: float = 0.5,
-                             n_radial: int = N_RADIAL, n_angular: int = N_ANGULAR
-                             ) -> Float[Array, " F"]:
+                             n_radial: int = N_RADIAL, n_angular: int = N_ANGULAR,
+                             throw: bool = True) -> Float[Array, " F"]:
     """Predicted axial flux (m^3/s) of a fitted filament, one value per frequency.
 
     A pure function of the parameter dict of a fit (``inverse.fit(...).params``): keys
     ``"height"`` (one per frequency, or a scalar), and optionally ``"bending_modulus"``,
     ``"magnetization"``, ``"length"``, ``"radius"`` (otherwise `fil`'s). So the delta method
     gives its standard error: ``inverse.propagate(res, lambda p: axial_flux_of_parameters(p,
-    fil, field, frequencies, viscosity))``. The disk is that of :func:`mixing_measure`.
+    fil, field, frequencies, viscosity, throw=False))``. The disk is that of
+    :func:`mixing_measure`.
+
+    **Arguments:**
+    - `params`, `fil`, `field` (T), `frequencies` (F,) Hz, `viscosity` (Pa s): the model.
+    - `disk_offset`, `disk_radius`, `n_radial`, `n_angular`: see :func:`mixing_measure`.
+    - `throw`: how a missing steady state (above step-out) or a bad input is reported.
+      Called eagerly (no argument traced), the inputs are checked on the host either way (a
+      ``ValueError`` naming the argument) and one compiled program without host callbacks runs,
+      which JAX's persistent compilation cache can store; then ``throw=True`` raises
+      :class:`SteppedOutError` naming the frequencies without a steady state, ``throw=False``
+      returns NaN there. Under a trace (``jit``, ``vmap``, ``grad``, ``jacfwd``, e.g. inside
+      :func:`inverse.propagate`): ``throw=True`` keeps the checks as ``eqx.error_if`` inside the
+      program (it raises at run time; such a program is compiled again in every process),
+      ``throw=False`` traces the same callback-free program: NaN where there is no steady state,
+      and the inputs are not checked (check them first, e.g. by an eager call).
+
+    **Returns:** (F,) m^3/s, upward positive.
     """
     # Other entries of a fit (e.g. nuisance angle offsets) do not change the flow: ignored.
     if "height" not in params:
         raise ValueError("params must contain 'height' (m), one per frequency or a scalar")
     frequencies = jnp.atleast_1d(jnp.asarray(frequencies, dtype=float))
     heights = jnp.broadcast_to(jnp.asarray(params["height"], dtype=float), frequencies.shape)
-    changes = {k: params[k] for k in ("bending_modulus", "magnetization", "length", "radius")
-               if k in params}
+    changes = {k: params[k] for k in _FIT_PARAMETERS if k in params}
     fil = fil.replace(**{k: jnp.asarray(v, dtype=float) for k, v in changes.items()})
     fil = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype=float), fil)
-    return _flux_per_frequency(fil, jnp.asarray(field, dtype=float), frequencies, heights,
-                               jnp.asarray(viscosity, dtype=float),
-                               jnp.asarray(disk_offset, dtype=float),
-                               jnp.asarray(disk_radius, dtype=float), int(n_radial),
-                               int(n_angular))
+    field, viscosity, disk_offset, disk_radius = (
+        jnp.asarray(v, dtype=float) for v in (field, viscosity, disk_offset, disk_radius))
+    eager = not is_traced(fil, field, frequencies, heights, viscosity, disk_offset, disk_radius)
+    if eager:
+        _check_flux_inputs(fil, field, frequencies, heights, viscosity, disk_offset, disk_radius)
+    # Traced with throw=True: the program keeps its eqx.error_if checks (a user's jit raises);
+    # otherwise one callback-free program, NaN where there is no steady state.
+    traced_throw = bool(throw) and not eager
+    flux = _flux_per_frequency(fil, field, frequencies, heights, viscosity, disk_offset,
+                               disk_radius, int(n_radial), int(n_angular), traced_throw,
+                               checked_on_host=not traced_throw)
+    if eager and throw:
+        bad = ~np.isfinite(np.asarray(flux))
+        if bad.any():
+            raise SteppedOutError(
+                "axial_flux_of_parameters: no rigidly co-rotating state at "
+                + ", ".join(f"f = {f:g} Hz, h = {h:.3g} m" for f, h in
+                            zip(np.asarray(frequencies)[bad], np.asarray(heights)[bad]))
+                + " (above step-out?)")
+    return flux
 
 
-@eqx.filter_jit
-def _flux_per_frequency(fil, field, frequencies, heights, viscosity, disk_offset, disk_radius,
-                        n_radial, n_angular):
-    """The flux at each (frequency, height), one vmapped solve; compiled once per shape."""
+#: The entries of a fit's parameter dict that change the filament (besides the heights).
+_FIT_PARAMETERS = ("bending_modulus", "magnetization", "length", "radius")
+
+
+def _check_flux_inputs(fil, field, frequencies, heights, viscosity, disk_offset, disk_radius):
+    """On the host, what the traced checks of the flux program would check: plausible units, a
+    rotating field, a valid drag law at every height, a disk of positive radius clear of the
+    filament."""
+    where = "axial_flux_of_parameters: "
+    heights = np.asarray(heights)
+    check_steady_state_inputs(field, np.asarray(frequencies), heights, where=where)
+    if not np.all(np.isfinite(heights)):
+        raise ValueError(f"{where}heights must be finite (m), got {heights}: the disk is placed "
+                         "relative to the filament")
+    _check_configuration(fil, heights, viscosity, None)
+    if not float(disk_radius) > 0:
+        raise ValueError(f"{where}disk_radius must be positive (units of L), got "
+                         f"{float(disk_radius)}")
+    if not abs(float(disk_offset) * float(fil.length)) > float(fil.radius):
+        raise ValueError(f"{where}the disk {float(disk_offset)} L above the filament cuts through "
+                         f"it (radius {float(fil.radius):g} m, length {float(fil.length):g} m)")
+    if np.any(heights + float(disk_offset) * float(fil.length) < 0):
+        raise ValueError(f"{where}the disk {float(disk_offset)} L above the filament lies below "
+                         f"the wall at heights {heights} m")
+
+
+def _flux_per_frequency_traced(fil, field, frequencies, heights, viscosity, disk_offset,
+                               disk_radius, n_radial, n_angular, throw):
+    """The flux at each (frequency, height), one vmapped solve; NaN where there is no steady
+    state (``throw=False``) or an ``eqx.error_if`` there (``throw=True``)."""
     def one(f, h):
-        return mixing_measure(fil, field, f, h, viscosity, disk_offset=disk_offset,
-                              disk_radius=disk_radius, n_radial=n_radial,
-                              n_angular=n_angular)[0]
+        q, state = mixing_measure(fil, field, f, h, viscosity, disk_offset=disk_offset,
+                                  disk_radius=disk_radius, n_radial=n_radial,
+                                  n_angular=n_angular, throw=throw)
+        return jnp.where(state.converged, q, jnp.nan)
     return jax.vmap(one)(frequencies, heights)
+
+
+# Compiled once per shape and mode: `checked_on_host=True` (an eager call that checked its
+# inputs, or throw=False) holds no eqx.error_if, so JAX's persistent cache stores it; with the
+# callbacks it was refused and every `jaxfil demo` compiled it again (~30 s on 2 cores).
+_flux_per_frequency = jit_host_checked(_flux_per_frequency_traced, default=False)
 
 
 class MixerDesign(eqx.Module):

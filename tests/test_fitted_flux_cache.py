@@ -1,12 +1,13 @@
 """The demo's fitted-flux program is storable in the persistent compilation cache.
 
-Before, :func:`jaxfil.app._mixing_stage.fitted_flux` went through
-:func:`jaxfil.axial_flux_of_parameters`, whose steady state keeps its ``eqx.error_if`` checks
-under ``jit``; JAX refused to store the program ("Not writing persistent cache entry ... host
-callbacks") and every ``jaxfil demo`` compiled it again (30 s of a 124 s second run). Now it
-is one program without callbacks (checked here in its lowered StableHLO, the value and the
-forward-mode Jacobian that ``inverse.propagate`` runs), with the same values as the library
-path (slow test) and a clear error where the library path would have raised.
+:func:`jaxfil.axial_flux_of_parameters` used to keep its steady state's ``eqx.error_if``
+checks under every trace; JAX refused to store such a program ("Not writing persistent cache
+entry ... host callbacks") and every ``jaxfil demo`` compiled it again (30 s of a 124 s second
+run). Eagerly it now checks its inputs on the host and raises after one callback-free program;
+with ``throw=False`` a trace (``inverse.propagate``'s ``jacfwd``) gets that same program. Checked
+here in the lowered StableHLO (the value and the forward-mode Jacobian), against the checked
+program a user's ``jit`` with ``throw=True`` still gets, with the same values (slow test) and
+clear errors.
 """
 
 import jax
@@ -30,31 +31,43 @@ def _callbacks(lowered) -> int:
                for line in lowered.as_text().splitlines())
 
 
+def _library(fil, throw):
+    return lambda p: jaxfil.axial_flux_of_parameters(p, fil, PARAMS["field"], FREQS,
+                                                     PARAMS["viscosity"], throw=throw, **RULE)
+
+
 def test_fitted_flux_program_and_its_jacobian_hold_no_callback():
     fil = model_filament(PARAMS, 16)
-    flux = _mixing_stage._flux_function(fil, PARAMS["field"], FREQS, PARAMS["viscosity"],
-                                        RULE["n_radial"], RULE["n_angular"])
+    flux = _library(fil, throw=False)
     x0 = {"height": jnp.asarray(HEIGHTS), "bending_modulus": jnp.asarray(2.5e-21),
           "magnetization": jnp.asarray(3.4e-8)}
     value = jax.jit(flux).lower(x0)
     jacobian = jax.jit(jax.jacfwd(flux)).lower(x0)  # what inverse.propagate differentiates
     assert _callbacks(value) == 0 and _callbacks(jacobian) == 0
-    # The library function under the same jit keeps its checks (what the cache refused): the
-    # count above is not zero for want of a way to see callbacks.
-    library = jax.jit(lambda p: jaxfil.axial_flux_of_parameters(
-        p, fil, PARAMS["field"], FREQS, PARAMS["viscosity"], **RULE))
-    assert _callbacks(library.lower(x0)) >= 1
+    # With throw=True a user's jit keeps the checks (what the cache refuses): the count above is
+    # not zero for want of a way to see callbacks.
+    assert _callbacks(jax.jit(_library(fil, throw=True)).lower(x0)) >= 1
 
 
 def test_fitted_flux_checks_its_inputs_on_the_host():
     fil = model_filament(PARAMS, 16)
-    with pytest.raises(ValueError, match="heights"):
-        _mixing_stage._check_flux_inputs(fil, PARAMS["field"], FREQS, PARAMS["viscosity"],
-                                         [3e-6, 1e-6], "fit")  # below the radius
+
+    def flux(heights, field=PARAMS["field"], **kw):
+        return jaxfil.axial_flux_of_parameters({"height": np.asarray(heights)}, fil, field,
+                                               FREQS, PARAMS["viscosity"], **RULE, **kw)
+
+    with pytest.raises(ValueError, match="radius"):
+        flux([3e-6, 1e-6])  # below the radius
     with pytest.raises(ValueError, match="implausible"):
-        _mixing_stage._check_flux_inputs(fil, 3.44, FREQS, PARAMS["viscosity"], HEIGHTS, "fit")
-    with pytest.raises(jaxfil.SteppedOutError, match="f = 300 Hz"):
-        _mixing_stage._finite_flux([1e-15, np.nan], np.array([1.0, 300.0]), HEIGHTS, "fit")
+        flux(HEIGHTS, field=3.44)  # mT passed as T
+    with pytest.raises(ValueError, match="cuts through"):
+        flux(HEIGHTS, disk_offset=0.01)
+    with pytest.raises(ValueError, match="disk_radius"):
+        flux(HEIGHTS, disk_radius=0.0)
+    # The app names which of its fluxes failed.
+    with pytest.raises(ValueError, match=r"fitted_flux \(rod\).*radius"):
+        _mixing_stage._flux({"height": np.array([3e-6, 1e-6])}, fil, PARAMS["field"], FREQS,
+                            PARAMS["viscosity"], RULE["n_radial"], RULE["n_angular"], "rod")
 
 
 def _fit_result(heights, bending, magnetization, relative_se=0.02):
@@ -75,7 +88,9 @@ def _fit_result(heights, bending, magnetization, relative_se=0.02):
 
 
 @pytest.mark.slow
-def test_fitted_flux_equals_the_library_path():
+def test_fitted_flux_equals_the_checked_program():
+    """The demo's figures against the program with the traced checks (``throw=True`` under
+    ``jit``, the previous library path), and step-out raised eagerly, NaN with throw=False."""
     import inverse
 
     fil = model_filament(PARAMS, 16)
@@ -83,18 +98,19 @@ def test_fitted_flux_equals_the_library_path():
     true_heights = HEIGHTS * 1.05
     got = _mixing_stage.fitted_flux(res, PARAMS, FREQS, 16, true_heights=true_heights, **RULE)
 
-    def library(p):
-        return jaxfil.axial_flux_of_parameters(p, fil, PARAMS["field"], FREQS,
-                                               PARAMS["viscosity"], **RULE)
-
-    value, se = inverse.propagate(res, library)
-    rod = library({"height": jnp.asarray(HEIGHTS),
+    checked = jax.jit(_library(fil, throw=True))
+    value, se = inverse.propagate(res, checked)
+    rod = checked({"height": jnp.asarray(HEIGHTS),
                    "bending_modulus": _mixing_stage.RIGID_FACTOR * 2.5e-21})
-    true = library({"height": jnp.asarray(true_heights)})
+    true = checked({"height": jnp.asarray(true_heights)})
     for mine, ref in ((got["flux"], value), (got["stderr"], se), (got["rod_flux"], rod),
                       (got["true_flux"], true)):
         np.testing.assert_allclose(mine, np.asarray(ref), rtol=1e-10, atol=0)
     assert np.all(got["stderr"] > 0)
-    # Above step-out the library raises inside the program; here a clear error after it.
-    with pytest.raises(jaxfil.SteppedOutError, match="300 Hz"):
+    # Above step-out: a clear error after the program (eager), NaN with throw=False.
+    with pytest.raises(jaxfil.SteppedOutError, match="f = 300 Hz"):
         _mixing_stage.fitted_flux(res, PARAMS, np.array([1.0, 300.0]), 16, **RULE)
+    nan = jaxfil.axial_flux_of_parameters({"height": jnp.asarray(HEIGHTS)}, fil,
+                                          PARAMS["field"], np.array([1.0, 300.0]),
+                                          PARAMS["viscosity"], throw=False, **RULE)
+    assert np.isfinite(nan[0]) and np.isnan(nan[1])

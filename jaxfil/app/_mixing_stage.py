@@ -23,7 +23,6 @@ import jax.numpy as jnp
 import numpy as np
 
 import jaxfil
-from jaxfil._checks import check_steady_state_inputs, jit_host_checked
 from jaxfil.io import write_hdf5
 
 from . import plot
@@ -280,69 +279,19 @@ def mixing_figures(out_dir, mixing):
     return written
 
 
-def _flux_of_fit_traced(fil, field, frequencies, heights, viscosity, n_radial, n_angular):
-    """Axial flux (m^3/s) at each (frequency, height), NaN where there is no steady state."""
-    def one(f, h):
-        q, state = jaxfil.mixing_measure(fil, field, f, h, viscosity, n_radial=n_radial,
-                                         n_angular=n_angular, throw=False)
-        return jnp.where(state.converged, q, jnp.nan)
-    return jax.vmap(one)(frequencies, heights)
-
-
-# Traced without eqx.error_if callbacks (checked_on_host): fitted_flux checks its inputs on the
-# host and turns a missing steady state (NaN) into an error. With the callbacks JAX's persistent
-# cache refused the program, and every `jaxfil demo` compiled it again (~30 s on 2 cores).
-_flux_of_fit = jit_host_checked(_flux_of_fit_traced, default=True)
-
-
-def _flux_function(fil, field, frequencies, viscosity, n_radial, n_angular):
-    """``flux(params) -> (F,)`` of a fit's parameter dict, as
-    :func:`jaxfil.axial_flux_of_parameters` (its disk, L/4 above, radius L/2) but one cacheable
-    program, NaN where there is no steady state; the inputs are checked by the caller."""
-    freqs = jnp.asarray(frequencies, dtype=float)
-
-    def flux(p):
-        changes = {k: jnp.asarray(p[k], dtype=float) for k in _FLUX_PARAMETERS if k in p}
-        model = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype=float),
-                                       fil.replace(**changes))
-        heights = jnp.broadcast_to(jnp.asarray(p["height"], dtype=float), freqs.shape)
-        return _flux_of_fit(model, jnp.asarray(float(field)), freqs, heights,
-                            jnp.asarray(float(viscosity)), int(n_radial), int(n_angular))
-
-    return flux
-
-
 #: The fit parameters the flow depends on besides the heights.
 _FLUX_PARAMETERS = ("bending_modulus", "magnetization", "length", "radius")
 
 
-def _check_flux_inputs(fil, field, frequencies, viscosity, heights, what):
-    """On the host, what the traced checks of the flux program would check: plausible units, a
-    valid drag law at every height, the disk L/4 above the filament clear of it."""
-    length, radius = float(fil.length), float(fil.radius)
-    heights = np.broadcast_to(np.asarray(heights, float), np.shape(frequencies))
-    check_steady_state_inputs(field, np.asarray(frequencies, float), heights,
-                              where=f"fitted_flux ({what}): ")
-    if not (np.all(np.isfinite(heights)) and np.all(heights > radius)):
-        raise ValueError(f"fitted_flux ({what}): heights {heights} m must be finite and above "
-                         f"the radius {radius:g} m")
-    jaxfil.drag_coefficients(length, radius, jnp.asarray(heights), viscosity)  # raises if invalid
-    if not 0.25 * length > radius:
-        raise ValueError(f"fitted_flux: the disk L/4 above the filament cuts through it (radius "
-                         f"{radius:g} m, length {length:g} m)")
-
-
-def _finite_flux(values, freqs, heights, what):
-    """``values``, or a clear error naming the frequencies without a steady state (NaN)."""
-    values = np.asarray(values, float)
-    bad = ~np.isfinite(values)
-    if bad.any():
-        heights = np.broadcast_to(np.asarray(heights, float), freqs.shape)
-        raise jaxfil.SteppedOutError(
-            f"fitted_flux ({what}): no rigidly co-rotating state at "
-            + ", ".join(f"f = {f:g} Hz, h = {h:.3g} m" for f, h in zip(freqs[bad], heights[bad]))
-            + " (above step-out?)")
-    return values
+def _flux(params, fil, field, frequencies, viscosity, n_radial, n_angular, what, throw=True):
+    """:func:`jaxfil.axial_flux_of_parameters` (the disk L/4 above, radius L/2), its errors
+    naming which flux (`what`) failed."""
+    try:
+        return jaxfil.axial_flux_of_parameters(params, fil, field, frequencies, viscosity,
+                                               n_radial=n_radial, n_angular=n_angular,
+                                               throw=throw)
+    except (ValueError, jaxfil.SteppedOutError) as err:
+        raise type(err)(f"fitted_flux ({what}): {err}") from err
 
 
 def fitted_flux(result, params, frequencies, n_segments, *, true_heights=None, n_radial=24,
@@ -355,8 +304,9 @@ def fitted_flux(result, params, frequencies, n_segments, *, true_heights=None, n
     conditional on its held value, and the group says so (attribute ``held``). Also the flux of
     the straight rod at the fitted heights (the filament 1e5 times stiffer) and, given
     `true_heights`, of the true filament (``params``' A and M). The flux is one compiled program
-    without host callbacks (the inputs are checked here, a missing steady state raises
-    :class:`jaxfil.SteppedOutError`), so a second process loads it from the persistent cache.
+    without host callbacks (the library checks the inputs on the host and raises
+    :class:`jaxfil.SteppedOutError` after it), so a second process loads it from the persistent
+    cache.
 
     **Arguments:**
     - `result`: the joint :class:`inverse.FitResult` (per-frequency heights, A, M).
@@ -372,28 +322,31 @@ def fitted_flux(result, params, frequencies, n_segments, *, true_heights=None, n
 
     fil = model_filament(params, n_segments)
     freqs = np.asarray(frequencies, float)
-    flux = _flux_function(fil, params["field"], freqs, params["viscosity"], n_radial, n_angular)
-    fitted = {k: np.asarray(v, float) for k, v in result.params.items()
+    field, eta = params["field"], params["viscosity"]
+    rule = dict(n_radial=int(n_radial), n_angular=int(n_angular))
+    fitted = {k: jnp.asarray(v, dtype=float) for k, v in result.params.items()
               if k in _FLUX_PARAMETERS + ("height",)}
     heights = np.asarray(result.params["height"], float)
-    fitted_fil = fil.replace(**{k: float(np.ravel(v)[0]) for k, v in fitted.items()
-                                if k in ("length", "radius")})
-    _check_flux_inputs(fitted_fil, params["field"], freqs, params["viscosity"], heights, "fit")
+    # Eagerly first: the inputs checked on the host, a missing steady state raised; then the
+    # delta method traces the same callback-free program (throw=False), which the persistent
+    # compilation cache stores.
+    _flux(fitted, fil, field, freqs, eta, what="fitted filament", **rule)
 
     # One propagation: conditional on the held components when the fit holds one the flux
     # depends on (otherwise the two modes agree).
     relevant = ("height",) + _FLUX_PARAMETERS
     held = any(not np.all(np.asarray(ok)) for name, ok in (result.determined or {}).items()
                if name in relevant)
-    value, se = inverse.propagate(result, flux, held="conditional" if held else "nan")
-    value = _finite_flux(value, freqs, heights, "fitted filament")
-    rod = _finite_flux(flux({"height": jnp.asarray(heights), "bending_modulus": RIGID_FACTOR
-                             * float(result.params["bending_modulus"])}), freqs, heights, "rod")
+    value, se = inverse.propagate(
+        result, lambda p: _flux(p, fil, field, freqs, eta, what="fitted filament", throw=False,
+                                **rule), held="conditional" if held else "nan")
+    rod = np.asarray(_flux({"height": jnp.asarray(heights), "bending_modulus": RIGID_FACTOR
+                            * float(result.params["bending_modulus"])}, fil, field, freqs, eta,
+                           what="rod", **rule))
     true = None
     if true_heights is not None:
-        _check_flux_inputs(fil, params["field"], freqs, params["viscosity"], true_heights, "true")
-        true = _finite_flux(flux({"height": jnp.asarray(true_heights, float)}), freqs,
-                            true_heights, "true filament")
+        true = np.asarray(_flux({"height": jnp.asarray(true_heights, float)}, fil, field, freqs,
+                                eta, what="true filament", **rule))
     return group_content(SCHEMA, "fitted_flux", {
         "frequencies": freqs, "flux": value, "stderr": np.asarray(se),
         "rod_flux": rod, "heights": heights, "true_flux": true},
