@@ -256,19 +256,23 @@ def _initial_heights(height_fits, freqs, start, fields):
     fit cannot start where its model cannot be evaluated.
     """
     length, radius = start["length"], start["radius"]
-
-    def step_out(h, field):  # rigid-rod estimate 12 mu0 M H / (2 pi zeta_perp L^2)
-        _, zperp = jaxfil.drag_coefficients(length, radius, h, start["viscosity"])
-        return 12.0 * start["magnetization"] * field / (2 * np.pi * float(zperp) * length**2)
-
     scan = np.geomspace(1.2 * radius, 20 * length, 200)
+    fits = np.array([float(estimate(res, "height")[0][0]) for res in height_fits])
+    # One drag-law call for the scan and the fits' heights (op by op per height it was ~6 s of
+    # eager dispatch at load ~6 in a second `jaxfil fit`).
+    usable = np.isfinite(fits) & (fits > radius)
+    _, zperp = jaxfil.drag_coefficients(length, radius,
+                                        np.concatenate([scan, np.where(usable, fits, scan[0])]),
+                                        start["viscosity"])
+    zperp = np.asarray(zperp)
     heights = []
-    for res, f, field in zip(height_fits, freqs, fields):
-        h = float(estimate(res, "height")[0][0])
-        if not (np.isfinite(h) and h > radius and abs(f) < 0.7 * step_out(h, field)):
-            ok = [x for x in scan if abs(f) < 0.7 * step_out(x, field)]
-            h = ok[0] if ok else scan[-1]
-        heights.append(h)
+    for k, (h, f, field) in enumerate(zip(fits, freqs, fields)):
+        # rigid-rod estimate 12 mu0 M H / (2 pi zeta_perp L^2)
+        step_out = 12.0 * start["magnetization"] * field / (2 * np.pi * zperp * length**2)
+        if not (usable[k] and abs(f) < 0.7 * step_out[scan.size + k]):
+            ok = np.flatnonzero(abs(f) < 0.7 * step_out[:scan.size])
+            h = scan[ok[0]] if ok.size else scan[-1]
+        heights.append(float(h))
     return np.asarray(heights)
 
 
