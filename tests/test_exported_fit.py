@@ -1,0 +1,203 @@
+"""A second process runs the joint fit's exported program instead of tracing it again.
+
+:func:`jaxfil._cache.exported_jit` stores ``inverse.fit_core``'s traced and lowered program
+(``jax.export``) next to the persistent compilation cache. Checked by counts and files, never by
+timing: the second process loads the export (none written, no new cache entry, no compilation
+missed), gives the first's numbers, and the normal ``eqx.filter_jit`` path is taken, with the
+same numbers, wherever the export cannot be used (a traced call, the cache off, a changed shape,
+a damaged file, a program with a host callback).
+"""
+
+import json
+import logging
+import os
+import subprocess
+import sys
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxfil import _cache
+
+# A small joint fit (N = 16, argv[2] x argv[2] points) with the cache in argv[1] (or off by
+# JAXFIL_NO_CACHE=1); prints the estimates, the export counts and JAX's cache events.
+SCRIPT = r"""
+import json, sys
+import jax, numpy as np
+import jaxfil, inverse, piv
+from jaxfil import _cache
+
+events = []
+jax.monitoring.register_event_listener(lambda event, **kw: events.append(event))
+folder = jaxfil.enable_compilation_cache(sys.argv[1])
+fil = jaxfil.Filament(72.4e-6, 2.13e-6, 2.7e-21, 3.3e-8, n_segments=16)
+st = jaxfil.steady_state(fil, 3.44e-3, 3.0, 11.6e-6, 1e-3)
+grid = np.linspace(-60e-6, 60e-6, int(sys.argv[2]))
+x, y = np.meshgrid(grid, grid)
+pts = np.stack([x.ravel(), y.ravel(), np.full(x.size, 11.6e-6)], -1)
+u = np.asarray(jaxfil.velocity_field(st, pts, 1e-3))
+rng = np.random.default_rng(0)
+noise = 2e-8 * rng.standard_normal(u.shape)
+avg = piv.VectorField(x=x, y=y, u=(u + noise)[:, 0].reshape(x.shape),
+                      v=(u + noise)[:, 1].reshape(x.shape),
+                      stderr=np.full(x.shape + (2,), 2e-8), unit="m")
+res = inverse.fit([avg], fil.replace(bending_modulus=2.2e-21), 3.44e-3, [3.0], 1e-3,
+                  free=("height", "bending_modulus", "magnetization"), initial={"height": 10e-6})
+print(json.dumps({
+    "folder": folder, "converged": bool(res.converged),
+    "estimates": [float(res.params["height"][0]), float(res.params["bending_modulus"]),
+                  float(res.params["magnetization"])],
+    "stderr": [float(np.ravel(res.stderr[k])[0]) for k in
+               ("height", "bending_modulus", "magnetization")],
+    "n_steps": int(res.n_steps), "counts": dict(_cache.export_counts),
+    "hits": events.count("/jax/compilation_cache/cache_hits"),
+    "misses": events.count("/jax/compilation_cache/cache_misses")}))
+"""
+
+
+def _fit_in_new_process(folder, n_points=7, **env_update):
+    env = {k: v for k, v in os.environ.items() if k not in ("JAXFIL_NO_CACHE", "JAXFIL_CACHE_DIR")}
+    env.update(env_update)
+    proc = subprocess.run([sys.executable, "-c", SCRIPT, str(folder), str(n_points)],
+                          capture_output=True, text=True, env=env, timeout=1200, check=True)
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def _entries(folder):
+    """Every stored file under the cache folder (JAX's access-time files left out)."""
+    return sorted(os.path.relpath(os.path.join(d, f), folder) for d, _, files in os.walk(folder)
+                  for f in files if not f.endswith("-atime"))
+
+
+def _exports(folder):
+    return [f for f in _entries(folder) if f.endswith(".jaxexport")]
+
+
+@pytest.fixture(scope="module")
+def two_processes(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("cache")
+    first = _fit_in_new_process(folder)
+    after_first = _entries(folder)
+    second = _fit_in_new_process(folder)
+    return folder, first, after_first, second
+
+
+def test_a_second_process_loads_the_exported_fit(two_processes):
+    folder, first, after_first, second = two_processes
+    assert first["counts"] == {"written": 1}
+    assert len(_exports(folder)) == 1
+    assert second["counts"] == {"loaded": 1}  # nothing traced for export, no fallback
+    # No new program compiled or stored: everything the second process runs was in the cache.
+    assert _entries(folder) == after_first
+    assert second["misses"] == 0 and second["hits"] > 0
+    assert first["converged"] and second["converged"]
+    assert second["n_steps"] == first["n_steps"]
+    np.testing.assert_allclose(second["estimates"], first["estimates"], rtol=1e-10)
+    np.testing.assert_allclose(second["stderr"], first["stderr"], rtol=1e-10)
+    # The fit found the truth it was made from (to a few standard errors).
+    truth = np.array([11.6e-6, 2.7e-21, 3.3e-8])
+    assert np.all(np.abs(np.array(first["estimates"]) - truth) < 5 * np.array(first["stderr"]))
+
+
+@pytest.mark.slow
+def test_the_exported_fit_equals_the_normal_path_and_a_new_shape_exports_anew(two_processes,
+                                                                              tmp_path):
+    folder, _, _, second = two_processes
+    # The reference path: no cache, no export (and nothing written to the default folder).
+    reference = _fit_in_new_process(tmp_path / "unused", JAXFIL_NO_CACHE="1",
+                                    XDG_CACHE_HOME=str(tmp_path / "xdg"))
+    assert reference["folder"] is None and reference["counts"] == {}
+    assert not (tmp_path / "unused").exists() and not (tmp_path / "xdg").exists()
+    np.testing.assert_allclose(second["estimates"], reference["estimates"], rtol=1e-10)
+    np.testing.assert_allclose(second["stderr"], reference["stderr"], rtol=1e-10)
+    assert second["n_steps"] == reference["n_steps"]
+    # Another data size is another program: exported anew, the first export left alone.
+    other = _fit_in_new_process(folder, n_points=6)
+    assert other["counts"] == {"written": 1} and len(_exports(folder)) == 2
+    assert other["converged"]
+
+
+class _Data(eqx.Module):
+    values: jax.Array
+    scale: float = eqx.field(static=True)
+
+
+class _Out(eqx.Module):
+    total: jax.Array
+    parts: dict
+
+
+def _fn(x, data, power):
+    y = jnp.sin(x) * data.values ** power / data.scale
+    return _Out(total=jnp.sum(y), parts={"y": y, "max": jnp.max(y)})
+
+
+_exported = _cache.exported_jit("test_fn", to_builtin=lambda o: (o.total, o.parts),
+                                from_builtin=lambda t: _Out(*t))(_fn)
+
+
+def _same(a, b):
+    for u, v in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
+        np.testing.assert_allclose(np.asarray(u), np.asarray(v), rtol=1e-12, atol=0)
+
+
+@pytest.fixture
+def export_folder(tmp_path, monkeypatch):
+    """Exporting on into a temporary folder (JAX's own configuration left alone)."""
+    folder = tmp_path / "exported"
+    monkeypatch.setitem(_cache._export_state, "folder", str(folder))
+    monkeypatch.setattr(_cache, "_exported_calls", {})
+    monkeypatch.setattr(_cache, "export_counts", type(_cache.export_counts)())
+    return folder
+
+
+def test_exported_jit_matches_the_normal_path_and_falls_back_cleanly(export_folder, caplog):
+    x = jnp.linspace(0.1, 1.0, 5)
+    data = _Data(values=jnp.arange(1.0, 6.0), scale=2.0)
+    reference = eqx.filter_jit(_fn)(x, data, 3)
+    _same(_exported(x, data, 3), reference)
+    assert dict(_cache.export_counts) == {"written": 1} and len(os.listdir(export_folder)) == 1
+    _same(_exported(x, data, 3), reference)  # this process's program reused: nothing new
+    assert dict(_cache.export_counts) == {"written": 1}
+    # A new process (the in-process programs forgotten) loads the file.
+    _cache._exported_calls.clear()
+    _same(_exported(x, data, 3), reference)
+    assert _cache.export_counts["loaded"] == 1
+    # Another shape, another static value: other programs, other files.
+    _same(_exported(x[:3], _Data(values=data.values[:3], scale=2.0), 3),
+          eqx.filter_jit(_fn)(x[:3], _Data(values=data.values[:3], scale=2.0), 3))
+    _same(_exported(x, _Data(values=data.values, scale=4.0), 2),
+          eqx.filter_jit(_fn)(x, _Data(values=data.values, scale=4.0), 2))
+    assert _cache.export_counts["written"] == 3 and len(os.listdir(export_folder)) == 3
+    # Under a trace the normal path: differentiable, vmappable, nothing exported.
+    grad = jax.grad(lambda v: _exported(v, data, 3).total)(x)
+    np.testing.assert_allclose(grad, jnp.cos(x) * data.values ** 3 / 2.0, rtol=1e-12)
+    batched = jax.vmap(lambda v: _exported(v, data, 3).total)(jnp.stack([x, 2 * x]))
+    np.testing.assert_allclose(batched[0], reference.total, rtol=1e-12)
+    assert _cache.export_counts["written"] == 3
+    # A damaged file: a warning, the normal path, the same numbers.
+    _cache._exported_calls.clear()
+    for name in os.listdir(export_folder):
+        (export_folder / name).write_bytes(b"not an export")
+    with caplog.at_level(logging.WARNING, logger="jaxfil._cache"):
+        _same(_exported(x, data, 3), reference)
+    assert _cache.export_counts["fallback"] == 1 and "not used" in caplog.text
+
+
+def test_exported_jit_stores_nothing_with_the_cache_off_or_a_host_callback(export_folder,
+                                                                           monkeypatch):
+    x = jnp.linspace(0.1, 1.0, 5)
+    checked = _cache.exported_jit("test_checked", to_builtin=lambda y: y,
+                                  from_builtin=lambda y: y)(
+        lambda v: eqx.error_if(v, v > 10.0, "too large") * 2.0)
+    np.testing.assert_allclose(checked(x), 2 * x)
+    assert _cache.export_counts["fallback"] == 1 and not export_folder.exists()
+    with pytest.raises(Exception, match="too large"):  # the check still works on that path
+        checked(x + 20.0)
+    monkeypatch.setitem(_cache._export_state, "folder", None)
+    data = _Data(values=jnp.arange(1.0, 6.0), scale=2.0)
+    _same(_exported(x, data, 3), eqx.filter_jit(_fn)(x, data, 3))
+    assert not export_folder.exists() and "written" not in _cache.export_counts
