@@ -5,7 +5,9 @@
 timing: the second process loads the export (none written, no new cache entry, no compilation
 missed), gives the first's numbers, and the normal ``eqx.filter_jit`` path is taken, with the
 same numbers, wherever the export cannot be used (a traced call, the cache off, a changed shape,
-a damaged file, a program with a host callback).
+a damaged file, a program with a host callback). The default suite runs the two processes on a
+small exported program (a joint fit's first process alone costs over a minute on 2 cores); the
+joint fit itself, in two processes and against the cache-off path, is under ``-m slow``.
 """
 
 import json
@@ -58,12 +60,46 @@ print(json.dumps({
 """
 
 
-def _fit_in_new_process(folder, n_points=7, **env_update):
+# A small exported program (a straight rod's flow at argv[2] points and its drag) with the
+# cache in argv[1]; prints its values, the export counts and JAX's cache events.
+SMALL = r"""
+import json, sys
+import jax, jax.numpy as jnp, numpy as np
+import jaxfil
+from jaxfil import _cache
+
+events = []
+jax.monitoring.register_event_listener(lambda event, **kw: events.append(event))
+folder = jaxfil.enable_compilation_cache(sys.argv[1])
+
+
+def flow(points, height):
+    with jaxfil._checks.host_checked():
+        u = jaxfil.rod_velocity(points, height, 2 * jnp.pi * 3.0, 2.13e-6, 72.4e-6)
+        return {"u": u, "drag": jaxfil.drag_coefficients(72.4e-6, 2.13e-6, height, 1e-3)[1]}
+
+
+exported = _cache.exported_jit("test_flow", to_builtin=lambda d: d, from_builtin=lambda d: d)(flow)
+n = int(sys.argv[2])
+points = jnp.stack([jnp.linspace(-60e-6, 60e-6, n), jnp.full(n, 20e-6), jnp.full(n, 8e-6)], -1)
+out = exported(points, jnp.asarray(8e-6))
+print(json.dumps({"drag": float(out["drag"]), "u": np.asarray(out["u"]).ravel().tolist(),
+                  "counts": dict(_cache.export_counts),
+                  "hits": events.count("/jax/compilation_cache/cache_hits"),
+                  "misses": events.count("/jax/compilation_cache/cache_misses")}))
+"""
+
+
+def _in_new_process(script, folder, size, **env_update):
     env = {k: v for k, v in os.environ.items() if k not in ("JAXFIL_NO_CACHE", "JAXFIL_CACHE_DIR")}
     env.update(env_update)
-    proc = subprocess.run([sys.executable, "-c", SCRIPT, str(folder), str(n_points)],
+    proc = subprocess.run([sys.executable, "-c", script, str(folder), str(size)],
                           capture_output=True, text=True, env=env, timeout=1200, check=True)
     return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def _fit_in_new_process(folder, n_points=7, **env_update):
+    return _in_new_process(SCRIPT, folder, n_points, **env_update)
 
 
 def _entries(folder):
@@ -76,6 +112,25 @@ def _exports(folder):
     return [f for f in _entries(folder) if f.endswith(".jaxexport")]
 
 
+def test_a_second_process_loads_an_exported_program(tmp_path):
+    folder = tmp_path / "cache"
+    first = _in_new_process(SMALL, folder, 5)
+    after_first = _entries(folder)
+    second = _in_new_process(SMALL, folder, 5)
+    assert first["counts"] == {"written": 1} and len(_exports(folder)) == 1
+    assert second["counts"] == {"loaded": 1}
+    assert _entries(folder) == after_first  # nothing new traced, compiled or stored
+    assert second["misses"] == 0 and second["hits"] > 0
+    np.testing.assert_allclose(second["u"], first["u"], rtol=1e-12, atol=0)
+    assert second["drag"] == pytest.approx(first["drag"], rel=1e-12)
+    # The normal path (no cache, no export) gives the same numbers.
+    reference = _in_new_process(SMALL, tmp_path / "unused", 5, JAXFIL_NO_CACHE="1",
+                                XDG_CACHE_HOME=str(tmp_path / "xdg"))
+    assert reference["counts"] == {} and not (tmp_path / "unused").exists()
+    np.testing.assert_allclose(second["u"], reference["u"], rtol=1e-10, atol=0)
+    assert second["drag"] == pytest.approx(reference["drag"], rel=1e-10)
+
+
 @pytest.fixture(scope="module")
 def two_processes(tmp_path_factory):
     folder = tmp_path_factory.mktemp("cache")
@@ -85,6 +140,7 @@ def two_processes(tmp_path_factory):
     return folder, first, after_first, second
 
 
+@pytest.mark.slow
 def test_a_second_process_loads_the_exported_fit(two_processes):
     folder, first, after_first, second = two_processes
     assert first["counts"] == {"written": 1}
