@@ -27,7 +27,7 @@ import equinox as eqx
 import jax
 from jax.experimental.compilation_cache import compilation_cache as _jax_cache
 
-from ._checks import is_traced
+from ._checks import is_traced, traced_checks_skipped
 
 _log = logging.getLogger(__name__)
 
@@ -117,15 +117,28 @@ def _source_hash() -> str:
     return digest.hexdigest()
 
 
+@functools.lru_cache(maxsize=1)
+def _library_versions() -> str:
+    """The versions of the libraries whose code a fit's trace holds."""
+    from importlib import metadata
+
+    def version(name):
+        try:
+            return metadata.version(name)
+        except metadata.PackageNotFoundError:
+            return "none"
+
+    return " ".join(f"{name}={version(name)}" for name in (
+        "jax", "jaxlib", "equinox", "optimistix", "lineax", "diffrax", "jaxtyping"))
+
+
 def _export_key(name, dynamic_treedef, static, specs):
     """The file name of an export, or None when the static part has no stable text (an object's
     address in its repr would give a new key in every process)."""
-    import jaxlib
-
     static_leaves, static_treedef = jax.tree_util.tree_flatten(static)
     text = "\n".join([
-        name, jax.__version__, jaxlib.__version__, jax.default_backend(),
-        str(jax.devices()[0].device_kind), str(jax.config.jax_enable_x64), _source_hash(),
+        name, _library_versions(), jax.default_backend(), str(jax.devices()[0].device_kind),
+        str(jax.config.jax_enable_x64), str(traced_checks_skipped()), _source_hash(),
         str(dynamic_treedef), str(static_treedef), repr(static_leaves),
         repr([(s.shape, str(s.dtype), s.weak_type) for s in specs])])
     if " at 0x" in text:
