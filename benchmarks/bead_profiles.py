@@ -80,7 +80,11 @@ def _bead_profile(kind, rho):
 
 
 def render_beads(kind, centres, shape=SHAPE):
-    """Image in [0, 1] of the beads (overlaps take the maximum), pixel-integrated, PSF-blurred."""
+    """Image in [0, 1] of the beads (overlaps take the maximum), PSF-blurred, pixel-integrated.
+
+    The PSF (a Gaussian) acts on the 4 x 4 supersampled image, before the pixels integrate it:
+    a filter of sigma 0.5 px on the pixels themselves would be a 3-tap kernel, not a Gaussian.
+    """
     h, w = shape
     sub = (np.arange(w * SUPER) + 0.5) / SUPER - 0.5, (np.arange(h * SUPER) + 0.5) / SUPER - 0.5
     xs, ys = np.meshgrid(*sub)
@@ -89,12 +93,11 @@ def render_beads(kind, centres, shape=SHAPE):
         near = ((np.abs(xs[0] - x) < 3 * RADIUS)[None, :]
                 & (np.abs(ys[:, 0] - y) < 3 * RADIUS)[:, None])
         out[near] = np.maximum(out[near], _bead_profile(kind, np.hypot(xs[near] - x, ys[near] - y)))
-    pixels = out.reshape(h, SUPER, w, SUPER).mean(axis=(1, 3))
-    if kind == "gauss":  # already smooth: its width is the blur
-        return pixels
-    blurred = ndimage.gaussian_filter(pixels, 0.5 if kind == "disk" else PSF_SIGMA,
+    if kind != "gauss":  # a Gaussian blob is already smooth: its width is the blur
+        out = ndimage.gaussian_filter(out, SUPER * (0.5 if kind == "disk" else PSF_SIGMA),
                                       mode="constant")
-    return blurred / blurred.max() if blurred.max() > 0 else blurred
+    pixels = out.reshape(h, SUPER, w, SUPER).mean(axis=(1, 3))
+    return pixels / pixels.max() if pixels.max() > 0 else pixels
 
 
 def true_mask(centres, shape=SHAPE):

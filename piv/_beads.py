@@ -1,34 +1,60 @@
-"""A bead chain's image model: uniform disks with a soft rim, fitted to the frame.
+"""A bead chain's image model: beads of a fitted profile family, blurred, fitted to the frame.
 
 Classifying a bead's rim pixels one by one against a threshold is a coin toss for every pixel
-whose centre lies within the noise's reach of the rim (under 2 % noise ~0.06 px on a dark chain):
-about 1-2 % of a bead's area, and a stuck tracer's tail on the rim moves it outwards. A model of
-the whole chain instead measures each bead's centre and the common radius from all of its rim
-pixels together: the image is fitted by a background plane plus, per bead, an amplitude times
-``0.5 erfc((|x - c| - r) / (sqrt 2 w))`` (uniform disk of radius ``r``, edge width ``w``;
-overlapping beads take the maximum, one object), with a Cauchy loss so that tracers, free or
-stuck, weigh like a few noise sigmas and not their square. The mask is then the pixels whose
-centres lie within ``r`` of a bead centre, and the centres give the chain's direction without the
-regression dilution of a pixel fit.
+whose centre lies within the noise's reach of the rim, and where the threshold falls on a bead
+depends on its profile: half the maximum is the rim of a sharp disk, but lies at 0.8 of the
+radius of a blurred sphere and 0.6 of a Gaussian blob's e^-2 radius. A model of the whole chain
+instead measures each bead's centre and the common radius from all of its pixels together: the
+image is fitted by a background plane plus, per bead, an amplitude times :func:`bead_profile`
+(the bead's own profile ``(1 - rho^2/R^2)_+^p``, from a shell's bright rim (p < 0) over a
+uniform disk (0) and a sphere's projected thickness (0.5) to a Gaussian blob (p -> inf), convolved
+in 2-D with a Gaussian blur; R, p and the blur common to the chain; overlapping beads take the
+maximum, one object), with a Cauchy loss so that tracers, free or stuck, weigh like a few noise
+sigmas and not their square. The mask is then the pixels whose centres lie within ``R`` of a bead
+centre (the physical edge, not where half-maximum falls), and the centres give the chain's
+direction without the regression dilution of a pixel fit.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import numpy as np
 from scipy import ndimage
 from scipy.optimize import least_squares
-from scipy.sparse import csr_matrix
 from scipy.spatial import cKDTree
-from scipy.special import erfc
+from scipy.special import i0e, roots_jacobi
 from skimage.feature import peak_local_max
-from skimage.morphology import disk
+from skimage.measure import label
+from skimage.morphology import disk, h_maxima
 
-__all__ = ["BeadChain", "fit_bead_chain", "beads_of_diameter"]
+__all__ = ["BeadChain", "bead_profile", "beads_of_diameter", "fit_bead_chain",
+           "half_maximum_radius"]
 
 _WINDOW = 3.0  # px beyond the segmented core that the fit sees (the rim's tail and background)
 _LOSS_SCALE = 2.5  # noise sigmas: residuals beyond this weigh less and less (Cauchy)
+_N_NODES = 128  # Gauss-Jacobi nodes of the profile's convolution integral
+_STEP = 0.05  # px: the profile is tabulated this finely and interpolated linearly
+_SHAPE_RANGE = (-0.6, 10.0)  # the fitted profile exponent p: a shell's rim to near-Gaussian
+_GAUSSIAN = 1e6  # the exponent that stands for the Gaussian limit
+_GAUSSIAN_FROM = 1e3  # exponents this large are taken as the limit, in closed form
+_RADIUS_RANGE = (0.25, 1.25)  # bead radius, in estimated (half-maximum) diameters
+_MIN_BLUR = 0.15  # px: the blur's floor (the pixel's own integration is modelled apart)
+_COMBINE = "max"
+_DEBUG = False
+_TRACER_AREA = 13  # px: a regional maximum at most this large beside the beads is a tracer
+_TRACER_SPOT = 2.0  # px about its maximum: the tracer's spot left out of the fit
+# the exponents of physical profiles: a thin shell's projection, a uniform disk, a sphere's
+# projected thickness, a Gaussian blob (the family's upper end)
+_PHYSICAL_SHAPES = (-0.5, 0.0, 0.5, _GAUSSIAN)
+_SHAPE_COST = 2.0  # a profile held to a physical exponent may cost this much more (chi^2 + 4)
+_SHAPE_COST_FRACTION = 0.005  # or this fraction of the cost, if more
+_SUB = 2
+# _SUB x _SUB Gauss-Legendre points of a pixel (offsets from its centre, px) and their weights
+_GL_X, _GL_W = np.polynomial.legendre.leggauss(_SUB)
+_SUB_OFFSETS = (np.tile(0.5 * _GL_X, _SUB), np.repeat(0.5 * _GL_X, _SUB))
+_SUB_WEIGHTS = np.outer(_GL_W, _GL_W).ravel() / 4.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -40,23 +66,32 @@ class BeadChain:
     centres : ndarray (n, 2)
         Bead centres (x, y), px, in the order found (not along the chain).
     radius : float
-        Common bead radius (half-maximum rim), px.
-    edge : float
-        Edge width (the erfc's sigma), px.
+        Common bead radius R, px (the bead's edge; see :func:`bead_profile`).
+    blur : float
+        Sigma of the Gaussian blur (PSF and pixel), px.
     amplitudes : ndarray (n,)
         Bead amplitude above the local background (polarity-signed), image units.
     mask : bool ndarray (H, W)
         Pixels whose centre lies within ``radius`` of a bead centre.
     rms : float
         Robust residual scatter on the beads, in noise sigmas (about 1 when the model holds).
+    shape : float
+        Profile exponent p (0 uniform disk, 0.5 sphere, large: Gaussian; NaN without a fit).
+    half_radius : float
+        Where the fitted profile falls to half its maximum, px (NaN without a fit).
+    at_bound : bool
+        Whether the fitted radius sits at a bound of the fit (then it is not measured).
     """
 
     centres: np.ndarray
     radius: float
-    edge: float
+    blur: float
     amplitudes: np.ndarray
     mask: np.ndarray
     rms: float
+    shape: float = float("nan")
+    half_radius: float = float("nan")
+    at_bound: bool = False
 
 
 def _initial_centres(signal, core, d):
@@ -94,10 +129,64 @@ def _initial_centres(signal, core, d):
     return np.array(centres).reshape(-1, 2)
 
 
-def _profile(dist, radius, edge):
-    """A bead's profile at distance ``dist`` from its centre, its slope -d/d(dist), and u."""
-    u = (dist - radius) / edge
-    return 0.5 * erfc(u / np.sqrt(2.0)), np.exp(-0.5 * u**2) / (np.sqrt(2.0 * np.pi) * edge), u
+@functools.lru_cache(maxsize=64)
+def _nodes(shape):
+    """Gauss-Jacobi nodes v in [0, 1] and weights for the weight (1 - v)^shape."""
+    x, w = roots_jacobi(_N_NODES, shape, 0.0)
+    return 0.5 * (x + 1.0), w * 0.5 ** (shape + 1.0)
+
+
+def _support(radius, shape):
+    """Where the unblurred profile ends, px: ``radius``, beyond it for shape > 2, 3 R for the
+    Gaussian (e^-18)."""
+    if shape >= _GAUSSIAN_FROM:
+        return 3.0 * radius
+    return radius * np.sqrt(max(1.0, 0.5 * shape))
+
+
+def bead_profile(rho, radius, shape, blur):
+    """Image of one bead at distance ``rho`` px from its centre, 1 at the centre.
+
+    The bead's own profile ``(1 - rho^2 / (k R^2))_+^p`` (``R`` = ``radius`` px, ``p`` =
+    ``shape``, ``k = max(1, p / 2)``) convolved in 2-D with a Gaussian of sigma ``blur`` px (the
+    PSF and the pixel together). p = 0 is a uniform disk, 0.5 a sphere's projected thickness,
+    p < 0 a bead brighter at its rim (a shell, a defocused bead), and p > 2 tends to the
+    Gaussian ``exp(-2 rho^2 / R^2)``, taken exactly for ``shape >= 1e3``. ``R`` is the edge of the bead for p <= 2 and the radius
+    where the profile falls to ``(1 - 2/p)^p`` (-> e^-2) beyond: the physical radius for beads
+    with a rim, and the e^-2 radius of a Gaussian blob.
+    The convolution is the Hankel-type integral ``int f(r) exp(-(rho^2 + r^2) / 2s^2)
+    I0(rho r / s^2) r dr / s^2``, by Gauss-Jacobi quadrature in ``v = r^2 / support^2`` (the
+    weight ``(1 - v)^p`` exact, the kernel smooth in v).
+    """
+    rho = np.asarray(rho, dtype=float)
+    if shape >= _GAUSSIAN_FROM:  # the limit, in closed form: a Gaussian blurred is a Gaussian
+        return np.exp(-0.5 * rho**2 / (0.25 * radius**2 + blur**2))
+    support = _support(radius, shape)
+    v, w = _nodes(float(shape))
+    r = support * np.sqrt(v)
+    s2 = blur * blur
+
+    def integral(at):
+        at = at.reshape(-1, 1)
+        kernel = i0e(at * r / s2) * np.exp(-((at - r) ** 2) / (2.0 * s2))
+        return kernel @ w
+
+    flat = rho.ravel()
+    out = np.zeros(flat.shape)
+    live = flat < support + 8.0 * blur  # beyond: below 1e-14
+    out[live] = integral(flat[live])
+    return (out / integral(np.zeros(1))[0]).reshape(rho.shape)
+
+
+def half_maximum_radius(radius, shape, blur):
+    """Where :func:`bead_profile` falls to one half, px (the rim a threshold at half would see)."""
+    grid = np.arange(0.0, _support(radius, shape) + 4.0 * blur, 0.01)
+    prof = bead_profile(grid, radius, shape, blur)
+    below = np.flatnonzero(prof < 0.5)
+    if len(below) == 0:
+        return float(grid[-1])
+    j = below[0]
+    return float(grid[j - 1] + 0.01 * (prof[j - 1] - 0.5) / (prof[j - 1] - prof[j]))
 
 
 def fit_bead_chain(img, sign, core, d, noise) -> BeadChain | None:
@@ -149,13 +238,22 @@ def _fit(img, sign, core, d, noise, centres=None):
     saturated = float(img.max()) if (img == img.max()).sum() >= 3 else np.inf
     # saturated pixels well inside the beads say nothing (the model is censored there too)
     depth = ndimage.distance_transform_edt(np.pad(core, 1))[1:-1, 1:-1]
-    rows, cols = np.nonzero(window & ~((img >= saturated) & (depth > 1.5)))
+    # Tracers beside the beads are out (their spots: 2 px about bright regional maxima of at
+    # most 13 px outside the core): the robust loss downweights their peaks but not their tails,
+    # which lifted the background under the beads' own tails (a Gaussian blob's R 0.05 px small)
+    lift = 5.0 * max(noise, 1e-3 * float(np.ptp(img)))
+    peaks = label(h_maxima(img, lift), connectivity=2)
+    area = np.bincount(peaks.ravel())
+    area[0] = _TRACER_AREA + 1
+    tracers = (area <= _TRACER_AREA)[peaks] & ~core
+    spots = ndimage.distance_transform_edt(~tracers) <= _TRACER_SPOT if tracers.any() else tracers
+    rows, cols = np.nonzero(window & ~((img >= saturated) & (depth > 1.5)) & ~(spots & ~core))
     values = img[rows, cols]
     signal = sign * (img - background)
     if centres is None:
         centres = _initial_centres(signal, core, d)
     n = len(centres)
-    if n < 2:
+    if n < 1:
         return None
     top = np.array([signal[int(round(y)), int(round(x))] for x, y in centres])
     amp0 = np.full(n, max(float(np.median(top)), 1e-6))
@@ -164,73 +262,164 @@ def _fit(img, sign, core, d, noise, centres=None):
     xn, yn = (cols - x0c) / scale, (rows - y0c) / scale
     # a noise-free image: the Cauchy loss needs a scale (1 % of the beads' amplitude)
     sigma = max(noise, 0.01 * amp0[0])
+    n_pix = len(cols)
 
     def unpack(p):
-        return p[:3], p[3], p[4], p[5:].reshape(n, 3)
+        return p[:3], p[3], p[4], p[5], p[6:].reshape(n, 3)
 
-    # The beads that may own a pixel (the largest value there): a bead moves less than
-    # ``reach`` (below), so its three nearest starting centres are enough.
+    # The beads that may light a pixel: a bead moves less than ``reach`` (below), so its three
+    # nearest starting centres are enough.
     near = cKDTree(centres).query(np.column_stack([cols, rows]), k=min(3, n))[1].reshape(
-        len(cols), -1).T
+        n_pix, -1).T
     last = {}
+
+    def tables(radius, theta, blur, dist_max):
+        grid = np.arange(0.0, dist_max + 2.0 * _STEP, _STEP)
+        return grid, bead_profile(grid, radius, np.expm1(theta), blur)
+
+    # The camera integrates over each pixel: the model is averaged over 3 x 3 Gauss-Legendre
+    # points of the pixel (a bead's rim blurred by 0.5 px is not a Gaussian of the pixel's
+    # variance added: that left the radius 0.06 px large on a blurred disk)
+    sub_x = cols[None, :, None] + _SUB_OFFSETS[0][None, None, :]
+    sub_y = rows[None, :, None] + _SUB_OFFSETS[1][None, None, :]
 
     def model(p):
         if last.get("p") is not None and np.array_equal(last["p"], p):
             return last["out"]
-        plane, radius, edge, beads = unpack(p)
-        dist = np.hypot(cols[None] - beads[near, 0], rows[None] - beads[near, 1])
-        prof, slope, u = _profile(dist, radius, edge)
-        vals = beads[near, 2] * prof
-        which = np.argmax(vals, axis=0)
-        pick = (which, np.arange(len(cols)))
-        owner = near[pick]
+        plane, radius, theta, blur, beads = unpack(p)
+        dx = sub_x - beads[near, 0][..., None]
+        dy = sub_y - beads[near, 1][..., None]
+        dist = np.hypot(dx, dy)  # (beads near, pixels, sub-points)
+        grid, tab = tables(radius, theta, blur, dist.max())
+        # linear interpolation on the uniform grid (np.interp's search is most of the time)
+        pos = dist / _STEP
+        at = np.minimum(pos.astype(int), len(grid) - 2)
+        frac = pos - at
+        lookup = lambda t: t[at] + frac * (t[at + 1] - t[at])  # noqa: E731
+        prof = lookup(tab)
+        vals = beads[near, 2] * (prof @ _SUB_WEIGHTS)
+        if _COMBINE == "max":
+            share = np.zeros(vals.shape)
+            share[np.argmax(vals, axis=0), np.arange(n_pix)] = 1.0
+        else:
+            share = np.ones(vals.shape)
         base = plane[0] + plane[1] * xn + plane[2] * yn
-        out = base + sign * vals[pick]
-        last["p"], last["out"] = p.copy(), (out, owner, dist[pick], prof[pick], slope[pick],
-                                            u[pick], beads[owner])
+        out = base + sign * (share * vals).sum(axis=0)
+        last["p"], last["out"] = p.copy(), (out, dist, dx, dy, grid, tab, prof, share, beads,
+                                            lookup)
         return last["out"]
 
+    def raw(p):
+        return (np.minimum(model(p)[0], saturated) - values) / sigma
+
+    def robust(res):
+        """Residuals whose squares are the Cauchy loss (scale ``_LOSS_SCALE``), and d/d(res)."""
+        z = (res / _LOSS_SCALE) ** 2
+        out = np.sign(res) * _LOSS_SCALE * np.sqrt(np.log1p(z))
+        small = np.abs(res) < 1e-6
+        return out, np.where(small, 1.0, res / (1.0 + z) / np.where(small, 1.0, out))
+
     def residuals(p):
-        out = model(p)[0]
-        return (np.minimum(out, saturated) - values) / sigma
+        res = robust(raw(p))[0]
+        return res
 
     def jacobian(p):
-        out, owner, dist, prof, slope, u, bead = model(p)
+        out, dist, dx, dy, grid, tab, prof, share, beads, lookup = model(p)
+        plane, radius, theta, blur, _ = unpack(p)
+        ds, dt = 1e-4 * max(blur, 0.1), 1e-4
+        d_rho = lookup(np.gradient(tab, _STEP))
+        d_blur = (lookup(bead_profile(grid, radius, np.expm1(theta), blur + ds)) - prof) / ds
+        # a held exponent needs no derivative (least_squares keeps it at its bound)
+        d_theta = (0.0 * prof if held["theta"] else
+                   (lookup(bead_profile(grid, radius, np.expm1(theta + dt), blur)) - prof) / dt)
+        # the profile is a function of rho / R and s / R only
+        d_radius = -(dist * d_rho + blur * d_blur) / radius
         live = (out < saturated) / sigma
-        amp = sign * bead[:, 2] * live
-        safe = np.maximum(dist, 1e-9)
-        # each row: the plane, radius, edge and its owner's centre and amplitude (sparse)
-        entries = [live, live * xn, live * yn, amp * slope, amp * slope * u,
-                   amp * slope * (cols - bead[:, 0]) / safe,
-                   amp * slope * (rows - bead[:, 1]) / safe, sign * prof * live]
-        first = 5 + 3 * owner
-        columns = [np.zeros_like(owner), np.ones_like(owner), np.full_like(owner, 2),
-                   np.full_like(owner, 3), np.full_like(owner, 4), first, first + 1, first + 2]
-        return csr_matrix((np.concatenate(entries), (np.tile(np.arange(len(cols)), 8),
-                                                     np.concatenate(columns))),
-                          shape=(len(cols), len(p))).toarray()
+        amp = sign * beads[near, 2] * share * live
+        slope = d_rho / np.maximum(dist, 1e-9)
+        jac = np.zeros((n_pix, len(p)))
+        jac[:n_pix, 0], jac[:n_pix, 1], jac[:n_pix, 2] = live, live * xn, live * yn
+        jac[:n_pix, 3] = (amp * (d_radius @ _SUB_WEIGHTS)).sum(axis=0)
+        jac[:n_pix, 4] = (amp * (d_theta @ _SUB_WEIGHTS)).sum(axis=0)
+        jac[:n_pix, 5] = (amp * (d_blur @ _SUB_WEIGHTS)).sum(axis=0)
+        pix = np.broadcast_to(np.arange(n_pix), near.shape)
+        first = 6 + 3 * near
+        # d/dx of |x - c| is -(x - c) / dist: moving the bead right moves its profile right
+        np.add.at(jac, (pix, first), -amp * ((slope * dx) @ _SUB_WEIGHTS))
+        np.add.at(jac, (pix, first + 1), -amp * ((slope * dy) @ _SUB_WEIGHTS))
+        np.add.at(jac, (pix, first + 2), sign * share * (prof @ _SUB_WEIGHTS) * live)
+        return jac * robust(raw(p))[1][:, None]
 
-    p0 = np.concatenate([[background, 0.0, 0.0, 0.5 * d, 0.5],
+    p0 = np.concatenate([[background, 0.0, 0.0, 0.5 * d, 0.0, 0.5],
                          np.column_stack([centres, amp0]).ravel()])
     # each bead stays within a third of a diameter of where it was found: a trust-region step
     # can otherwise carry a bead off onto a tracer, which the robust loss makes cheap
     reach = 0.35 * d
-    lower = np.concatenate([[-np.inf] * 3, [0.25 * d, 0.1], np.column_stack(
-        [centres - reach, np.zeros(n)]).ravel()])
-    upper = np.concatenate([[np.inf] * 3, [0.75 * d, 0.25 * d], np.column_stack(
-        [centres + reach, np.full(n, np.inf)]).ravel()])
-    p0 = np.clip(p0, lower + 1e-9, upper - 1e-9)
+    lower = np.concatenate([[-np.inf] * 3, [_RADIUS_RANGE[0] * d, np.log1p(_SHAPE_RANGE[0]),
+                                            _MIN_BLUR],
+                            np.column_stack([centres - reach, np.zeros(n)]).ravel()])
+    upper = np.concatenate([[np.inf] * 3, [_RADIUS_RANGE[1] * d, np.log1p(_SHAPE_RANGE[1]),
+                                           max(2.0, 0.5 * d)],
+                            np.column_stack([centres + reach, np.full(n, np.inf)]).ravel()])
+
+    held = {"theta": False}
+
+    def solve(start, shape=None, max_nfev=200):
+        """least_squares from ``start``; with ``shape``, the exponent held there."""
+        lo, hi = lower.copy(), upper.copy()
+        start = start.copy()
+        held["theta"] = shape is not None
+        if shape is not None:  # held: a box of 2e-7 about it
+            if shape >= _GAUSSIAN_FROM:
+                # a Gaussian blob under a Gaussian blur is a wider Gaussian blob: no blur, and
+                # R is the e^-2 radius of what is seen (the pixel's integration apart); it
+                # starts where its half-maximum radius (0.589 R) is the fit's
+                start[3] = (half_maximum_radius(start[3], np.expm1(start[4]), start[5])
+                            / np.sqrt(0.5 * np.log(2.0)))
+                lo[5], hi[5] = -1e-7, 1e-7
+                start[5] = 0.0
+            lo[4], hi[4] = np.log1p(shape) - 1e-7, np.log1p(shape) + 1e-7
+            start[4] = np.log1p(shape)
+        start = np.clip(start, lo + 1e-9, hi - 1e-9)
+        return least_squares(residuals, start, jac=jacobian, bounds=(lo, hi), x_scale="jac",
+                             max_nfev=max_nfev, xtol=1e-6, ftol=1e-6)
+
     try:
-        fit = least_squares(residuals, p0, jac=jacobian, bounds=(lower, upper), loss="cauchy",
-                            f_scale=_LOSS_SCALE, x_scale="jac", max_nfev=200, xtol=1e-6,
-                            ftol=1e-6)
+        fit = solve(p0)
+        # The exponent, the radius and the blur trade against each other on a soft bead (a
+        # sphere under 2 % noise: p 0.34-0.70 and R 3.83-4.22 px over noise seeds for 0.5 and 4;
+        # a Gaussian blob is fitted as well by any p under a wide enough blur), while the
+        # half-maximum radius stays put. A physical profile (shell, disk, sphere, Gaussian blob)
+        # that fits as well (cost within _SHAPE_COST) is taken instead, the least blurred of
+        # them (with p held at 0.5: R 3.99-4.01 px on those seeds).
+        # the two nearest exponents of shell, disk and sphere, and the Gaussian blob where the
+        # fit leans that way (an exponent above 1 or a blur above a third of the radius)
+        theta, radius, blur = fit.x[4], fit.x[3], fit.x[5]
+        shapes = sorted(_PHYSICAL_SHAPES[:3], key=lambda s: abs(np.log1p(s) - theta))[:2]
+        if np.expm1(theta) > 1.0 or blur > 0.35 * radius:
+            shapes.append(_GAUSSIAN)
+        physical = [solve(fit.x, shape, max_nfev=30) for shape in shapes]
+        if _DEBUG:
+            print("   continuous p %.3f R %.3f s %.3f cost %.2f nfev %d" % (
+                np.expm1(fit.x[4]), fit.x[3], fit.x[5], fit.cost, fit.nfev))
+            for s_, h in zip(shapes, physical):
+                print("   held %.2f R %.3f s %.3f cost %.2f nfev %d" % (s_, h.x[3], h.x[5], h.cost,
+                                                                      h.nfev))
+        # the model is not exact (tracers, overlaps): a held profile may cost 0.5 % more
+        allowed = fit.cost + max(_SHAPE_COST, _SHAPE_COST_FRACTION * fit.cost)
+        good = [h for h in physical if h.cost <= allowed]
+        if good:
+            fit = min(good, key=lambda h: h.x[5])
     except (ValueError, np.linalg.LinAlgError):
         return None
-    _, radius, edge, beads = unpack(fit.x)
+    _, radius, theta, blur, beads = unpack(fit.x)
     on_core = core[rows, cols]
-    rms = float(1.4826 * np.median(np.abs(fit.fun[on_core])))
-    return BeadChain(beads[:, :2].copy(), float(radius), float(edge), beads[:, 2].copy(),
-                     _disks(core.shape, beads[:, :2], radius), rms)
+    rms = float(1.4826 * np.median(np.abs(raw(fit.x)[on_core])))
+    return BeadChain(beads[:, :2].copy(), float(radius), float(blur), beads[:, 2].copy(),
+                     _disks(core.shape, beads[:, :2], radius), rms, float(np.expm1(theta)),
+                     half_maximum_radius(radius, float(np.expm1(theta)), blur),
+                     bool(np.isclose(radius, lower[3], rtol=1e-3)
+                          or np.isclose(radius, upper[3], rtol=1e-3)))
 
 
 def _disks(shape, centres, radius):

@@ -22,12 +22,13 @@ import hashlib
 
 import numpy as np
 from scipy import ndimage
+from scipy.spatial import cKDTree
 from skimage.filters import gaussian, threshold_otsu
 from skimage.measure import label
 from skimage.morphology import dilation, disk, h_maxima, opening, reconstruction, white_tophat
 from skimage.restoration import inpaint_biharmonic
 
-from ._beads import BeadChain, beads_of_diameter, fit_bead_chain
+from ._beads import BeadChain, _disks, beads_of_diameter, fit_bead_chain
 
 __all__ = ["FilamentSegmentation", "filament_mask", "segment_filament"]
 
@@ -239,6 +240,35 @@ def _segment(img, polarity="auto", bead_diameter=None, threshold=None, min_size=
     return seg
 
 
+
+def _group(kept, gap):
+    """The largest group of the pieces ``kept`` closer than ``gap`` px, and the runner-up's area.
+
+    Pieces closer than the gap join one group: the pieces grown by half the gap are labelled.
+    """
+    groups = label(_grow(kept, max(1.0, gap / 2)), connectivity=2)
+    group_area = np.bincount(groups[kept], minlength=groups.max() + 1)
+    order = np.argsort(group_area)[::-1]
+    runner_up = int(group_area[order[1]]) if len(order) > 1 else 0
+    return kept & (groups == int(order[0])), runner_up
+
+
+def _rims(signal, level, core, d, small_radius):
+    """The rims from the signal itself (the opening rounds them off by the noise), within one
+    pixel of the tracer-free ``core``, at half-way between the filament's ``level`` and the local
+    background: the top-hat's reference is the noise's lower envelope, not its median."""
+    distance = ndimage.distance_transform_edt(~core)
+    ring = (distance > 2) & (distance <= max(2.0, np.ceil(d)))
+    offset = float(np.median(signal[ring])) if ring.any() else 0.0
+    # Beads a few px across: the opening's disk does not fit in a bead's plateau (radius less
+    # the soft rim), so its maximum is low and the rims would lie outside the beads; their
+    # interiors give the level (17 beads of 5.8 px: false pixels 9.4 -> 7.0 %). Not on a
+    # tube, whose peaked cross-section has no plateau (its mask would narrow).
+    if small_radius > 0.5 * d - _SOFT_EDGE and _has_sharp_rims(signal, core):
+        level = np.maximum(level, _plateau_level(signal, core, d))
+    return (signal - offset > 0.5 * (level - offset)) & ndimage.binary_dilation(core, disk(1))
+
+
 def _segment_uncached(img, polarity, bead_diameter, threshold, min_size, opening_radius,
                       max_gap, _inpainted=False, _prior=False):
     high = _high_pass(img) if polarity == "auto" or bead_diameter is None else None
@@ -283,29 +313,10 @@ def _segment_uncached(img, polarity, bead_diameter, threshold, min_size, opening
     # is narrower than the bead (a Gaussian bead's 0.59 d), so with gaps of half a diameter the
     # pieces lie ~0.9 d apart. Estimated diameters are of those pieces already.
     gap = (1.0 if _prior else 0.75) * d if max_gap is None else float(max_gap)
-    # pieces closer than the gap join one group: label the pieces grown by half the gap
-    groups = label(_grow(kept, max(1.0, gap / 2)), connectivity=2)
-    group_area = np.bincount(groups[kept], minlength=groups.max() + 1)
-    order = np.argsort(group_area)[::-1]
-    best = int(order[0])
-    core = kept & (groups == best)
+    core, runner_up = _group(kept, gap)
     beads = None
     if threshold is None:
-        # The rims from the signal itself (the opening rounds them off by the noise), within one
-        # pixel of the tracer-free core, at half-way between the filament's level and the local
-        # background: the top-hat's reference is the noise's lower envelope, not its median.
-        distance = ndimage.distance_transform_edt(~core)
-        ring = (distance > 2) & (distance <= max(2.0, np.ceil(d)))
-        offset = float(np.median(signal[ring])) if ring.any() else 0.0
-        # Beads a few px across: the opening's disk does not fit in a bead's plateau (radius less
-        # the soft rim), so its maximum is low and the rims would lie outside the beads; their
-        # interiors give the level (17 beads of 5.8 px: false pixels 9.4 -> 7.0 %). Not on a
-        # tube, whose peaked cross-section has no plateau (its mask would narrow).
-        beaded = _has_sharp_rims(signal, core)
-        if small_radius > 0.5 * d - _SOFT_EDGE and beaded:
-            level = np.maximum(level, _plateau_level(signal, core, d))
-        core = ((signal - offset > 0.5 * (level - offset))
-                & ndimage.binary_dilation(core, disk(1)))
+        core = _rims(signal, level, core, d, small_radius)
         if pol == "dark" and not _inpainted:
             # A bright tracer stuck on a dark bead's rim lifts the rim pixels under it above half
             # the level (its tail adds to the rim's slope: no opening takes it off): a notch in
@@ -319,10 +330,23 @@ def _segment_uncached(img, polarity, bead_diameter, threshold, min_size, opening
                 return _segment_uncached(inpaint_biharmonic(img, spots), pol, d, threshold,
                                          min_size, opening_radius, max_gap, _inpainted=True,
                                          _prior=_prior)
-        if beaded:
-            beads = _bead_model(img, sign, core, d)
-            if beads is not None:
-                core = beads.mask
+        beads, fitted = _bead_model(img, sign, core, d)
+        if fitted is not None and fitted.rms <= 2.0 and max_gap is None:
+            # Soft beads (a sphere, a Gaussian blob): their half-maximum pieces are smaller than
+            # the beads by the fitted profile's spread (R less its half-maximum radius) at each
+            # end, so the gaps between the pieces are wider by twice that; the pieces are grouped
+            # again at the beads' scale and the model refitted on the whole chain. The fit of
+            # one piece (a single bead, where the chain split) is enough to tell.
+            spread = max(0.0, fitted.radius - fitted.half_radius)
+            wider_gap = max(gap, (1.0 if _prior else 0.75) * 2.0 * fitted.radius) + 2.0 * spread
+            if wider_gap > gap + 0.5:
+                wider, wider_runner_up = _group(kept, wider_gap)
+                if wider.sum() > (kept & _grow(core, 1.0)).sum():
+                    core = _rims(signal, level, wider, d, small_radius)
+                    runner_up = wider_runner_up
+                    beads = _bead_model(img, sign, core, d)[0]
+        if beads is not None:
+            core = beads.mask
         if _prior:
             # the user's diameter: disks around the centres, whatever the rim's profile
             beads = beads_of_diameter(signal, core, d, beads)
@@ -333,7 +357,7 @@ def _segment_uncached(img, polarity, bead_diameter, threshold, min_size, opening
         raise ValueError(f"largest filament candidate has {area} px < min_size={min_size}: "
                          "no filament found")
     reason = ""
-    if len(order) > 1 and group_area[order[1]] >= 0.5 * area:
+    if runner_up >= 0.5 * area:
         reason = "two filament-sized objects in the image"
     elif core[0].any() or core[-1].any() or core[:, 0].any() or core[:, -1].any():
         reason = "the filament touches the image border (it may leave the image)"
@@ -349,19 +373,27 @@ def _segment_uncached(img, polarity, bead_diameter, threshold, min_size, opening
 
 
 def _bead_model(img, sign, core, d):
-    """The bead chain's fitted model (piv/_beads.py) where it holds, else None.
+    """The bead chain's fitted model (piv/_beads.py) where it holds, else None; and the fit.
 
     It holds where the residuals on the beads are noise (robust scatter within 2 noise sigmas;
-    0 where the beads saturate), the radius is not at a bound of its fit, and the disks cover
-    the thresholded core and stay near it (a piece of filament the model has no bead for, or a
-    bead fitted onto a tracer, would show there).
+    0 where the beads saturate), the radius is not at a bound of its fit, the beads do not
+    overlap (neighbours at least 1.7 radii apart: a tube is fitted by beads closer than that),
+    and the beads explain the thresholded core: 95 % of it within a px of their disks (a piece of
+    filament the model has no bead for would show), every centre on it (a bead fitted onto a
+    tracer). The threshold core is not compared with the disks themselves: where half the local
+    level falls on a bead depends on its profile.
     """
     fit = fit_bead_chain(img, sign, core, d, _noise_sigma(img))
-    if fit is None or not fit.rms <= 2.0 or not 0.26 * d < fit.radius < 0.74 * d:
-        return None
-    covered = (fit.mask & core).sum() / core.sum()
-    outside = (fit.mask & ~_grow(core, 1.5)).sum() / core.sum()
-    return fit if covered >= 0.9 and outside <= 0.02 else None
+    if fit is None or not fit.rms <= 2.0 or fit.at_bound or len(fit.centres) < 2:
+        return None, fit
+    spacing = cKDTree(fit.centres).query(fit.centres, k=2)[0][:, 1]
+    if not np.median(spacing) >= 1.7 * fit.radius:
+        return None, fit
+    # every part of the filament has a bead (within its radius and a px), every bead is on it
+    covered = (_disks(core.shape, fit.centres, fit.radius + 1.0) & core).sum() / core.sum()
+    cols, rows = np.round(fit.centres).astype(int).T
+    inside = _grow(core, 1.0)[np.clip(rows, 0, core.shape[0] - 1), np.clip(cols, 0, core.shape[1] - 1)]
+    return (fit if covered >= 0.95 and inside.all() else None), fit
 
 
 def _length_reason(length_px, n_beads, bead_diameter, length, length_tol):
