@@ -36,13 +36,15 @@ _WINDOW = 3.0  # px beyond the segmented core that the fit sees (the rim's tail 
 _LOSS_SCALE = 2.5  # noise sigmas: residuals beyond this weigh less and less (Cauchy)
 _N_NODES = 128  # Gauss-Jacobi nodes of the profile's convolution integral
 _STEP = 0.05  # px: the profile is tabulated this finely and interpolated linearly
-_SHAPE_RANGE = (-0.6, 10.0)  # the fitted profile exponent p: a shell's rim to near-Gaussian
+_SHAPE_RANGE = (-0.6, 10.0)  # the exponent's box (each fit holds it at a physical value)
 _GAUSSIAN = 1e6  # the exponent that stands for the Gaussian limit
 _GAUSSIAN_FROM = 1e3  # exponents this large are taken as the limit, in closed form
 _RADIUS_RANGE = (0.25, 1.25)  # bead radius, in estimated (half-maximum) diameters
 _MIN_BLUR = 0.15  # px: the blur's floor (the pixel's own integration is modelled apart)
-_COMBINE = "max"
-_DEBUG = False
+_COMBINE = "max"  # overlapping beads: the larger value (one object), not the sum
+_MAX_NFEV_MORE = 40  # least-squares evaluations for each profile after the first (it starts
+# from the first's beads; one that has not converged by then is not the better fit)
+_MAX_BEADS, _MAX_PIXELS = 40, 15000  # larger fits are not tried (chains of 11-17 beads)
 _TRACER_AREA = 13  # px: a regional maximum at most this large beside the beads is a tracer
 _TRACER_SPOT = 2.0  # px about its maximum: the tracer's spot left out of the fit
 # the exponents of physical profiles: a thin shell's projection, a uniform disk, a sphere's
@@ -50,7 +52,7 @@ _TRACER_SPOT = 2.0  # px about its maximum: the tracer's spot left out of the fi
 _PHYSICAL_SHAPES = (-0.5, 0.0, 0.5, _GAUSSIAN)
 _SHAPE_COST = 2.0  # a profile held to a physical exponent may cost this much more (chi^2 + 4)
 _SHAPE_COST_FRACTION = 0.005  # or this fraction of the cost, if more
-_SUB = 2
+_SUB = 1
 # _SUB x _SUB Gauss-Legendre points of a pixel (offsets from its centre, px) and their weights
 _GL_X, _GL_W = np.polynomial.legendre.leggauss(_SUB)
 _SUB_OFFSETS = (np.tile(0.5 * _GL_X, _SUB), np.repeat(0.5 * _GL_X, _SUB))
@@ -136,6 +138,12 @@ def _nodes(shape):
     return 0.5 * (x + 1.0), w * 0.5 ** (shape + 1.0)
 
 
+def _seen(blur):
+    """The blur the pixel centres see: with one sample per pixel, the pixel's own integration
+    is taken as a Gaussian of its variance, 1/12 px^2."""
+    return np.sqrt(blur**2 + (1.0 / 12.0 if _SUB == 1 else 0.0))
+
+
 def _support(radius, shape):
     """Where the unblurred profile ends, px: ``radius``, beyond it for shape > 2, 3 R for the
     Gaussian (e^-18)."""
@@ -149,10 +157,10 @@ def bead_profile(rho, radius, shape, blur):
 
     The bead's own profile ``(1 - rho^2 / (k R^2))_+^p`` (``R`` = ``radius`` px, ``p`` =
     ``shape``, ``k = max(1, p / 2)``) convolved in 2-D with a Gaussian of sigma ``blur`` px (the
-    PSF and the pixel together). p = 0 is a uniform disk, 0.5 a sphere's projected thickness,
+    PSF, and the pixel's integration where the fit samples pixel centres). p = 0 is a uniform disk, 0.5 a sphere's projected thickness,
     p < 0 a bead brighter at its rim (a shell, a defocused bead), and p > 2 tends to the
-    Gaussian ``exp(-2 rho^2 / R^2)``, taken exactly for ``shape >= 1e3``. ``R`` is the edge of the bead for p <= 2 and the radius
-    where the profile falls to ``(1 - 2/p)^p`` (-> e^-2) beyond: the physical radius for beads
+    Gaussian ``exp(-2 rho^2 / R^2)``, taken exactly for ``shape >= 1e3``. ``R`` is the edge of
+    the bead for p <= 2 and the radius where the profile falls to ``(1 - 2/p)^p`` (-> e^-2) beyond: the physical radius for beads
     with a rim, and the e^-2 radius of a Gaussian blob.
     The convolution is the Hankel-type integral ``int f(r) exp(-(rho^2 + r^2) / 2s^2)
     I0(rho r / s^2) r dr / s^2``, by Gauss-Jacobi quadrature in ``v = r^2 / support^2`` (the
@@ -253,8 +261,8 @@ def _fit(img, sign, core, d, noise, centres=None):
     if centres is None:
         centres = _initial_centres(signal, core, d)
     n = len(centres)
-    if n < 1:
-        return None
+    if not 1 <= n <= _MAX_BEADS or len(values) > _MAX_PIXELS:
+        return None  # no filament (a frame of tracers), or not one the issue knows
     top = np.array([signal[int(round(y)), int(round(x))] for x, y in centres])
     amp0 = np.full(n, max(float(np.median(top)), 1e-6))
     x0c, y0c = cols.mean(), rows.mean()
@@ -275,7 +283,7 @@ def _fit(img, sign, core, d, noise, centres=None):
 
     def tables(radius, theta, blur, dist_max):
         grid = np.arange(0.0, dist_max + 2.0 * _STEP, _STEP)
-        return grid, bead_profile(grid, radius, np.expm1(theta), blur)
+        return grid, bead_profile(grid, radius, np.expm1(theta), _seen(blur))
 
     # The camera integrates over each pixel: the model is averaged over 3 x 3 Gauss-Legendre
     # points of the pixel (a bead's rim blurred by 0.5 px is not a Gaussian of the pixel's
@@ -328,12 +336,14 @@ def _fit(img, sign, core, d, noise, centres=None):
         plane, radius, theta, blur, _ = unpack(p)
         ds, dt = 1e-4 * max(blur, 0.1), 1e-4
         d_rho = lookup(np.gradient(tab, _STEP))
-        d_blur = (lookup(bead_profile(grid, radius, np.expm1(theta), blur + ds)) - prof) / ds
+        seen = _seen(blur)
+        d_seen = (lookup(bead_profile(grid, radius, np.expm1(theta), seen + ds)) - prof) / ds
+        d_blur = d_seen * blur / seen
         # a held exponent needs no derivative (least_squares keeps it at its bound)
         d_theta = (0.0 * prof if held["theta"] else
-                   (lookup(bead_profile(grid, radius, np.expm1(theta + dt), blur)) - prof) / dt)
+                   (lookup(bead_profile(grid, radius, np.expm1(theta + dt), seen)) - prof) / dt)
         # the profile is a function of rho / R and s / R only
-        d_radius = -(dist * d_rho + blur * d_blur) / radius
+        d_radius = -(dist * d_rho + seen * d_seen) / radius
         live = (out < saturated) / sigma
         amp = sign * beads[near, 2] * share * live
         slope = d_rho / np.maximum(dist, 1e-9)
@@ -364,7 +374,7 @@ def _fit(img, sign, core, d, noise, centres=None):
 
     held = {"theta": False}
 
-    def solve(start, shape=None, max_nfev=200):
+    def solve(start, shape=None, max_nfev=100):
         """least_squares from ``start``; with ``shape``, the exponent held there."""
         lo, hi = lower.copy(), upper.copy()
         start = start.copy()
@@ -374,7 +384,7 @@ def _fit(img, sign, core, d, noise, centres=None):
                 # a Gaussian blob under a Gaussian blur is a wider Gaussian blob: no blur, and
                 # R is the e^-2 radius of what is seen (the pixel's integration apart); it
                 # starts where its half-maximum radius (0.589 R) is the fit's
-                start[3] = (half_maximum_radius(start[3], np.expm1(start[4]), start[5])
+                start[3] = (half_maximum_radius(start[3], np.expm1(start[4]), _seen(start[5]))
                             / np.sqrt(0.5 * np.log(2.0)))
                 lo[5], hi[5] = -1e-7, 1e-7
                 start[5] = 0.0
@@ -385,31 +395,25 @@ def _fit(img, sign, core, d, noise, centres=None):
                              max_nfev=max_nfev, xtol=1e-6, ftol=1e-6)
 
     try:
-        fit = solve(p0)
-        # The exponent, the radius and the blur trade against each other on a soft bead (a
-        # sphere under 2 % noise: p 0.34-0.70 and R 3.83-4.22 px over noise seeds for 0.5 and 4;
-        # a Gaussian blob is fitted as well by any p under a wide enough blur), while the
-        # half-maximum radius stays put. A physical profile (shell, disk, sphere, Gaussian blob)
-        # that fits as well (cost within _SHAPE_COST) is taken instead, the least blurred of
-        # them (with p held at 0.5: R 3.99-4.01 px on those seeds).
-        # the two nearest exponents of shell, disk and sphere, and the Gaussian blob where the
-        # fit leans that way (an exponent above 1 or a blur above a third of the radius)
-        theta, radius, blur = fit.x[4], fit.x[3], fit.x[5]
-        shapes = sorted(_PHYSICAL_SHAPES[:3], key=lambda s: abs(np.log1p(s) - theta))[:2]
-        if np.expm1(theta) > 1.0 or blur > 0.35 * radius:
-            shapes.append(_GAUSSIAN)
-        physical = [solve(fit.x, shape, max_nfev=30) for shape in shapes]
-        if _DEBUG:
-            print("   continuous p %.3f R %.3f s %.3f cost %.2f nfev %d" % (
-                np.expm1(fit.x[4]), fit.x[3], fit.x[5], fit.cost, fit.nfev))
-            for s_, h in zip(shapes, physical):
-                print("   held %.2f R %.3f s %.3f cost %.2f nfev %d" % (s_, h.x[3], h.x[5], h.cost,
-                                                                      h.nfev))
-        # the model is not exact (tracers, overlaps): a held profile may cost 0.5 % more
+        # The exponent, the radius and the blur trade against each other on a soft bead: fitted
+        # freely, a sphere's exponent came out 0.34-0.70 and its R 3.83-4.22 px over noise seeds
+        # (for 0.5 and 4; 2 % noise) while the half-maximum radius stayed put, and a Gaussian
+        # blob is fitted as well by any exponent under a wide enough blur. The exponent is
+        # therefore chosen among physical profiles (with p held at 0.5 those seeds gave R
+        # 3.99-4.01 px): a disk first, then a sphere; a shell where the disk fits better, a
+        # Gaussian blob where the sphere does. The best fit wins; the blob also where it fits
+        # about as well (a blob under a blur is a sphere or a disk under a wider one).
+        fits = {0.0: solve(p0, 0.0)}
+        fits[0.5] = solve(fits[0.0].x, 0.5, max_nfev=_MAX_NFEV_MORE)
+        softer = fits[0.5].cost < fits[0.0].cost
+        fits[_GAUSSIAN if softer else -0.5] = solve(fits[0.5 if softer else 0.0].x,
+                                                    _GAUSSIAN if softer else -0.5,
+                                                    max_nfev=_MAX_NFEV_MORE)
+        fit = min(fits.values(), key=lambda h: h.cost)
+        # the model is not exact (tracers, overlaps): the blob may cost 0.5 % more
         allowed = fit.cost + max(_SHAPE_COST, _SHAPE_COST_FRACTION * fit.cost)
-        good = [h for h in physical if h.cost <= allowed]
-        if good:
-            fit = min(good, key=lambda h: h.x[5])
+        if _GAUSSIAN in fits and fits[_GAUSSIAN].cost <= allowed:
+            fit = fits[_GAUSSIAN]
     except (ValueError, np.linalg.LinAlgError):
         return None
     _, radius, theta, blur, beads = unpack(fit.x)
@@ -417,7 +421,7 @@ def _fit(img, sign, core, d, noise, centres=None):
     rms = float(1.4826 * np.median(np.abs(raw(fit.x)[on_core])))
     return BeadChain(beads[:, :2].copy(), float(radius), float(blur), beads[:, 2].copy(),
                      _disks(core.shape, beads[:, :2], radius), rms, float(np.expm1(theta)),
-                     half_maximum_radius(radius, float(np.expm1(theta)), blur),
+                     half_maximum_radius(radius, float(np.expm1(theta)), _seen(blur)),
                      bool(np.isclose(radius, lower[3], rtol=1e-3)
                           or np.isclose(radius, upper[3], rtol=1e-3)))
 

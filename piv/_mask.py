@@ -392,7 +392,8 @@ def _bead_model(img, sign, core, d):
     # every part of the filament has a bead (within its radius and a px), every bead is on it
     covered = (_disks(core.shape, fit.centres, fit.radius + 1.0) & core).sum() / core.sum()
     cols, rows = np.round(fit.centres).astype(int).T
-    inside = _grow(core, 1.0)[np.clip(rows, 0, core.shape[0] - 1), np.clip(cols, 0, core.shape[1] - 1)]
+    inside = _grow(core, 1.0)[np.clip(rows, 0, core.shape[0] - 1),
+                              np.clip(cols, 0, core.shape[1] - 1)]
     return (fit if covered >= 0.95 and inside.all() else None), fit
 
 

@@ -1,0 +1,144 @@
+"""Bead chains whose beads have no sharp rim, segmented without any prior.
+
+The beads are drawn here, not by piv/_synthetic.py (whose erfc-rimmed disks are one profile of
+the model's family): a sphere's projected thickness under a Gaussian PSF of 1 px, and Gaussian
+blobs whose e^-2 radius is the bead radius (no rim at all), both on a 6 x 6 supersampled grid
+(PSF applied there, then integrated over the pixels), on an S-shaped centre line with gaps of half
+a bead diameter, among tracers of a third of the beads' brightness, under 2 % noise. The truth is
+the pixels whose centres lie within the bead radius of a bead centre, and the chain's mid-part
+direction.
+"""
+
+import numpy as np
+import pytest
+from scipy import ndimage
+
+import piv
+from piv._beads import bead_profile, half_maximum_radius
+
+RADIUS, N_BEADS, GAP = 4.0, 10, 4.0  # px: gaps of half a diameter
+SHAPE = (130, 150)
+SUPER = 6
+
+
+def _bead_centres(angle_deg):
+    """Centres of the beads spaced 2 R + GAP in arc length along an S, rotated by the angle."""
+    length = N_BEADS * 2 * RADIUS + (N_BEADS - 1) * GAP
+    s = np.linspace(-1.0, 1.0, 4001)
+    line = np.column_stack([s * length / 2, 0.1 * length * s**3])
+    arc = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(line, axis=0).T))])
+    at = (arc[-1] - (N_BEADS - 1) * (2 * RADIUS + GAP)) / 2 + np.arange(N_BEADS) * (2 * RADIUS
+                                                                                    + GAP)
+    pts = np.column_stack([np.interp(at, arc, line[:, 0]), np.interp(at, arc, line[:, 1])])
+    a = np.deg2rad(angle_deg)
+    rot = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+    return pts @ rot.T + [(SHAPE[1] - 1) / 2, (SHAPE[0] - 1) / 2]
+
+
+def _chain_image(kind, polarity, angle_deg, seed):
+    """Image of the chain and its bead centres."""
+    rng = np.random.default_rng(seed)
+    centres = _bead_centres(angle_deg)
+    ys, xs = np.mgrid[0:SHAPE[0] * SUPER, 0:SHAPE[1] * SUPER]
+    xs, ys = (xs + 0.5) / SUPER - 0.5, (ys + 0.5) / SUPER - 0.5
+    beads = np.zeros(xs.shape)
+    for x, y in centres:
+        rho2 = (xs - x) ** 2 + (ys - y) ** 2
+        if kind == "sphere":
+            beads = np.maximum(beads, np.sqrt(np.clip(1.0 - rho2 / RADIUS**2, 0.0, None)))
+        else:
+            beads = np.maximum(beads, np.exp(-2.0 * rho2 / RADIUS**2))
+    if kind == "sphere":
+        beads = ndimage.gaussian_filter(beads, 1.0 * SUPER)  # the PSF, before the pixels
+    beads = beads.reshape(SHAPE[0], SUPER, SHAPE[1], SUPER).mean(axis=(1, 3))
+    beads /= beads.max()
+    tracers = np.zeros(SHAPE)
+    n = rng.poisson(0.02 * SHAPE[0] * SHAPE[1])
+    tracers[rng.integers(0, SHAPE[0], n), rng.integers(0, SHAPE[1], n)] = 1.0
+    tracers = ndimage.gaussian_filter(tracers, 0.75)
+    tracers *= (0.8 / 3) / ndimage.gaussian_filter(np.pad([[1.0]], 3), 0.75).max()
+    if polarity == "bright":
+        img = 0.05 + np.maximum(0.8 * beads, tracers)
+    else:  # absorbs 70 % at the bead's centre and hides the tracers behind it
+        img = 0.6 * (1 - 0.7 * beads) + tracers * (1 - beads)
+    return img + 0.02 * rng.standard_normal(SHAPE), centres
+
+
+def _truth(centres):
+    rows, cols = np.indices(SHAPE)
+    inside = np.zeros(SHAPE, dtype=bool)
+    for x, y in centres:
+        inside |= (cols - x) ** 2 + (rows - y) ** 2 <= RADIUS**2
+    return inside
+
+
+def test_bead_profile_is_the_blurred_bead():
+    """The quadrature against a brute-force 2-D convolution (20 x 20 supersampled) and the
+    Gaussian's closed form; the half-maximum radius of a blurred disk lies s^2 / 2R inside."""
+    sup, half = 20, 12
+    g = (np.arange(2 * half * sup) + 0.5) / sup - half
+    xx, yy = np.meshgrid(g, g)
+    for shape, blur in [(0.0, 0.6), (0.5, 1.0), (-0.5, 1.0), (3.0, 0.6)]:
+        k = max(1.0, shape / 2)
+        u2 = (xx**2 + yy**2) / (k * RADIUS**2)
+        own = np.where(u2 < 1, np.clip(1 - u2, 1e-12, None) ** shape, 0.0)
+        brute = ndimage.gaussian_filter(own, blur * sup, mode="constant")[half * sup, half * sup:]
+        rho = g[half * sup:]
+        model = bead_profile(rho, RADIUS, shape, blur)
+        # the brute force's own pixels (0.05 px) blur the shell's singular rim a little
+        tol = 0.03 if shape < 0 else 0.005
+        assert np.abs(model - brute / brute[0]).max() < tol, (shape, blur)
+    rho = np.linspace(0, 10, 41)
+    np.testing.assert_allclose(bead_profile(rho, RADIUS, 1e6, 0.7),
+                               np.exp(-0.5 * rho**2 / (RADIUS**2 / 4 + 0.49)), atol=1e-12)
+    # a disk's half-maximum contour: inside the rim by ~ s^2 / 2R (0.031 px for s = 0.5)
+    assert half_maximum_radius(RADIUS, 0.0, 0.5) == pytest.approx(RADIUS - 0.25 / 8, abs=0.006)
+
+
+@pytest.fixture(scope="module", params=[("sphere", "bright"), ("gauss", "dark")],
+                ids=lambda p: "-".join(p))
+def soft_chain(request):
+    kind, polarity = request.param
+    img, centres = _chain_image(kind, polarity, angle_deg=23.0, seed=5)
+    return kind, img, centres
+
+
+def test_soft_beads_with_gaps_are_one_filament(soft_chain):
+    """Without the prior the gapped soft chain is one object (no split), its mask the disks of
+    the fitted physical radius: covered >= 98 %, false <= 5 %; the mid-part angle within 0.2 deg.
+    Before this model (benchmarks/bead_profiles.py) such chains split or kept 4-85 % of the
+    beads' pixels."""
+    kind, img, centres = soft_chain
+    seg = piv.segment_filament(img)
+    assert seg.ok, seg.reason
+    assert seg.beads is not None and len(seg.beads.centres) == N_BEADS
+    truth = _truth(centres)
+    covered = (seg.core & truth).sum() / truth.sum()
+    false = (seg.core & ~truth).sum() / truth.sum()
+    b = seg.beads
+    print(f"\n[{kind}] covered {covered:.3f}, false {false:.3f}, R {b.radius:.3f} px, "
+          f"p {b.shape:g}, blur {b.blur:.3f} px, half-maximum radius {b.half_radius:.2f} px")
+    assert covered >= 0.98 and false <= 0.05, (covered, false)
+    # the half-maximum contour is far inside the physical radius: a threshold could not do it
+    assert b.half_radius < RADIUS - 0.7
+    mask = piv.filament_mask(img, dilation_radius=0)
+    np.testing.assert_array_equal(mask, seg.core)
+    angle = piv.rotation_angles(img[None])[0]
+    err = (angle - 23.0 + 90.0) % 180.0 - 90.0
+    assert abs(err) <= 0.2, err
+
+
+def test_a_smooth_tube_is_not_taken_for_beads():
+    """A noisy tube (Gaussian cross-section, no modulation along it) among tracers: no bead
+    model (the beads would overlap, or the residuals exceed the noise); the threshold mask."""
+    rng = np.random.default_rng(2)
+    rows, cols = np.indices(SHAPE)
+    x0, y0, a = 75.0, 65.0, np.deg2rad(23.0)
+    along = (cols - x0) * np.cos(a) + (rows - y0) * np.sin(a)
+    across = -(cols - x0) * np.sin(a) + (rows - y0) * np.cos(a)
+    tube = np.exp(-2 * across**2 / RADIUS**2) * (np.abs(along) <= 50)
+    tracers = ndimage.gaussian_filter((rng.random(SHAPE) < 0.02).astype(float), 0.75) * 1.2
+    img = 0.05 + np.maximum(0.8 * tube, tracers) + 0.02 * rng.standard_normal(SHAPE)
+    seg = piv.segment_filament(img)
+    assert seg.beads is None
+    assert seg.ok and seg.core.sum() > 0.5 * (tube > 0.5).sum()
