@@ -1,8 +1,9 @@
 """Robustness of the bead-chain segmentation to bead profiles its model does not assume.
 
-piv/_beads.py fits uniform disks with an erfc rim, and piv/_synthetic.py draws beads with that
-same profile, so the tests cannot say how the model fares on real beads. Here the beads are drawn
-independently of both (supersampled 4 x 4 per pixel, then blurred by a Gaussian PSF):
+piv/_synthetic.py draws beads as uniform disks with an erfc rim (the bead model's first
+profile), so the tests cannot say how the model fares on real beads. Here the beads are drawn
+independently of both (supersampled 4 x 4 per pixel, blurred there by a Gaussian PSF, then
+integrated over the pixels):
 
 * ``sphere``: a sphere's projected thickness ``sqrt(r^2 - rho^2)`` (emission from, or absorption
   through, a sphere), PSF sigma 1 px;

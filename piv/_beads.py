@@ -42,7 +42,7 @@ _GAUSSIAN_FROM = 1e3  # exponents this large are taken as the limit, in closed f
 _RADIUS_RANGE = (0.25, 1.25)  # bead radius, in estimated (half-maximum) diameters
 _MIN_BLUR = 0.15  # px: the blur's floor (the pixel's own integration is modelled apart)
 _COMBINE = "max"  # overlapping beads: the larger value (one object), not the sum
-_MAX_NFEV_MORE = 40  # least-squares evaluations for each profile after the first (it starts
+_MAX_NFEV_MORE = 100  # least-squares evaluations for each profile after the first (it starts
 # from the first's beads; one that has not converged by then is not the better fit)
 _MAX_BEADS, _MAX_PIXELS = 40, 15000  # larger fits are not tried (chains of 11-17 beads)
 _TRACER_AREA = 13  # px: a regional maximum at most this large beside the beads is a tracer
@@ -52,6 +52,7 @@ _TRACER_SPOT = 2.0  # px about its maximum: the tracer's spot left out of the fi
 _PHYSICAL_SHAPES = (-0.5, 0.0, 0.5, _GAUSSIAN)
 _SHAPE_COST = 2.0  # a profile held to a physical exponent may cost this much more (chi^2 + 4)
 _SHAPE_COST_FRACTION = 0.005  # or this fraction of the cost, if more
+_BLOB_BLUR = 0.4  # a blur above this fraction of the radius: a Gaussian blob
 _SUB = 1
 # _SUB x _SUB Gauss-Legendre points of a pixel (offsets from its centre, px) and their weights
 _GL_X, _GL_W = np.polynomial.legendre.leggauss(_SUB)
@@ -157,11 +158,13 @@ def bead_profile(rho, radius, shape, blur):
 
     The bead's own profile ``(1 - rho^2 / (k R^2))_+^p`` (``R`` = ``radius`` px, ``p`` =
     ``shape``, ``k = max(1, p / 2)``) convolved in 2-D with a Gaussian of sigma ``blur`` px (the
-    PSF, and the pixel's integration where the fit samples pixel centres). p = 0 is a uniform disk, 0.5 a sphere's projected thickness,
-    p < 0 a bead brighter at its rim (a shell, a defocused bead), and p > 2 tends to the
-    Gaussian ``exp(-2 rho^2 / R^2)``, taken exactly for ``shape >= 1e3``. ``R`` is the edge of
-    the bead for p <= 2 and the radius where the profile falls to ``(1 - 2/p)^p`` (-> e^-2) beyond: the physical radius for beads
+    PSF; in the fit also the pixel's integration, as its variance 1/12 px^2). p = 0 is a uniform
+    disk, 0.5 a sphere's projected thickness, p < 0 a bead brighter at its rim (-0.5: a thin
+    shell's projection), and p > 2 tends to the Gaussian ``exp(-2 rho^2 / R^2)``, taken exactly
+    (closed form) for ``shape >= 1e3``. ``R`` is the edge of the bead for p <= 2 and the radius
+    where the profile falls to ``(1 - 2/p)^p`` (-> e^-2) beyond: the physical radius of beads
     with a rim, and the e^-2 radius of a Gaussian blob.
+
     The convolution is the Hankel-type integral ``int f(r) exp(-(rho^2 + r^2) / 2s^2)
     I0(rho r / s^2) r dr / s^2``, by Gauss-Jacobi quadrature in ``v = r^2 / support^2`` (the
     weight ``(1 - v)^p`` exact, the kernel smooth in v).
@@ -299,11 +302,23 @@ def _fit(img, sign, core, d, noise, centres=None):
         dy = sub_y - beads[near, 1][..., None]
         dist = np.hypot(dx, dy)  # (beads near, pixels, sub-points)
         grid, tab = tables(radius, theta, blur, dist.max())
-        # linear interpolation on the uniform grid (np.interp's search is most of the time)
+        # cubic Hermite interpolation on the uniform grid (smooth in the centres, so that the
+        # Jacobian below is the derivative of what is fitted; np.interp's search was most of
+        # the time, and its kinks held least_squares to short steps)
         pos = dist / _STEP
         at = np.minimum(pos.astype(int), len(grid) - 2)
-        frac = pos - at
-        lookup = lambda t: t[at] + frac * (t[at + 1] - t[at])  # noqa: E731
+        f = pos - at
+        f2, f3 = f * f, f * f * f
+        basis = (2 * f3 - 3 * f2 + 1, (f3 - 2 * f2 + f) * _STEP, 3 * f2 - 2 * f3,
+                 (f3 - f2) * _STEP)
+        slopes = (6 * f2 - 6 * f, (3 * f2 - 4 * f + 1) * _STEP, 6 * f - 6 * f2,
+                  (3 * f2 - 2 * f) * _STEP)
+
+        def lookup(t, by=basis, scale=1.0):
+            g = np.gradient(t, _STEP)
+            return (by[0] * t[at] + by[1] * g[at] + by[2] * t[at + 1] + by[3] * g[at + 1]) * scale
+
+        lookup.slope = lambda t: lookup(t, slopes, 1.0 / _STEP)
         prof = lookup(tab)
         vals = beads[near, 2] * (prof @ _SUB_WEIGHTS)
         if _COMBINE == "max":
@@ -320,22 +335,14 @@ def _fit(img, sign, core, d, noise, centres=None):
     def raw(p):
         return (np.minimum(model(p)[0], saturated) - values) / sigma
 
-    def robust(res):
-        """Residuals whose squares are the Cauchy loss (scale ``_LOSS_SCALE``), and d/d(res)."""
-        z = (res / _LOSS_SCALE) ** 2
-        out = np.sign(res) * _LOSS_SCALE * np.sqrt(np.log1p(z))
-        small = np.abs(res) < 1e-6
-        return out, np.where(small, 1.0, res / (1.0 + z) / np.where(small, 1.0, out))
-
     def residuals(p):
-        res = robust(raw(p))[0]
-        return res
+        return raw(p)
 
     def jacobian(p):
         out, dist, dx, dy, grid, tab, prof, share, beads, lookup = model(p)
         plane, radius, theta, blur, _ = unpack(p)
         ds, dt = 1e-4 * max(blur, 0.1), 1e-4
-        d_rho = lookup(np.gradient(tab, _STEP))
+        d_rho = lookup.slope(tab)
         seen = _seen(blur)
         d_seen = (lookup(bead_profile(grid, radius, np.expm1(theta), seen + ds)) - prof) / ds
         d_blur = d_seen * blur / seen
@@ -358,7 +365,7 @@ def _fit(img, sign, core, d, noise, centres=None):
         np.add.at(jac, (pix, first), -amp * ((slope * dx) @ _SUB_WEIGHTS))
         np.add.at(jac, (pix, first + 1), -amp * ((slope * dy) @ _SUB_WEIGHTS))
         np.add.at(jac, (pix, first + 2), sign * share * (prof @ _SUB_WEIGHTS) * live)
-        return jac * robust(raw(p))[1][:, None]
+        return jac
 
     p0 = np.concatenate([[background, 0.0, 0.0, 0.5 * d, 0.0, 0.5],
                          np.column_stack([centres, amp0]).ravel()])
@@ -380,19 +387,23 @@ def _fit(img, sign, core, d, noise, centres=None):
         start = start.copy()
         held["theta"] = shape is not None
         if shape is not None:  # held: a box of 2e-7 about it
+            # it starts where its half-maximum radius is the start's (a sphere's R lies farther
+            # out than a disk's; a trust-region walk there took 40+ steps)
+            half = half_maximum_radius(start[3], np.expm1(start[4]), _seen(start[5]))
             if shape >= _GAUSSIAN_FROM:
                 # a Gaussian blob under a Gaussian blur is a wider Gaussian blob: no blur, and
-                # R is the e^-2 radius of what is seen (the pixel's integration apart); it
-                # starts where its half-maximum radius (0.589 R) is the fit's
-                start[3] = (half_maximum_radius(start[3], np.expm1(start[4]), _seen(start[5]))
-                            / np.sqrt(0.5 * np.log(2.0)))
+                # R is the e^-2 radius of what is seen (the pixel's integration apart)
                 lo[5], hi[5] = -1e-7, 1e-7
                 start[5] = 0.0
+                start[3] = half / np.sqrt(0.5 * np.log(2.0))  # its half maximum: 0.589 R
+            else:
+                start[3] *= half / half_maximum_radius(start[3], shape, _seen(start[5]))
             lo[4], hi[4] = np.log1p(shape) - 1e-7, np.log1p(shape) + 1e-7
             start[4] = np.log1p(shape)
         start = np.clip(start, lo + 1e-9, hi - 1e-9)
-        return least_squares(residuals, start, jac=jacobian, bounds=(lo, hi), x_scale="jac",
-                             max_nfev=max_nfev, xtol=1e-6, ftol=1e-6)
+        return least_squares(residuals, start, jac=jacobian, bounds=(lo, hi), loss="cauchy",
+                             f_scale=_LOSS_SCALE, x_scale="jac", max_nfev=max_nfev, xtol=1e-6,
+                             ftol=1e-6)
 
     try:
         # The exponent, the radius and the blur trade against each other on a soft bead: fitted
@@ -410,9 +421,13 @@ def _fit(img, sign, core, d, noise, centres=None):
                                                     _GAUSSIAN if softer else -0.5,
                                                     max_nfev=_MAX_NFEV_MORE)
         fit = min(fits.values(), key=lambda h: h.cost)
-        # the model is not exact (tracers, overlaps): the blob may cost 0.5 % more
+        # A bead blurred by more than 0.4 of its radius has no edge left in the image: it is
+        # taken as a Gaussian blob (R its e^-2 radius), which then fits as well (a sphere under
+        # a blur of 1.6 px for R = 2.4 px, where the blob is 4 px; a sphere of 4 px under the
+        # PSF of 1 px: 0.25); so is the blob wherever it fits about as well as the best
         allowed = fit.cost + max(_SHAPE_COST, _SHAPE_COST_FRACTION * fit.cost)
-        if _GAUSSIAN in fits and fits[_GAUSSIAN].cost <= allowed:
+        if _GAUSSIAN in fits and (fits[_GAUSSIAN].cost <= allowed
+                                  or fit.x[5] > _BLOB_BLUR * fit.x[3]):
             fit = fits[_GAUSSIAN]
     except (ValueError, np.linalg.LinAlgError):
         return None

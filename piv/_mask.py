@@ -11,7 +11,10 @@ then re-measured on the signal itself, at half-way between the local background 
 (the half-maximum edge of each bead, whatever the illumination there). Bright tracers stuck on a
 dark filament's rim are found as regional maxima next to it and inpainted before a second pass.
 On a bead chain the mask is finally the disks of a fitted bead model (piv/_beads.py), which
-measures each bead from all of its rim pixels together instead of classifying them one by one.
+measures each bead from all of its pixels together instead of classifying them one by one, and
+whose radius is the bead's edge, not where half-maximum falls: on soft beads (a sphere, a
+Gaussian blob) the half-maximum pieces are regrouped at the fitted beads' scale, so that a chain
+with gaps stays one filament.
 """
 
 from __future__ import annotations
@@ -80,10 +83,11 @@ class FilamentSegmentation:
     reason : str
         Why the frame is flagged ("" when ok).
     beads : BeadChain or None
-        The fitted bead model (centres, radius) where the filament is a bead chain and the model
-        holds; ``core`` is then its disks. None for tubes and where the fit was not kept. With a
+        The fitted bead model (centres, radius, profile) where the filament is a bead chain and
+        the model holds; ``core`` is then its disks. None for tubes and where the fit was not
+        kept. With a
         given ``bead_diameter``: that radius around the model's centres or, without the model,
-        around the bead-sized peaks of the signal (``edge`` and ``rms`` NaN).
+        around the bead-sized peaks of the signal (``blur`` and ``rms`` NaN).
     """
 
     core: np.ndarray
