@@ -379,31 +379,39 @@ def _fit(img, sign, core, d, noise, centres=None):
                                            max(2.0, 0.5 * d)],
                             np.column_stack([centres + reach, np.full(n, np.inf)]).ravel()])
 
-    held = {"theta": False}
+    held = {"theta": True}  # the exponent is never a variable of the fit (see solve)
 
-    def solve(start, shape=None, max_nfev=100):
-        """least_squares from ``start``; with ``shape``, the exponent held there."""
-        lo, hi = lower.copy(), upper.copy()
+    def solve(start, shape, max_nfev=100):
+        """least_squares from ``start`` with the exponent held at ``shape`` (not a variable)."""
         start = start.copy()
-        held["theta"] = shape is not None
-        if shape is not None:  # held: a box of 2e-7 about it
-            # it starts where its half-maximum radius is the start's (a sphere's R lies farther
-            # out than a disk's; a trust-region walk there took 40+ steps)
-            half = half_maximum_radius(start[3], np.expm1(start[4]), _seen(start[5]))
-            if shape >= _GAUSSIAN_FROM:
-                # a Gaussian blob under a Gaussian blur is a wider Gaussian blob: no blur, and
-                # R is the e^-2 radius of what is seen (the pixel's integration apart)
-                lo[5], hi[5] = -1e-7, 1e-7
-                start[5] = 0.0
-                start[3] = half / np.sqrt(0.5 * np.log(2.0))  # its half maximum: 0.589 R
-            else:
-                start[3] *= half / half_maximum_radius(start[3], shape, _seen(start[5]))
-            lo[4], hi[4] = np.log1p(shape) - 1e-7, np.log1p(shape) + 1e-7
-            start[4] = np.log1p(shape)
-        start = np.clip(start, lo + 1e-9, hi - 1e-9)
-        return least_squares(residuals, start, jac=jacobian, bounds=(lo, hi), loss="cauchy",
-                             f_scale=_LOSS_SCALE, x_scale="jac", max_nfev=max_nfev, xtol=1e-6,
-                             ftol=1e-6)
+        free = np.ones(len(start), dtype=bool)
+        free[4] = False
+        # it starts where its half-maximum radius is the start's (a sphere's R lies farther out
+        # than a disk's)
+        half = half_maximum_radius(start[3], np.expm1(start[4]), _seen(start[5]))
+        if shape >= _GAUSSIAN_FROM:
+            # a Gaussian blob under a Gaussian blur is a wider Gaussian blob: no blur, and R is
+            # the e^-2 radius of what is seen (the pixel's integration apart)
+            free[5] = False
+            start[5] = 0.0
+            start[3] = half / np.sqrt(0.5 * np.log(2.0))  # its half maximum: 0.589 R
+        else:
+            start[3] *= half / half_maximum_radius(start[3], shape, _seen(start[5]))
+        start[4] = np.log1p(shape)
+        lo, hi = lower[free], upper[free]
+
+        def full(z):
+            x = start.copy()
+            x[free] = z
+            return x
+
+        res = least_squares(lambda z: residuals(full(z)), np.clip(start[free], lo + 1e-9,
+                                                                  hi - 1e-9),
+                            jac=lambda z: jacobian(full(z))[:, free], bounds=(lo, hi),
+                            loss="cauchy", f_scale=_LOSS_SCALE, x_scale="jac",
+                            max_nfev=max_nfev, xtol=1e-6, ftol=1e-6)
+        res.x = full(res.x)
+        return res
 
     try:
         # The exponent, the radius and the blur trade against each other on a soft bead: fitted
@@ -414,7 +422,7 @@ def _fit(img, sign, core, d, noise, centres=None):
         # 3.99-4.01 px): a disk first, then a sphere; a shell where the disk fits better, a
         # Gaussian blob where the sphere does. The best fit wins; the blob also where it fits
         # about as well (a blob under a blur is a sphere or a disk under a wider one).
-        fits = {0.0: solve(p0, 0.0)}
+        fits = {0.0: solve(p0, 0.0, max_nfev=200)}
         fits[0.5] = solve(fits[0.0].x, 0.5, max_nfev=_MAX_NFEV_MORE)
         softer = fits[0.5].cost < fits[0.0].cost
         fits[_GAUSSIAN if softer else -0.5] = solve(fits[0.5 if softer else 0.0].x,
@@ -426,6 +434,8 @@ def _fit(img, sign, core, d, noise, centres=None):
         # a blur of 1.6 px for R = 2.4 px, where the blob is 4 px; a sphere of 4 px under the
         # PSF of 1 px: 0.25); so is the blob wherever it fits about as well as the best
         allowed = fit.cost + max(_SHAPE_COST, _SHAPE_COST_FRACTION * fit.cost)
+        if fit.x[5] > _BLOB_BLUR * fit.x[3] and _GAUSSIAN not in fits:
+            fits[_GAUSSIAN] = solve(fit.x, _GAUSSIAN, max_nfev=_MAX_NFEV_MORE)
         if _GAUSSIAN in fits and (fits[_GAUSSIAN].cost <= allowed
                                   or fit.x[5] > _BLOB_BLUR * fit.x[3]):
             fit = fits[_GAUSSIAN]
