@@ -47,9 +47,9 @@ _MAX_NFEV_MORE = 100  # least-squares evaluations for each profile after the fir
 _MAX_BEADS, _MAX_PIXELS = 40, 15000  # larger fits are not tried (chains of 11-17 beads)
 _TRACER_AREA = 13  # px: a regional maximum at most this large beside the beads is a tracer
 _TRACER_SPOT = 2.0  # px about its maximum: the tracer's spot left out of the fit
-# the exponents of physical profiles: a thin shell's projection, a uniform disk, a sphere's
-# projected thickness, a Gaussian blob (the family's upper end)
-_PHYSICAL_SHAPES = (-0.5, 0.0, 0.5, _GAUSSIAN)
+# the exponents of the physical profiles fitted: a uniform disk, a sphere's projected thickness,
+# a Gaussian blob (the family's upper end)
+_PHYSICAL_SHAPES = (0.0, 0.5, _GAUSSIAN)
 _SHAPE_COST = 2.0  # a profile held to a physical exponent may cost this much more (chi^2 + 4)
 _SHAPE_COST_FRACTION = 0.005  # or this fraction of the cost, if more
 _BLOB_BLUR = 0.4  # a blur above this fraction of the radius: a Gaussian blob
@@ -419,15 +419,15 @@ def _fit(img, sign, core, d, noise, centres=None):
         # (for 0.5 and 4; 2 % noise) while the half-maximum radius stayed put, and a Gaussian
         # blob is fitted as well by any exponent under a wide enough blur. The exponent is
         # therefore chosen among physical profiles (with p held at 0.5 those seeds gave R
-        # 3.99-4.01 px): a disk first, then a sphere; a shell where the disk fits better, a
-        # Gaussian blob where the sphere does. The best fit wins; the blob also where it fits
+        # 3.99-4.01 px): a disk first, then a sphere, then a Gaussian blob where the sphere fits
+        # better. (A thin shell, p = -0.5, for a defocused bead's bright ring made those worse:
+        # covered 0.78-0.80 of benchmarks/bead_profiles.py's ring beads, against 1.0 as disks.) The best fit wins; the blob also where it fits
         # about as well (a blob under a blur is a sphere or a disk under a wider one).
         fits = {0.0: solve(p0, 0.0, max_nfev=200)}
         fits[0.5] = solve(fits[0.0].x, 0.5, max_nfev=_MAX_NFEV_MORE)
         softer = fits[0.5].cost < fits[0.0].cost
-        fits[_GAUSSIAN if softer else -0.5] = solve(fits[0.5 if softer else 0.0].x,
-                                                    _GAUSSIAN if softer else -0.5,
-                                                    max_nfev=_MAX_NFEV_MORE)
+        if softer:
+            fits[_GAUSSIAN] = solve(fits[0.5].x, _GAUSSIAN, max_nfev=_MAX_NFEV_MORE)
         fit = min(fits.values(), key=lambda h: h.cost)
         # A bead blurred by more than 0.4 of its radius has no edge left in the image: it is
         # taken as a Gaussian blob (R its e^-2 radius), which then fits as well (a sphere under
