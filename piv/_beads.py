@@ -421,8 +421,9 @@ def _fit(img, sign, core, d, noise, centres=None):
         # therefore chosen among physical profiles (with p held at 0.5 those seeds gave R
         # 3.99-4.01 px): a disk first, then a sphere, then a Gaussian blob where the sphere fits
         # better. (A thin shell, p = -0.5, for a defocused bead's bright ring made those worse:
-        # covered 0.78-0.80 of benchmarks/bead_profiles.py's ring beads, against 1.0 as disks.) The best fit wins; the blob also where it fits
-        # about as well (a blob under a blur is a sphere or a disk under a wider one).
+        # covered 0.78-0.80 of benchmarks/bead_profiles.py's ring beads, against 1.0 as disks.)
+        # The best fit wins; the blob also where it fits about as well (a blob under a blur is
+        # a sphere or a disk under a wider one).
         fits = {0.0: solve(p0, 0.0, max_nfev=200)}
         fits[0.5] = solve(fits[0.0].x, 0.5, max_nfev=_MAX_NFEV_MORE)
         softer = fits[0.5].cost < fits[0.0].cost
