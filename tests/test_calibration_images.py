@@ -4,10 +4,12 @@ correlation-aware covariance) at quick settings, repeated over seeds with known 
 
 One frequency, 3 Hz at the paper's 11.6 um: one fit shape, so the whole run compiles one fit
 program. A is not determined there by the in-plane flow (it is held and bounded by its profile),
-so each seed gives two determined estimates (h and M, their SEs marginal over A's profile); 60
-seeds give 120: the sd of a calibrated 2-SE coverage is then sqrt(0.95 * 0.05 / 120) = 0.020 and
-of the z rms about 1 / sqrt(2 * 120) = 0.065, so the bands (0.95 +- 0.04, 1.0 +- 0.15) are two
-sds or more and a calibrated fit does not fail by chance. The default suite has no fast version:
+and in ~45 % of the seeds M ends at the step-out limit, where it is reported by its own profile
+interval (tests/test_inverse_step_out.py). Each seed gives three 95 % statements (h's and a
+determined M's 2-SE intervals, A's and a held M's profile intervals): 60 seeds give 180, the sd
+of a calibrated coverage sqrt(0.95 * 0.05 / 180) = 0.016, so the band 0.95 +- 0.04 is 2.5 sd;
+the ~95 determined estimates give a z rms with sd ~1 / sqrt(2 * 95) = 0.073 (band 1.0 +- 0.15:
+2 sd) and a 2-SE coverage with sd 0.022 (1.8 sd). The default suite has no fast version:
 one seed costs ~15 s of images and PIV and ~30 s of fits (the held A's profile walk), so 10
 seeds would be several minutes.
 
@@ -27,6 +29,21 @@ one run of this test). M alone is not calibrated (the A-M ridge). The h error th
 do not see repeats in every frame at the sequence's orientation and comes from the PIV vectors
 (README "Where h's remaining scatter comes from"; the average and the fit's window model
 reproduce ideal vectors to 0.1 %).
+
+M's cluster at 0.376-0.399 x the truth (23 of those 59 seeds, z -1.4 ... -2.3) is the step-out
+limit of the fitted state (README "M at the step-out limit"); the fit now reports M there by its
+profile, bounded below by step-out (session s6-a14, main 57bdaba + this branch, run once by
+chunks of seed_result: seeds 21-59 without 28, 30, 37, 48 from their stored PIV output, average
+and fit re-run, and 0-14 through the whole pipeline; 50 seeds, not one pytest run, not the
+test's 60): 50 of 50 converged; h 2-SE coverage 0.980, z mean +0.05, z rms 1.08 (error +0.5 %,
+sd 3.9 %, median SE 3.6 %); A held in 49 (truth inside its profile interval in 49), seed 10's A
+"determined" at 7 x (z +3.3, M held, unbounded); M at step-out in 22, its profile interval
+holds the truth in 22 of 22 (the Gaussian reading it replaced: coverage 0.77, z mean -1.75,
+rms 1.77); M determined in 27: coverage 1.000, z mean +0.11, z rms 0.51 (error +6.9 %, sd
+14.2 %, median SE 28.7 %: its SE, marginal over A's profile, is too wide: conservative, not
+calibrated). Pooled: the 78 determined estimates 0.974 / 0.99, all 150 statements 0.987: inside
+the bands, the statements at the conservative edge (0.99). The same seeds read as before
+(the Gaussian M at step-out): M 0.898 / -0.72 / 1.24, pooled 100 estimates 0.930 / 1.20.
 """
 
 import numpy as np
@@ -100,7 +117,12 @@ def seed_result(seed, setup, at_centroids=True):
         if not np.all(res.determined[name]):
             lo, hi = res.profile_ci[component]
             ok = (lo is None or lo <= truth[name]) and (hi is None or truth[name] <= hi)
-            out[name] = {"held": True, "interval": (lo, hi), "inside": bool(ok)}
+            out[name] = {"held": True, "interval": (lo, hi), "inside": bool(ok),
+                         "estimate": float(np.ravel(res.params[name])[0]),
+                         "at_step_out": component in res.context.get("at_step_out", ())}
+            if out[name]["at_step_out"]:  # the Gaussian reading the fit no longer gives
+                est, se = res.context["at_step_out_gaussian"][component]
+                out[name]["z_gaussian"] = (est - truth[name]) / se
             continue
         est = float(np.ravel(res.params[name])[0])
         out[name] = {"held": False, "estimate": est,
@@ -113,14 +135,30 @@ def seed_result(seed, setup, at_centroids=True):
 
 
 def summarise(results):
-    """Print the per-parameter figures; return the pooled (coverage, z rms, n estimates)."""
-    held = sum(r[n]["held"] for r in results for n in FREE)
-    inside = sum(r[n].get("inside", False) for r in results for n in FREE)
+    """Print the per-parameter figures; return the pooled (coverage, z rms, n estimates,
+    n converged, coverage of every 95 % statement, their number).
+
+    Per parameter: the determined estimates' 2-SE coverage and z; the held ones' (A not
+    determined, M at the step-out limit) profile intervals and how often they hold the truth;
+    for M at step-out also the Gaussian reading the fit used to give there (``z_gaussian``).
+    The last pooled figure counts each determined estimate's 2-SE interval and each held
+    component's 95 % profile interval as one statement that holds the truth or not."""
     converged = sum(r["converged"] for r in results)
-    print(f"\n{len(results)} seeds, {converged} converged; held components {held}, truth inside "
-          f"the profile interval in {inside}")
-    pooled = []
+    print(f"\n{len(results)} seeds, {converged} converged")
+    pooled, statements = [], []
     for name in FREE:
+        held = [r[name] for r in results if r[name]["held"]]
+        inside = [x["inside"] for x in held]
+        step_out = [x for x in held if x.get("at_step_out")]
+        if held:
+            print(f"{name}: held in {len(held)} ({len(step_out)} at the step-out limit), truth "
+                  f"inside the profile interval in {sum(inside)}")
+            statements += inside
+        z_gauss = np.asarray([x["z_gaussian"] for x in step_out if "z_gaussian" in x])
+        if z_gauss.size:
+            print(f"{name} at step-out, the Gaussian reading replaced: 2-SE coverage "
+                  f"{np.mean(np.abs(z_gauss) <= 2):.3f}, z mean {z_gauss.mean():+.2f}, rms "
+                  f"{np.sqrt(np.mean(z_gauss**2)):.2f} over {z_gauss.size}")
         for key in ("z", "z_independent"):
             v = np.asarray([r[name][key] for r in results if not r[name]["held"]])
             if v.size:
@@ -129,6 +167,7 @@ def summarise(results):
                       f"rms {np.sqrt(np.mean(v**2)):.2f}")
                 if key == "z":
                     pooled.append(v)
+                    statements += list(np.abs(v) <= 2)
         d = [r[name] for r in results if not r[name]["held"] and "se" in r[name]]
         if len(d) > 1:
             # the truth is estimate - z SE: the error relative to it, against the SEs
@@ -139,8 +178,10 @@ def summarise(results):
                   f"%), median SE {100 * np.median(se / truth):.1f} %")
     pooled = np.concatenate(pooled) if pooled else np.zeros(0)
     cover, rms = np.mean(np.abs(pooled) <= 2), np.sqrt(np.mean(pooled**2))
-    print(f"pooled (frames): {pooled.size} estimates, coverage {cover:.3f}, z rms {rms:.2f}")
-    return cover, rms, pooled.size, converged
+    print(f"pooled (frames): {pooled.size} determined estimates, coverage {cover:.3f}, z rms "
+          f"{rms:.2f}; all {len(statements)} 95 % statements (2-SE and profile intervals): "
+          f"{np.mean(statements):.3f} hold the truth")
+    return cover, rms, pooled.size, converged, float(np.mean(statements)), len(statements)
 
 
 @pytest.mark.slow
@@ -150,8 +191,13 @@ def test_image_level_calibration_over_seeds():
     for seed in range(N_SEEDS):
         results.append(seed_result(seed, setup))
         print(results[-1], flush=True)
-    cover, rms, n, converged = summarise(results)
+    cover, rms, n, converged, statements, n_statements = summarise(results)
     assert converged == N_SEEDS
-    assert n >= 120  # h and M per seed: the bands below are then >= 2 sd of the estimates
+    # h, A and M per seed each give one 95 % statement (a 2-SE interval where determined, the
+    # profile interval where held): 180, the sd of a calibrated coverage 0.016
+    assert n_statements == 3 * N_SEEDS
+    assert abs(statements - 0.95) <= 0.04
+    # the determined estimates (h, and M where not at step-out: ~95): sd of the z rms ~0.07
+    assert n >= N_SEEDS
     assert abs(cover - 0.95) <= 0.04
     assert abs(rms - 1.0) <= 0.15
