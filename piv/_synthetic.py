@@ -19,10 +19,13 @@ is an image rotation by ``+phi`` for ``view="below"`` and by ``-phi`` for ``view
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Callable
 
 import numpy as np
-from scipy.special import erf, erfc
+from scipy import ndimage
+from scipy.special import erf
+from scipy.stats import ncx2
 
 __all__ = ["SyntheticPair", "RotatingSequence", "synthetic_pair", "rotating_sequence"]
 
@@ -125,27 +128,72 @@ def _bead_centres(nodes_xy, n_beads, radius):
     return np.column_stack([np.interp(s, arc, nodes_xy[:, 0]), np.interp(s, arc, nodes_xy[:, 1])])
 
 
-def _render_beads(centres, radius, shape, edge=0.5):
-    """Profile in [0, 1] of uniform disks of ``radius`` px (1 inside), soft edge.
+_PSF_SIGMA = 0.4  # px: the default PSF of a bead chain (with the pixel's own width, an edge
+# of about 0.5 px, the look of the erfc rim drawn before)
+_PROFILE_STEP = 0.005  # px: the blurred disk's radial profile is tabulated this finely
+_PIXEL_STEP = 0.05  # px: the pixel-integrated bead is tabulated this finely in (dx, dy)
 
-    The edge is ``erfc`` with a width ``edge`` px (pixel integration and optics together), so the
-    half-maximum contour is the disk's rim and a translated chain is the translated image.
-    Overlapping beads take the maximum (one object, not a sum).
+
+def _blurred_disk(rho, radius, psf_sigma):
+    """A uniform disk of ``radius`` px (1 inside) convolved with a 2-D Gaussian of sigma
+    ``psf_sigma`` px, at ``rho`` px from its centre, in closed form: the chance that a point
+    Gaussian-scattered about ``rho`` lands in the disk, a non-central chi-square (2 degrees of
+    freedom) distribution function, ``1 - Q_1(rho / s, R / s)`` (Marcum Q)."""
+    return ncx2.cdf((radius / psf_sigma) ** 2, 2, (np.asarray(rho) / psf_sigma) ** 2)
+
+
+@functools.lru_cache(maxsize=16)
+def _pixel_bead_table(radius, psf_sigma):
+    """(half-width px, cubic-spline coefficients) of one blurred disk integrated over a pixel,
+    as a function of the pixel centre's offset (dx, dy) from the bead centre on a grid of
+    ``_PIXEL_STEP`` px: ``ceil(2 / psf_sigma)`` Gauss-Legendre points per pixel side (errors
+    below 1e-5 of the bead's level), the radial profile (:func:`_blurred_disk`) interpolated
+    from a table of ``_PROFILE_STEP`` px. Built once per (radius, PSF)."""
+    reach = radius + 9.0 * psf_sigma + 1.0
+    rho = np.arange(0.0, reach + 1.0, _PROFILE_STEP)
+    radial = _blurred_disk(rho, radius, psf_sigma)
+    n_sub = int(np.clip(np.ceil(2.0 / psf_sigma), 3, 20))
+    nodes, weights = np.polynomial.legendre.leggauss(n_sub)
+    half = int(np.ceil(reach / _PIXEL_STEP))
+    u = np.arange(half + 1) * _PIXEL_STEP  # one quadrant: the table is even in dx and dy
+    quadrant = np.zeros((half + 1, half + 1))
+    for dy, wy in zip(0.5 * nodes, weights / 2.0):
+        for dx, wx in zip(0.5 * nodes, weights / 2.0):
+            quadrant += (wx * wy) * np.interp(np.hypot(u[None, :] + dx, u[:, None] + dy), rho,
+                                              radial, right=0.0)
+    full = np.block([[quadrant[:0:-1, :0:-1], quadrant[:0:-1]], [quadrant[:, :0:-1], quadrant]])
+    return half * _PIXEL_STEP, ndimage.spline_filter(full, order=3, mode="nearest")
+
+
+def _render_beads(centres, radius, shape, psf_sigma=_PSF_SIGMA):
+    """Image in [0, 1] of uniform disks of ``radius`` px (1 inside) as a microscope gives it.
+
+    Each disk is convolved with a 2-D Gaussian PSF of sigma ``psf_sigma`` px and integrated over
+    each pixel's square (:func:`_pixel_bead_table`, interpolated by cubic splines). ``radius``
+    is the bead's physical edge: the half-maximum contour lies ~ s_eff^2 / 2R inside it (s_eff^2
+    = psf_sigma^2 + 1/12, the pixel's variance). Beads add (the blurred image of disjoint disks
+    is the sum of their blurred images: exact for touching or separated beads), capped at 1 where
+    a chain shorter than its beads makes them overlap. A translated chain is the translated
+    image.
     """
     h, w = shape
     out = np.zeros(h * w)
     if len(centres) == 0:
         return out.reshape(shape)
-    r = int(np.ceil(radius + 3.0 * edge)) + 1
+    reach, coeffs = _pixel_bead_table(float(radius), float(psf_sigma))
+    r = int(np.ceil(reach))
     offs = np.arange(-r, r + 1)
     cols = np.rint(centres[:, 0]).astype(int)[:, None, None] + offs[None, None, :]
     rows = np.rint(centres[:, 1]).astype(int)[:, None, None] + offs[None, :, None]
-    dist = np.hypot(cols - centres[:, 0, None, None], rows - centres[:, 1, None, None])
-    vals = 0.5 * erfc((dist - radius) / (np.sqrt(2.0) * edge))
-    rr, cc = np.broadcast_arrays(rows, cols)
-    ok = (rr >= 0) & (rr < h) & (cc >= 0) & (cc < w)
-    np.maximum.at(out, (rr * w + cc)[ok], vals[ok])
-    return out.reshape(shape)
+    cols, rows = np.broadcast_arrays(cols, rows)
+    dx = cols - centres[:, 0, None, None]
+    dy = rows - centres[:, 1, None, None]
+    ok = ((np.abs(dx) < reach) & (np.abs(dy) < reach) & (rows >= 0) & (rows < h) & (cols >= 0)
+          & (cols < w))
+    at = (np.array([dy[ok], dx[ok]]) + reach) / _PIXEL_STEP
+    vals = ndimage.map_coordinates(coeffs, at, order=3, prefilter=False)
+    out += np.bincount((rows * w + cols)[ok], weights=vals, minlength=h * w)
+    return np.minimum(out, 1.0).reshape(shape)
 
 
 def _stuck_offsets(rng, n, n_beads, radius, nodes_xy, sigma):
@@ -190,12 +238,14 @@ def _compose(particles, filament, stuck, background, polarity, filament_intensit
     return (img + stuck) * light
 
 
-def _filament_image(nodes_xy, n_beads, radius, intensity, shape, polarity):
+def _filament_image(nodes_xy, n_beads, radius, intensity, shape, polarity,
+                    psf_sigma=_PSF_SIGMA):
     """The filament alone: tube or bead chain, its image (bright) or its profile (dark)."""
     intensity = intensity if polarity == "bright" else 1.0
     if n_beads is None:
         return _render_filament(nodes_xy, radius, intensity, shape)
-    return intensity * _render_beads(_bead_centres(nodes_xy, n_beads, radius), radius, shape)
+    return intensity * _render_beads(_bead_centres(nodes_xy, n_beads, radius), radius, shape,
+                                     psf_sigma)
 
 
 def _finish(img, rng, noise, bit_depth):
@@ -212,7 +262,10 @@ def _finish(img, rng, noise, bit_depth):
 
 
 def _check_filament_options(n_beads, polarity, stuck_tracers, illumination, bleaching,
-                            filament_intensity):
+                            filament_intensity, psf_sigma=_PSF_SIGMA):
+    if not (np.isfinite(psf_sigma) and psf_sigma >= 0.1):
+        # below, the pixel quadrature of the disk's sharp rim would need ever more points
+        raise ValueError(f"psf_sigma must be at least 0.1 px, got {psf_sigma!r}")
     if n_beads is not None and (int(n_beads) != n_beads or n_beads < 1):
         raise ValueError(f"n_beads must be None (a tube) or a positive integer, got {n_beads!r}")
     if polarity not in ("bright", "dark"):
@@ -382,6 +435,7 @@ def synthetic_pair(
     polarity: str = "bright",
     stuck_tracers: int = 0,
     illumination: float = 0.0,
+    psf_sigma: float = _PSF_SIGMA,
     seed: int = 0,
 ) -> SyntheticPair:
     """Render a synthetic µPIV double frame of tracers moving in a 3-D velocity field.
@@ -435,10 +489,13 @@ def synthetic_pair(
         background under the filament is multiplied by ``1 - filament_intensity``; the tracers
         behind it are hidden).
     n_beads : int, optional
-        Draw a chain of ``n_beads`` uniform disks of radius ``bead_radius`` (soft half-maximum
-        rim) along the centre line, equally spaced in arc length, the end beads' rims at the tips;
-        neighbours are ``(L - 2 n_beads bead_radius) / (n_beads - 1)`` px apart (surface to
-        surface). None: a tube.
+        Draw a chain of ``n_beads`` uniform disks of radius ``bead_radius`` along the centre
+        line, equally spaced in arc length, the end beads' rims at the tips, as a microscope
+        images them: convolved with a Gaussian PSF (``psf_sigma``) and integrated over each
+        pixel; ``bead_radius`` is the physical edge (the half-maximum contour lies about
+        ``(psf_sigma^2 + 1/12) / (2 bead_radius)`` inside it). Neighbours are
+        ``(L - 2 n_beads bead_radius) / (n_beads - 1)`` px apart (surface to surface). None: a
+        tube.
     polarity : {"bright", "dark"}
         Filament brighter than the background (fluorescence) or darker (bright field: use a
         ``background`` well above 0).
@@ -447,6 +504,8 @@ def synthetic_pair(
     illumination : float
         Uneven illumination: the whole image is multiplied by a tilt from ``1 - illumination`` to
         ``1 + illumination`` across its diagonal.
+    psf_sigma : float
+        Sigma of the Gaussian PSF that blurs a bead chain, px (at least 0.1).
     seed : int
         Seed of ``numpy.random.default_rng``; the same seed gives the same images.
 
@@ -468,7 +527,7 @@ def synthetic_pair(
     _check_options(shape, pixel_size, dt, density, particle_diameter, depth, depth_of_field,
                    noise, background, bit_depth, bead_radius)
     _check_filament_options(n_beads, polarity, stuck_tracers, illumination, 0.0,
-                            filament_intensity)
+                            filament_intensity, psf_sigma)
     sgn = _view_sign(view)
     ps = float(pixel_size)
     sigma = particle_diameter / 4.0
@@ -488,8 +547,8 @@ def synthetic_pair(
         beads = np.asarray(filament_nodes, dtype=float)
         if beads.ndim != 2 or beads.shape[1] != 2 or not np.all(np.isfinite(beads)):
             raise ValueError(f"filament_nodes must be a finite (n, 2) array, got {beads.shape}")
-    fil = (_filament_image(beads, n_beads, bead_radius, filament_intensity, shape, polarity)
-           if beads is not None else np.zeros(shape))
+    fil = (_filament_image(beads, n_beads, bead_radius, filament_intensity, shape, polarity,
+                           psf_sigma) if beads is not None else np.zeros(shape))
     stuck = np.zeros(shape)
     if beads is not None and stuck_tracers:
         # their own stream, so that adding them leaves the free tracers and the noise unchanged
@@ -547,6 +606,7 @@ def rotating_sequence(
     stuck_tracers: int = 0,
     illumination: float = 0.0,
     bleaching: float = 0.0,
+    psf_sigma: float = _PSF_SIGMA,
     seed: int = 0,
 ) -> RotatingSequence:
     """Render double frames of tracers around a filament rotating at ``frequency``.
@@ -587,7 +647,7 @@ def rotating_sequence(
         Filament angle at t = 0 in the image frame, degrees.
     pixel_size, dt, view, density, particle_diameter, depth, focal_plane, depth_of_field, \
 intensity, noise, background, bit_depth, bead_radius, filament_intensity, n_beads, polarity, \
-illumination
+illumination, psf_sigma
         As in :func:`synthetic_pair`.
     stuck_tracers : int
         Number of tracers stuck to the filament, at fixed places on its surface for the whole
@@ -616,7 +676,7 @@ illumination
     _check_options(shape, pixel_size, dt, density, particle_diameter, depth, depth_of_field,
                    noise, background, bit_depth, bead_radius)
     _check_filament_options(n_beads, polarity, stuck_tracers, illumination, bleaching,
-                            filament_intensity)
+                            filament_intensity, psf_sigma)
     sgn = _view_sign(view)
     n_frames = int(n_frames)
     if n_frames < 1:
@@ -683,7 +743,8 @@ illumination
             turn = _rot2(sgn * phi(tj)).T
             beads = nodes_xy @ turn + centre_px(tj)
             strength = filament_intensity * (fade if polarity == "bright" else 1.0)
-            fil = _filament_image(beads, n_beads, bead_radius, strength, shape, polarity)
+            fil = _filament_image(beads, n_beads, bead_radius, strength, shape, polarity,
+                                  psf_sigma)
             amp = _amplitudes(pts[:, 2], focal_plane, depth_of_field, intensity) * fade
             img = _render_particles(_to_image(pts, ps, sgn), amp, shape, sigma)
             stuck = (_render_particles(stuck_xy @ turn + centre_px(tj),

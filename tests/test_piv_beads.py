@@ -6,10 +6,12 @@ centre line at every frame; the segmentation, tracing and angle code never sees 
 
 import numpy as np
 import pytest
+from scipy import ndimage
 from scipy.spatial import cKDTree
 
 import piv
 from piv._centreline import _resample
+from piv._synthetic import _render_beads
 
 L_PX = 100.0  # filament length, px (the chain is as long: end beads touch the tips)
 S = np.linspace(-1, 1, 101)
@@ -349,8 +351,23 @@ def test_bead_chain_rendering():
     np.testing.assert_allclose(pair.bead_centres[[0, -1], 0], [24.0, 96.0])  # ends at the tips
     img = pair.frame_a - 0.05
     assert img[40, 24] == pytest.approx(0.8, abs=1e-6)  # a bead's centre
-    assert img[40, 28] == pytest.approx(0.4, abs=1e-6)  # its half-maximum rim, at the radius
-    assert img[35, 28] < 0.01  # beside the contact of two touching beads (pitch 8 px)
+    # one bead against a brute-force microscope: the disk's indicator on an 80 x 80 sub-pixel
+    # grid, a Gaussian PSF of 0.4 px there, then the pixels' means (converges as 1/80 px to it)
+    sup, c, radius = 80, np.array([10.3, 10.7]), 3.7
+    ys, xs = (np.indices((22 * sup, 22 * sup)) + 0.5) / sup - 0.5
+    disk = ((xs - c[0]) ** 2 + (ys - c[1]) ** 2 <= radius**2).astype(float)
+    brute = ndimage.gaussian_filter(disk, 0.4 * sup, mode="constant", truncate=6.0)
+    brute = brute.reshape(22, sup, 22, sup).mean(axis=(1, 3))
+    one = _render_beads(c[None], radius, (22, 22), psf_sigma=0.4)
+    assert np.abs(one - brute).max() < 5e-4
+    # the rim of a bead (pixel centre on it): below half (the disk's curvature), and where two
+    # beads touch (pitch 8 px) their images add: the blurred union of the two disks
+    rim = _render_beads(np.array([[0.0, 0.0]]), 4.0, (9, 9))[0, 4]
+    assert 0.45 < rim < 0.5
+    assert img[40, 28] == pytest.approx(0.8 * 2 * rim, abs=1e-4)
+    assert img[35, 28] < 0.01  # beside the contact of two touching beads
+    with pytest.raises(ValueError, match="psf_sigma"):
+        piv.synthetic_pair(STILL, (32, 32), psf_sigma=0.0)
     dark = piv.synthetic_pair(STILL, (80, 120), polarity="dark", background=0.6,
                               **{**opts, "filament_intensity": 0.7})
     assert dark.frame_a[40, 24] == pytest.approx(0.6 * 0.3, abs=1e-6)
