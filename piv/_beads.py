@@ -34,7 +34,8 @@ __all__ = ["BeadChain", "bead_profile", "beads_of_diameter", "fit_bead_chain",
 
 _WINDOW = 3.0  # px beyond the segmented core that the fit sees (the rim's tail and background)
 _LOSS_SCALE = 2.5  # noise sigmas: residuals beyond this weigh less and less (Cauchy)
-_N_NODES = 128  # Gauss-Jacobi nodes of the profile's convolution integral
+_N_NODES = (32, 256)  # Gauss-Jacobi nodes of the profile's convolution integral: 2.5 per blur
+# sigma across the bead's support, plus 16, within these (32 nodes: 1e-12 for R / s <= 12)
 _STEP = 0.05  # px: the profile is tabulated this finely and interpolated linearly
 _SHAPE_RANGE = (-0.6, 10.0)  # the exponent's box (each fit holds it at a physical value)
 _GAUSSIAN = 1e6  # the exponent that stands for the Gaussian limit
@@ -133,9 +134,9 @@ def _initial_centres(signal, core, d):
 
 
 @functools.lru_cache(maxsize=64)
-def _nodes(shape):
+def _nodes(shape, n_nodes):
     """Gauss-Jacobi nodes v in [0, 1] and weights for the weight (1 - v)^shape."""
-    x, w = roots_jacobi(_N_NODES, shape, 0.0)
+    x, w = roots_jacobi(n_nodes, shape, 0.0)
     return 0.5 * (x + 1.0), w * 0.5 ** (shape + 1.0)
 
 
@@ -173,7 +174,10 @@ def bead_profile(rho, radius, shape, blur):
     if shape >= _GAUSSIAN_FROM:  # the limit, in closed form: a Gaussian blurred is a Gaussian
         return np.exp(-0.5 * rho**2 / (0.25 * radius**2 + blur**2))
     support = _support(radius, shape)
-    v, w = _nodes(float(shape))
+    # the kernel varies on the scale of the blur: nodes in proportion to support / blur, in
+    # steps of 16 (few cached node sets)
+    n_nodes = int(np.clip(16 * np.ceil((2.5 * support / blur + 16) / 16), *_N_NODES))
+    v, w = _nodes(float(shape), n_nodes)
     r = support * np.sqrt(v)
     s2 = blur * blur
 

@@ -257,6 +257,23 @@ def _group(kept, gap):
     return kept & (groups == int(order[0])), runner_up
 
 
+def _chain_gap(kept, max_gap):
+    """Grouping distance of pieces spaced along a chain, px: 1.15 times the median over the
+    pieces of the distance to the nearest other piece (edge to edge), where at least 3 pieces
+    and most of them (3/4) have a neighbour within ``max_gap``; else 0."""
+    pieces, n = ndimage.label(kept, structure=np.ones((3, 3)))
+    if n < 3:
+        return 0.0
+    rows, cols = np.nonzero(pieces)
+    which = pieces[rows, cols]
+    points = np.column_stack([cols, rows]).astype(float)
+    nearest = np.array([cKDTree(points[which != k]).query(points[which == k])[0].min() - 1.0
+                        for k in range(1, n + 1)])
+    if np.mean(nearest <= max_gap) < 0.75:
+        return 0.0
+    return float(1.15 * np.median(nearest))
+
+
 def _rims(signal, level, core, d, small_radius):
     """The rims from the signal itself (the opening rounds them off by the noise), within one
     pixel of the tracer-free ``core``, at half-way between the filament's ``level`` and the local
@@ -335,20 +352,33 @@ def _segment_uncached(img, polarity, bead_diameter, threshold, min_size, opening
                                          min_size, opening_radius, max_gap, _inpainted=True,
                                          _prior=_prior)
         beads, fitted = _bead_model(img, sign, core, d)
-        if fitted is not None and fitted.rms <= 2.0 and max_gap is None:
-            # Soft beads (a sphere, a Gaussian blob): their half-maximum pieces are smaller than
-            # the beads by the fitted profile's spread (R less its half-maximum radius) at each
-            # end, so the gaps between the pieces are wider by twice that; the pieces are grouped
-            # again at the beads' scale and the model refitted on the whole chain. The fit of
-            # one piece (a single bead, where the chain split) is enough to tell.
+        # Soft beads (a sphere, a Gaussian blob): their half-maximum pieces are smaller than the
+        # beads by the fitted profile's spread (R less its half-maximum radius) at each end, so
+        # the gaps between the pieces are wider by twice that; the pieces are grouped again at
+        # the beads' scale and the model refitted on the whole chain. The fit of one piece (a
+        # single bead, where the chain split) is enough to start; a fit of more beads tells the
+        # profile better, so the grouping is redone from it while the chain grows (3 rounds).
+        for _ in range(3):
+            if fitted is None or not fitted.rms <= 2.0 or max_gap is not None:
+                break
             spread = max(0.0, fitted.radius - fitted.half_radius)
             wider_gap = max(gap, (1.0 if _prior else 0.75) * 2.0 * fitted.radius) + 2.0 * spread
-            if wider_gap > gap + 0.5:
-                wider, wider_runner_up = _group(kept, wider_gap)
-                if wider.sum() > (kept & _grow(core, 1.0)).sum():
-                    core = _rims(signal, level, wider, d, small_radius)
-                    runner_up = wider_runner_up
-                    beads = _bead_model(img, sign, core, d)[0]
+            # One bead's fit does not tell a blurred sphere from a more blurred, smaller disk
+            # (dark spheres with gaps of half a diameter: R 3.4 px as a disk for 4, the chain
+            # split in 2-5 of 10 beads on 3 of 6 seeds): the pieces' own spacing counts too,
+            # where the chain's pieces are evenly spaced no farther apart than a soft bead's
+            # pieces can be (half a diameter's gap plus twice a Gaussian blob's spread: 3.1
+            # radii of its half-maximum piece)
+            wider_gap = max(wider_gap, _chain_gap(kept, max_gap=3.1 * fitted.half_radius))
+            if not wider_gap > gap + 0.5:
+                break
+            wider, wider_runner_up = _group(kept, wider_gap)
+            if not wider.sum() > (kept & _grow(core, 1.0)).sum():
+                break
+            core = _rims(signal, level, wider, d, small_radius)
+            runner_up = wider_runner_up
+            gap = wider_gap
+            beads, fitted = _bead_model(img, sign, core, d)
         if beads is not None:
             core = beads.mask
         if _prior:

@@ -353,12 +353,12 @@ def test_bead_chain_rendering():
     assert img[40, 24] == pytest.approx(0.8, abs=1e-6)  # a bead's centre
     # one bead against a brute-force microscope: the disk's indicator on an 80 x 80 sub-pixel
     # grid, a Gaussian PSF of 0.4 px there, then the pixels' means (converges as 1/80 px to it)
-    sup, c, radius = 80, np.array([10.3, 10.7]), 3.7
-    ys, xs = (np.indices((22 * sup, 22 * sup)) + 0.5) / sup - 0.5
+    sup, c, radius = 80, np.array([6.3, 6.7]), 3.7
+    ys, xs = (np.indices((14 * sup, 14 * sup)) + 0.5) / sup - 0.5
     disk = ((xs - c[0]) ** 2 + (ys - c[1]) ** 2 <= radius**2).astype(float)
     brute = ndimage.gaussian_filter(disk, 0.4 * sup, mode="constant", truncate=6.0)
-    brute = brute.reshape(22, sup, 22, sup).mean(axis=(1, 3))
-    one = _render_beads(c[None], radius, (22, 22), psf_sigma=0.4)
+    brute = brute.reshape(14, sup, 14, sup).mean(axis=(1, 3))
+    one = _render_beads(c[None], radius, (14, 14), psf_sigma=0.4)
     assert np.abs(one - brute).max() < 5e-4
     # the rim of a bead (pixel centre on it): below half (the disk's curvature), and where two
     # beads touch (pitch 8 px) their images add: the blurred union of the two disks
