@@ -1,9 +1,9 @@
 """Robustness of the bead-chain segmentation to bead profiles its model does not assume.
 
-piv/_synthetic.py draws beads as uniform disks with an erfc rim (the bead model's first
-profile), so the tests cannot say how the model fares on real beads. Here the beads are drawn
-independently of both (supersampled 4 x 4 per pixel, blurred there by a Gaussian PSF, then
-integrated over the pixels):
+piv/_synthetic.py draws beads as uniform disks under a 2-D Gaussian PSF (0.4 px), integrated
+over the pixels: the bead model's first profile, so the tests cannot say how the model fares on
+other beads. Here the beads are drawn independently of both (supersampled 4 x 4 per pixel,
+blurred there by a Gaussian PSF, then integrated over the pixels):
 
 * ``sphere``: a sphere's projected thickness ``sqrt(r^2 - rho^2)`` (emission from, or absorption
   through, a sphere), PSF sigma 1 px;
@@ -81,7 +81,11 @@ def _bead_profile(kind, rho):
 
 
 def render_beads(kind, centres, shape=SHAPE):
-    """Image in [0, 1] of the beads (overlaps take the maximum), PSF-blurred, pixel-integrated.
+    """Image in [0, 1] of the beads, PSF-blurred, pixel-integrated.
+
+    The beads' images add (linear optics: where disks do not overlap this is their union; a
+    Gaussian blob's tails add to its neighbour's, as in piv/_synthetic.py; until stop 7 they took
+    the maximum, which no microscope does).
 
     The PSF (a Gaussian) acts on the 4 x 4 supersampled image, before the pixels integrate it:
     a filter of sigma 0.5 px on the pixels themselves would be a 3-tap kernel, not a Gaussian.
@@ -93,7 +97,7 @@ def render_beads(kind, centres, shape=SHAPE):
     for x, y in centres:
         near = ((np.abs(xs[0] - x) < 3 * RADIUS)[None, :]
                 & (np.abs(ys[:, 0] - y) < 3 * RADIUS)[:, None])
-        out[near] = np.maximum(out[near], _bead_profile(kind, np.hypot(xs[near] - x, ys[near] - y)))
+        out[near] += _bead_profile(kind, np.hypot(xs[near] - x, ys[near] - y))
     if kind != "gauss":  # a Gaussian blob is already smooth: its width is the blur
         out = ndimage.gaussian_filter(out, SUPER * (0.5 if kind == "disk" else PSF_SIGMA),
                                       mode="constant")

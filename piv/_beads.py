@@ -8,8 +8,8 @@ instead measures each bead's centre and the common radius from all of its pixels
 image is fitted by a background plane plus, per bead, an amplitude times :func:`bead_profile`
 (the bead's own profile ``(1 - rho^2/R^2)_+^p``, from a shell's bright rim (p < 0) over a
 uniform disk (0) and a sphere's projected thickness (0.5) to a Gaussian blob (p -> inf), convolved
-in 2-D with a Gaussian blur; R, p and the blur common to the chain; overlapping beads take the
-maximum, one object), with a Cauchy loss so that tracers, free or stuck, weigh like a few noise
+in 2-D with a Gaussian blur; R, p and the blur common to the chain; the beads' images add), with a
+Cauchy loss so that tracers, free or stuck, weigh like a few noise
 sigmas and not their square. The mask is then the pixels whose centres lie within ``R`` of a bead
 centre (the physical edge, not where half-maximum falls), and the centres give the chain's
 direction without the regression dilution of a pixel fit.
@@ -42,7 +42,11 @@ _GAUSSIAN = 1e6  # the exponent that stands for the Gaussian limit
 _GAUSSIAN_FROM = 1e3  # exponents this large are taken as the limit, in closed form
 _RADIUS_RANGE = (0.25, 1.25)  # bead radius, in estimated (half-maximum) diameters
 _MIN_BLUR = 0.15  # px: the blur's floor (the pixel's own integration is modelled apart)
-_COMBINE = "max"  # overlapping beads: the larger value (one object), not the sum
+# overlapping images of beads add (linear optics: the blurred image of disjoint disks is the sum
+# of theirs). Taking the larger of the two (until stop 7) made the neck of touching beads darker
+# than the image: touching spheres (benchmarks/bead_profiles.py) were fitted 0.06-0.07 px large,
+# false pixels 4.4-5.2 %; with the sum R 3.98-4.00 px, false 0.2-0.7 % (seed 0, 2 frames)
+_COMBINE = "sum"
 _MAX_NFEV_MORE = 100  # least-squares evaluations for each profile after the first (it starts
 # from the first's beads; one that has not converged by then is not the better fit)
 _MAX_BEADS, _MAX_PIXELS = 40, 15000  # larger fits are not tried (chains of 11-17 beads)

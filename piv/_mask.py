@@ -258,9 +258,9 @@ def _group(kept, gap):
 
 
 def _chain_gap(kept, max_gap):
-    """Grouping distance of pieces spaced along a chain, px: 1.15 times the median over the
-    pieces of the distance to the nearest other piece (edge to edge), where at least 3 pieces
-    and most of them (3/4) have a neighbour within ``max_gap``; else 0."""
+    """Grouping distance of pieces spaced along a chain, px: the largest distance (edge to
+    edge, plus 0.5 px) from a piece to its nearest other piece among those within ``max_gap``,
+    where at least 3 pieces and most of them (3/4) have a neighbour that near; else 0."""
     pieces, n = ndimage.label(kept, structure=np.ones((3, 3)))
     if n < 3:
         return 0.0
@@ -269,9 +269,10 @@ def _chain_gap(kept, max_gap):
     points = np.column_stack([cols, rows]).astype(float)
     nearest = np.array([cKDTree(points[which != k]).query(points[which == k])[0].min() - 1.0
                         for k in range(1, n + 1)])
-    if np.mean(nearest <= max_gap) < 0.75:
+    near = nearest <= max_gap
+    if np.mean(near) < 0.75:
         return 0.0
-    return float(1.15 * np.median(nearest))
+    return float(nearest[near].max() + 0.5)
 
 
 def _rims(signal, level, core, d, small_radius):

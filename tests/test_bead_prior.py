@@ -1,7 +1,7 @@
 """The bead_diameter prior on beads whose profile the bead model does not assume.
 
 The beads are drawn here (a sphere's projected thickness, pixel-integrated, Gaussian PSF of 1 px),
-not by piv/_synthetic.py, whose uniform disks with an erfc rim are the model's own profile. Their
+not by piv/_synthetic.py, whose uniform disks under a 2-D PSF are the model's own profile. Their
 half-maximum contour lies well inside the physical bead, and with gaps the half-maximum pieces lie
 farther apart than the default grouping distance; the given diameter fixes both.
 """

@@ -1,7 +1,7 @@
 """Bead chains whose beads have no sharp rim, segmented without any prior.
 
-The beads are drawn here, not by piv/_synthetic.py (whose erfc-rimmed disks are one profile of
-the model's family): a sphere's projected thickness under a Gaussian PSF of 1 px, and Gaussian
+The beads are drawn here, not by piv/_synthetic.py (whose uniform disks under a 2-D PSF are one
+profile of the model's family): a sphere's projected thickness under a Gaussian PSF of 1 px, and Gaussian
 blobs whose e^-2 radius is the bead radius (no rim at all), both on a 6 x 6 supersampled grid
 (PSF applied there, then integrated over the pixels), on an S-shaped centre line with gaps of half
 a bead diameter, among tracers of a third of the beads' brightness, under 2 % noise. The truth is
@@ -43,12 +43,12 @@ def _chain_image(kind, polarity, angle_deg, seed):
     ys, xs = np.mgrid[0:SHAPE[0] * SUPER, 0:SHAPE[1] * SUPER]
     xs, ys = (xs + 0.5) / SUPER - 0.5, (ys + 0.5) / SUPER - 0.5
     beads = np.zeros(xs.shape)
-    for x, y in centres:
+    for x, y in centres:  # the beads' images add (linear optics)
         rho2 = (xs - x) ** 2 + (ys - y) ** 2
         if kind == "sphere":
-            beads = np.maximum(beads, np.sqrt(np.clip(1.0 - rho2 / RADIUS**2, 0.0, None)))
+            beads += np.sqrt(np.clip(1.0 - rho2 / RADIUS**2, 0.0, None))
         else:
-            beads = np.maximum(beads, np.exp(-2.0 * rho2 / RADIUS**2))
+            beads += np.exp(-2.0 * rho2 / RADIUS**2)
     if kind == "sphere":
         beads = ndimage.gaussian_filter(beads, 1.0 * SUPER)  # the PSF, before the pixels
     beads = beads.reshape(SHAPE[0], SUPER, SHAPE[1], SUPER).mean(axis=(1, 3))
@@ -139,6 +139,31 @@ def test_soft_beads_with_gaps_are_one_filament(soft_chain):
           f"p {b.shape:g}, blur {b.blur:.3f} px, half-maximum radius {b.half_radius:.2f} px, "
           f"angle error {err:+.3f} deg")
     assert covered >= 0.96 and false <= 0.05, (covered, false)
+
+
+@pytest.mark.parametrize("seed", [9, 10])
+def test_dark_sphere_chain_with_gaps_is_not_split(seed):
+    """Dark spheres with gaps of half a diameter, seeds where one bead's fit (a more blurred,
+    smaller disk: R 3.3-3.4 px for 4) set the regrouping distance too short and the chain split
+    (2 and 4 of 10 beads kept, seed 9 flagged as two filaments): now one filament of all 10
+    beads, each found near its centre.
+
+    The issue's 98 % covered is not asserted: the dark chains' centres scatter 0.09-0.11 px rms
+    (tracers seen through the beads' rims, 1 - profile), which costs coverage and angle (mid-part
+    angle errors up to 0.45 deg over seeds 5-10, the reason of the dark Gaussian-blob xfail).
+    """
+    img, centres = _chain_image("sphere", "dark", angle_deg=23.0, seed=seed)
+    seg = piv.segment_filament(img)
+    assert seg.ok, seg.reason
+    assert seg.beads is not None and len(seg.beads.centres) == N_BEADS
+    off = np.hypot(*(seg.beads.centres[:, None] - centres[None]).T).min(axis=0)
+    truth = _truth(centres)
+    covered = (seg.core & truth).sum() / truth.sum()
+    false = (seg.core & ~truth).sum() / truth.sum()
+    print(f"\n[dark sphere, seed {seed}] covered {covered:.3f}, false {false:.3f}, R "
+          f"{seg.beads.radius:.3f} px, p {seg.beads.shape:g}, centres within {off.max():.3f} px")
+    assert off.max() < 0.5, off
+    assert covered >= 0.9 and false <= 0.05, (covered, false)
 
 
 def test_a_smooth_tube_is_not_taken_for_beads():
