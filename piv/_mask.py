@@ -39,6 +39,10 @@ _POLARITIES = ("auto", "bright", "dark")
 _STUCK_REACH = 2.5  # px: a tracer peak this close to a dark filament's core is stuck on it
 _SPOT_RADIUS = 1.5  # px: the part of a stuck tracer's spot that is inpainted
 _SOFT_EDGE = 1.5  # px: a bead's plateau is its radius less this (the optics' soft rim)
+# px: beads of a smaller fitted radius are not resolved. Their images add up to any smooth
+# object (a noise-free bar 4 px wide was fitted exactly by 13 beads of 1.5 px, its centre then
+# 0.25 px off): such a fit is no evidence of beads, and the threshold mask is kept
+_MIN_BEAD_RADIUS = 2.0
 
 
 def _check_image(image, name="image", allow_constant=False) -> np.ndarray:
@@ -411,15 +415,17 @@ def _bead_model(img, sign, core, d):
     """The bead chain's fitted model (piv/_beads.py) where it holds, else None; and the fit.
 
     It holds where the residuals on the beads are noise (robust scatter within 2 noise sigmas;
-    0 where the beads saturate), the radius is not at a bound of its fit, the beads do not
-    overlap (neighbours at least 1.7 radii apart: a tube is fitted by beads closer than that),
+    0 where the beads saturate), the radius is not at a bound of its fit nor under 2 px, the
+    beads do not overlap (neighbours at least 1.7 radii apart: a tube is fitted by beads closer
+    than that),
     and the beads explain the thresholded core: 95 % of it within a px of their disks (a piece of
     filament the model has no bead for would show), every centre on it (a bead fitted onto a
     tracer). The threshold core is not compared with the disks themselves: where half the local
     level falls on a bead depends on its profile.
     """
     fit = fit_bead_chain(img, sign, core, d, _noise_sigma(img))
-    if fit is None or not fit.rms <= 2.0 or fit.at_bound or len(fit.centres) < 2:
+    if (fit is None or not fit.rms <= 2.0 or fit.at_bound or len(fit.centres) < 2
+            or fit.radius < _MIN_BEAD_RADIUS):
         return None, fit
     spacing = cKDTree(fit.centres).query(fit.centres, k=2)[0][:, 1]
     if not np.median(spacing) >= 1.7 * fit.radius:
