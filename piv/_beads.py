@@ -58,6 +58,7 @@ _PHYSICAL_SHAPES = (0.0, 0.5, _GAUSSIAN)
 _SHAPE_COST = 2.0  # a profile held to a physical exponent may cost this much more (chi^2 + 4)
 _SHAPE_COST_FRACTION = 0.005  # or this fraction of the cost, if more
 _BLOB_BLUR = 0.4  # a blur above this fraction of the radius: a Gaussian blob
+_SPHERE_MARGIN = 1.0  # the sphere must lower the cost (chi^2 / 2) by more than this to win
 _SUB = 1
 # _SUB x _SUB Gauss-Legendre points of a pixel (offsets from its centre, px) and their weights
 _GL_X, _GL_W = np.polynomial.legendre.leggauss(_SUB)
@@ -437,7 +438,14 @@ def _fit(img, sign, core, d, noise, centres=None):
         softer = fits[0.5].cost < fits[0.0].cost
         if softer:
             fits[_GAUSSIAN] = solve(fits[0.5].x, _GAUSSIAN, max_nfev=_MAX_NFEV_MORE)
-        fit = min(fits.values(), key=lambda h: h.cost)
+        # The sphere wins only where it fits better by more than _SPHERE_MARGIN: a sphere under
+        # a smaller blur and a disk under a larger one can be the same image to within the
+        # noise, R 0.3 px apart (the generator's disks of 4 px, PSF 0.4 px, one frame of seeds
+        # 0-5: the sphere cost 0.8 less, R 4.29 px, 16 % false pixels). The allowance of the
+        # blob (below, >= 2) lost the real spheres of benchmarks/bead_profiles.py's dark chains
+        # (covered 0.51-0.70): their costs are that close too
+        margin = _SPHERE_MARGIN
+        fit = min(fits.values(), key=lambda h: h.cost - (margin if h is fits[0.0] else 0.0))
         # A bead blurred by more than 0.4 of its radius has no edge left in the image: it is
         # taken as a Gaussian blob (R its e^-2 radius), which then fits as well (a sphere under
         # a blur of 1.6 px for R = 2.4 px, where the blob is 4 px; a sphere of 4 px under the
