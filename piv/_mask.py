@@ -26,6 +26,7 @@ import hashlib
 import numpy as np
 from scipy import ndimage
 from scipy.spatial import cKDTree
+from skimage.feature import peak_local_max
 from skimage.filters import gaussian, threshold_otsu
 from skimage.measure import label
 from skimage.morphology import dilation, disk, h_maxima, opening, reconstruction, white_tophat
@@ -43,6 +44,8 @@ _SOFT_EDGE = 1.5  # px: a bead's plateau is its radius less this (the optics' so
 # object (a noise-free bar 4 px wide was fitted exactly by 13 beads of 1.5 px, its centre then
 # 0.25 px off): such a fit is no evidence of beads, and the threshold mask is kept
 _MIN_BEAD_RADIUS = 2.0
+# the necks between beads are this deep at least (see _neck_depth); a tube's are noise
+_MIN_NECK = 0.08
 
 
 def _check_image(image, name="image", allow_constant=False) -> np.ndarray:
@@ -170,6 +173,34 @@ def _has_sharp_rims(signal, core, most=0.75):
     near, q = _grow(core, 3.0), signal / top
     above = (near & (q >= 0.5)).sum()
     return bool(above > 0 and (near & (q > 0.2) & (q < 0.8)).sum() <= most * above)
+
+
+def _neck_depth(signal, core, d):
+    """Median depth of the necks between neighbouring beads: 1 - the bead-sized disk's mean
+    signal at the lowest point between two neighbouring peaks of it (<= 1.6 diameters apart)
+    over the peaks' mean; NaN with fewer than 3 peaks or no neighbours that near.
+
+    Beads, whatever their profile, narrow or dip between each other (touching uniform disks
+    0.13-0.25, gaps 0.65 on tests/test_piv_beads.py's chains); a tube's only dips are noise and
+    tracers (0.02-0.04 on tests/test_piv_geometry.py's tubes).
+    """
+    template = disk(max(1, int(round(0.5 * d)))).astype(float)
+    match = ndimage.correlate(np.where(ndimage.binary_dilation(core, disk(1)), signal, 0.0),
+                              template / template.sum(), mode="constant")
+    peaks = peak_local_max(match, min_distance=max(1, int(round(0.75 * d))),
+                           labels=core.astype(int), exclude_border=False)
+    if len(peaks) < 3:
+        return float("nan")
+    distance, neighbour = cKDTree(peaks).query(peaks, k=2)
+    t = np.linspace(0.0, 1.0, 9)[1:-1]
+    depths = []
+    for a, b, gap in zip(peaks, peaks[neighbour[:, 1]], distance[:, 1]):
+        if gap > 1.6 * d:
+            continue
+        line = ndimage.map_coordinates(match, (a[0] + t * (b[0] - a[0]), a[1] + t * (b[1] - a[1])),
+                                       order=1)
+        depths.append(1.0 - line.min() / (0.5 * (match[tuple(a)] + match[tuple(b)])))
+    return float(np.median(depths)) if depths else float("nan")
 
 
 def _plateau_level(signal, core, d):
@@ -356,7 +387,10 @@ def _segment_uncached(img, polarity, bead_diameter, threshold, min_size, opening
                 return _segment_uncached(inpaint_biharmonic(img, spots), pol, d, threshold,
                                          min_size, opening_radius, max_gap, _inpainted=True,
                                          _prior=_prior)
-        beads, fitted = _bead_model(img, sign, core, d)
+        # A smooth tube (no sharp rims, no necks) is no bead chain: the model's fit would fail
+        # on it after 1-2 s a frame (tubes of tests/test_piv_geometry.py)
+        tube = not _has_sharp_rims(signal, core) and _neck_depth(signal, core, d) < _MIN_NECK
+        beads, fitted = (None, None) if tube else _bead_model(img, sign, core, d)
         # Soft beads (a sphere, a Gaussian blob): their half-maximum pieces are smaller than the
         # beads by the fitted profile's spread (R less its half-maximum radius) at each end, so
         # the gaps between the pieces are wider by twice that; the pieces are grouped again at
