@@ -11,7 +11,10 @@ then re-measured on the signal itself, at half-way between the local background 
 (the half-maximum edge of each bead, whatever the illumination there). Bright tracers stuck on a
 dark filament's rim are found as regional maxima next to it and inpainted before a second pass.
 On a bead chain the mask is finally the disks of a fitted bead model (piv/_beads.py), which
-measures each bead from all of its rim pixels together instead of classifying them one by one.
+measures each bead from all of its pixels together instead of classifying them one by one, and
+whose radius is the bead's edge, not where half-maximum falls: on soft beads (a sphere, a
+Gaussian blob) the half-maximum pieces are regrouped at the fitted beads' scale, so that a chain
+with gaps stays one filament.
 """
 
 from __future__ import annotations
@@ -22,12 +25,14 @@ import hashlib
 
 import numpy as np
 from scipy import ndimage
+from scipy.spatial import cKDTree
+from skimage.feature import peak_local_max
 from skimage.filters import gaussian, threshold_otsu
 from skimage.measure import label
 from skimage.morphology import dilation, disk, h_maxima, opening, reconstruction, white_tophat
 from skimage.restoration import inpaint_biharmonic
 
-from ._beads import BeadChain, beads_of_diameter, fit_bead_chain
+from ._beads import BeadChain, _disks, beads_of_diameter, fit_bead_chain
 
 __all__ = ["FilamentSegmentation", "filament_mask", "segment_filament"]
 
@@ -35,6 +40,12 @@ _POLARITIES = ("auto", "bright", "dark")
 _STUCK_REACH = 2.5  # px: a tracer peak this close to a dark filament's core is stuck on it
 _SPOT_RADIUS = 1.5  # px: the part of a stuck tracer's spot that is inpainted
 _SOFT_EDGE = 1.5  # px: a bead's plateau is its radius less this (the optics' soft rim)
+# px: beads of a smaller fitted radius are not resolved. Their images add up to any smooth
+# object (a noise-free bar 4 px wide was fitted exactly by 13 beads of 1.5 px, its centre then
+# 0.25 px off): such a fit is no evidence of beads, and the threshold mask is kept
+_MIN_BEAD_RADIUS = 2.0
+# the necks between beads are this deep at least (see _neck_depth); a tube's are noise
+_MIN_NECK = 0.08
 
 
 def _check_image(image, name="image", allow_constant=False) -> np.ndarray:
@@ -79,10 +90,11 @@ class FilamentSegmentation:
     reason : str
         Why the frame is flagged ("" when ok).
     beads : BeadChain or None
-        The fitted bead model (centres, radius) where the filament is a bead chain and the model
-        holds; ``core`` is then its disks. None for tubes and where the fit was not kept. With a
+        The fitted bead model (centres, radius, profile) where the filament is a bead chain and
+        the model holds; ``core`` is then its disks. None for tubes and where the fit was not
+        kept. With a
         given ``bead_diameter``: that radius around the model's centres or, without the model,
-        around the bead-sized peaks of the signal (``edge`` and ``rms`` NaN).
+        around the bead-sized peaks of the signal (``blur`` and ``rms`` NaN).
     """
 
     core: np.ndarray
@@ -163,6 +175,34 @@ def _has_sharp_rims(signal, core, most=0.75):
     return bool(above > 0 and (near & (q > 0.2) & (q < 0.8)).sum() <= most * above)
 
 
+def _neck_depth(signal, core, d):
+    """Median depth of the necks between neighbouring beads: 1 - the bead-sized disk's mean
+    signal at the lowest point between two neighbouring peaks of it (<= 1.6 diameters apart)
+    over the peaks' mean; NaN with fewer than 3 peaks or no neighbours that near.
+
+    Beads, whatever their profile, narrow or dip between each other (touching uniform disks
+    0.13-0.25, gaps 0.65 on tests/test_piv_beads.py's chains); a tube's only dips are noise and
+    tracers (0.02-0.04 on tests/test_piv_geometry.py's tubes).
+    """
+    template = disk(max(1, int(round(0.5 * d)))).astype(float)
+    match = ndimage.correlate(np.where(ndimage.binary_dilation(core, disk(1)), signal, 0.0),
+                              template / template.sum(), mode="constant")
+    peaks = peak_local_max(match, min_distance=max(1, int(round(0.75 * d))),
+                           labels=core.astype(int), exclude_border=False)
+    if len(peaks) < 3:
+        return float("nan")
+    distance, neighbour = cKDTree(peaks).query(peaks, k=2)
+    t = np.linspace(0.0, 1.0, 9)[1:-1]
+    depths = []
+    for a, b, gap in zip(peaks, peaks[neighbour[:, 1]], distance[:, 1]):
+        if gap > 1.6 * d:
+            continue
+        line = ndimage.map_coordinates(match, (a[0] + t * (b[0] - a[0]), a[1] + t * (b[1] - a[1])),
+                                       order=1)
+        depths.append(1.0 - line.min() / (0.5 * (match[tuple(a)] + match[tuple(b)])))
+    return float(np.median(depths)) if depths else float("nan")
+
+
 def _plateau_level(signal, core, d):
     """Local filament level of a bead chain: mean signal of the bead interiors near each pixel
     (normalised Gaussian convolution, width half a bead diameter).
@@ -239,6 +279,53 @@ def _segment(img, polarity="auto", bead_diameter=None, threshold=None, min_size=
     return seg
 
 
+
+def _group(kept, gap):
+    """The largest group of the pieces ``kept`` closer than ``gap`` px, and the runner-up's area.
+
+    Pieces closer than the gap join one group: the pieces grown by half the gap are labelled.
+    """
+    groups = label(_grow(kept, max(1.0, gap / 2)), connectivity=2)
+    group_area = np.bincount(groups[kept], minlength=groups.max() + 1)
+    order = np.argsort(group_area)[::-1]
+    runner_up = int(group_area[order[1]]) if len(order) > 1 else 0
+    return kept & (groups == int(order[0])), runner_up
+
+
+def _chain_gap(kept, max_gap):
+    """Grouping distance of pieces spaced along a chain, px: the largest distance (edge to
+    edge, plus 0.5 px) from a piece to its nearest other piece among those within ``max_gap``,
+    where at least 3 pieces and most of them (3/4) have a neighbour that near; else 0."""
+    pieces, n = ndimage.label(kept, structure=np.ones((3, 3)))
+    if n < 3:
+        return 0.0
+    rows, cols = np.nonzero(pieces)
+    which = pieces[rows, cols]
+    points = np.column_stack([cols, rows]).astype(float)
+    nearest = np.array([cKDTree(points[which != k]).query(points[which == k])[0].min() - 1.0
+                        for k in range(1, n + 1)])
+    near = nearest <= max_gap
+    if np.mean(near) < 0.75:
+        return 0.0
+    return float(nearest[near].max() + 0.5)
+
+
+def _rims(signal, level, core, d, small_radius):
+    """The rims from the signal itself (the opening rounds them off by the noise), within one
+    pixel of the tracer-free ``core``, at half-way between the filament's ``level`` and the local
+    background: the top-hat's reference is the noise's lower envelope, not its median."""
+    distance = ndimage.distance_transform_edt(~core)
+    ring = (distance > 2) & (distance <= max(2.0, np.ceil(d)))
+    offset = float(np.median(signal[ring])) if ring.any() else 0.0
+    # Beads a few px across: the opening's disk does not fit in a bead's plateau (radius less
+    # the soft rim), so its maximum is low and the rims would lie outside the beads; their
+    # interiors give the level (17 beads of 5.8 px: false pixels 9.4 -> 7.0 %). Not on a
+    # tube, whose peaked cross-section has no plateau (its mask would narrow).
+    if small_radius > 0.5 * d - _SOFT_EDGE and _has_sharp_rims(signal, core):
+        level = np.maximum(level, _plateau_level(signal, core, d))
+    return (signal - offset > 0.5 * (level - offset)) & ndimage.binary_dilation(core, disk(1))
+
+
 def _segment_uncached(img, polarity, bead_diameter, threshold, min_size, opening_radius,
                       max_gap, _inpainted=False, _prior=False):
     high = _high_pass(img) if polarity == "auto" or bead_diameter is None else None
@@ -283,29 +370,10 @@ def _segment_uncached(img, polarity, bead_diameter, threshold, min_size, opening
     # is narrower than the bead (a Gaussian bead's 0.59 d), so with gaps of half a diameter the
     # pieces lie ~0.9 d apart. Estimated diameters are of those pieces already.
     gap = (1.0 if _prior else 0.75) * d if max_gap is None else float(max_gap)
-    # pieces closer than the gap join one group: label the pieces grown by half the gap
-    groups = label(_grow(kept, max(1.0, gap / 2)), connectivity=2)
-    group_area = np.bincount(groups[kept], minlength=groups.max() + 1)
-    order = np.argsort(group_area)[::-1]
-    best = int(order[0])
-    core = kept & (groups == best)
+    core, runner_up = _group(kept, gap)
     beads = None
     if threshold is None:
-        # The rims from the signal itself (the opening rounds them off by the noise), within one
-        # pixel of the tracer-free core, at half-way between the filament's level and the local
-        # background: the top-hat's reference is the noise's lower envelope, not its median.
-        distance = ndimage.distance_transform_edt(~core)
-        ring = (distance > 2) & (distance <= max(2.0, np.ceil(d)))
-        offset = float(np.median(signal[ring])) if ring.any() else 0.0
-        # Beads a few px across: the opening's disk does not fit in a bead's plateau (radius less
-        # the soft rim), so its maximum is low and the rims would lie outside the beads; their
-        # interiors give the level (17 beads of 5.8 px: false pixels 9.4 -> 7.0 %). Not on a
-        # tube, whose peaked cross-section has no plateau (its mask would narrow).
-        beaded = _has_sharp_rims(signal, core)
-        if small_radius > 0.5 * d - _SOFT_EDGE and beaded:
-            level = np.maximum(level, _plateau_level(signal, core, d))
-        core = ((signal - offset > 0.5 * (level - offset))
-                & ndimage.binary_dilation(core, disk(1)))
+        core = _rims(signal, level, core, d, small_radius)
         if pol == "dark" and not _inpainted:
             # A bright tracer stuck on a dark bead's rim lifts the rim pixels under it above half
             # the level (its tail adds to the rim's slope: no opening takes it off): a notch in
@@ -319,10 +387,39 @@ def _segment_uncached(img, polarity, bead_diameter, threshold, min_size, opening
                 return _segment_uncached(inpaint_biharmonic(img, spots), pol, d, threshold,
                                          min_size, opening_radius, max_gap, _inpainted=True,
                                          _prior=_prior)
-        if beaded:
-            beads = _bead_model(img, sign, core, d)
-            if beads is not None:
-                core = beads.mask
+        # A smooth tube (no sharp rims, no necks) is no bead chain: the model's fit would fail
+        # on it after 1-2 s a frame (tubes of tests/test_piv_geometry.py)
+        tube = not _has_sharp_rims(signal, core) and _neck_depth(signal, core, d) < _MIN_NECK
+        beads, fitted = (None, None) if tube else _bead_model(img, sign, core, d)
+        # Soft beads (a sphere, a Gaussian blob): their half-maximum pieces are smaller than the
+        # beads by the fitted profile's spread (R less its half-maximum radius) at each end, so
+        # the gaps between the pieces are wider by twice that; the pieces are grouped again at
+        # the beads' scale and the model refitted on the whole chain. The fit of one piece (a
+        # single bead, where the chain split) is enough to start; a fit of more beads tells the
+        # profile better, so the grouping is redone from it while the chain grows (3 rounds).
+        for _ in range(3):
+            if fitted is None or not fitted.rms <= 2.0 or max_gap is not None:
+                break
+            spread = max(0.0, fitted.radius - fitted.half_radius)
+            wider_gap = max(gap, (1.0 if _prior else 0.75) * 2.0 * fitted.radius) + 2.0 * spread
+            # One bead's fit does not tell a blurred sphere from a more blurred, smaller disk
+            # (dark spheres with gaps of half a diameter: R 3.4 px as a disk for 4, the chain
+            # split in 2-5 of 10 beads on 3 of 6 seeds): the pieces' own spacing counts too,
+            # where the chain's pieces are evenly spaced no farther apart than a soft bead's
+            # pieces can be (half a diameter's gap plus twice a Gaussian blob's spread: 3.1
+            # radii of its half-maximum piece)
+            wider_gap = max(wider_gap, _chain_gap(kept, max_gap=3.1 * fitted.half_radius))
+            if not wider_gap > gap + 0.5:
+                break
+            wider, wider_runner_up = _group(kept, wider_gap)
+            if not wider.sum() > (kept & _grow(core, 1.0)).sum():
+                break
+            core = _rims(signal, level, wider, d, small_radius)
+            runner_up = wider_runner_up
+            gap = wider_gap
+            beads, fitted = _bead_model(img, sign, core, d)
+        if beads is not None:
+            core = beads.mask
         if _prior:
             # the user's diameter: disks around the centres, whatever the rim's profile
             beads = beads_of_diameter(signal, core, d, beads)
@@ -333,7 +430,7 @@ def _segment_uncached(img, polarity, bead_diameter, threshold, min_size, opening
         raise ValueError(f"largest filament candidate has {area} px < min_size={min_size}: "
                          "no filament found")
     reason = ""
-    if len(order) > 1 and group_area[order[1]] >= 0.5 * area:
+    if runner_up >= 0.5 * area:
         reason = "two filament-sized objects in the image"
     elif core[0].any() or core[-1].any() or core[:, 0].any() or core[:, -1].any():
         reason = "the filament touches the image border (it may leave the image)"
@@ -349,19 +446,30 @@ def _segment_uncached(img, polarity, bead_diameter, threshold, min_size, opening
 
 
 def _bead_model(img, sign, core, d):
-    """The bead chain's fitted model (piv/_beads.py) where it holds, else None.
+    """The bead chain's fitted model (piv/_beads.py) where it holds, else None; and the fit.
 
     It holds where the residuals on the beads are noise (robust scatter within 2 noise sigmas;
-    0 where the beads saturate), the radius is not at a bound of its fit, and the disks cover
-    the thresholded core and stay near it (a piece of filament the model has no bead for, or a
-    bead fitted onto a tracer, would show there).
+    0 where the beads saturate), the radius is not at a bound of its fit nor under 2 px, the
+    beads do not overlap (neighbours at least 1.7 radii apart: a tube is fitted by beads closer
+    than that),
+    and the beads explain the thresholded core: 95 % of it within a px of their disks (a piece of
+    filament the model has no bead for would show), every centre on it (a bead fitted onto a
+    tracer). The threshold core is not compared with the disks themselves: where half the local
+    level falls on a bead depends on its profile.
     """
     fit = fit_bead_chain(img, sign, core, d, _noise_sigma(img))
-    if fit is None or not fit.rms <= 2.0 or not 0.26 * d < fit.radius < 0.74 * d:
-        return None
-    covered = (fit.mask & core).sum() / core.sum()
-    outside = (fit.mask & ~_grow(core, 1.5)).sum() / core.sum()
-    return fit if covered >= 0.9 and outside <= 0.02 else None
+    if (fit is None or not fit.rms <= 2.0 or fit.at_bound or len(fit.centres) < 2
+            or fit.radius < _MIN_BEAD_RADIUS):
+        return None, fit
+    spacing = cKDTree(fit.centres).query(fit.centres, k=2)[0][:, 1]
+    if not np.median(spacing) >= 1.7 * fit.radius:
+        return None, fit
+    # every part of the filament has a bead (within its radius and a px), every bead is on it
+    covered = (_disks(core.shape, fit.centres, fit.radius + 1.0) & core).sum() / core.sum()
+    cols, rows = np.round(fit.centres).astype(int).T
+    inside = _grow(core, 1.0)[np.clip(rows, 0, core.shape[0] - 1),
+                              np.clip(cols, 0, core.shape[1] - 1)]
+    return (fit if covered >= 0.95 and inside.all() else None), fit
 
 
 def _length_reason(length_px, n_beads, bead_diameter, length, length_tol):
