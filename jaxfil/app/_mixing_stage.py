@@ -302,7 +302,8 @@ def fitted_flux(result, params, frequencies, n_segments, *, true_heights=None, n
     :func:`inverse.propagate` (one flux evaluation and its forward-mode Jacobian). Where a
     parameter the flux depends on is held by the fit (not determined by the data), the SE is
     conditional on its held value, and the group says so (attribute ``held``). Also the flux of
-    the straight rod at the fitted heights (the filament 1e5 times stiffer) and, given
+    the straight rod at the fitted heights (1e5 times the stiffer of the fitted and the given
+    A) and, given
     `true_heights`, of the true filament (``params``' A and M). The flux is one compiled program
     without host callbacks (the library checks the inputs on the host and raises
     :class:`jaxfil.SteppedOutError` after it), so a second process loads it from the persistent
@@ -340,9 +341,12 @@ def fitted_flux(result, params, frequencies, n_segments, *, true_heights=None, n
     value, se = inverse.propagate(
         result, lambda p: _flux(p, fil, field, freqs, eta, what="fitted filament", throw=False,
                                 **rule), held="conditional" if held else "nan")
+    # The rod is stiffer than the filament by RIGID_FACTOR whatever the fit held A at: a held A
+    # at the floppy end of its profile (0.005 x the truth in image-level seeds) times 1e5 left a
+    # magnetoelastic number ~0.4, a rod still bent and pumping.
+    stiff = max(float(result.params["bending_modulus"]), float(params["bending_modulus"]))
     rod = np.asarray(_flux({"height": jnp.asarray(heights), "bending_modulus": RIGID_FACTOR
-                            * float(result.params["bending_modulus"])}, fil, field, freqs, eta,
-                           what="rod", **rule))
+                            * stiff}, fil, field, freqs, eta, what="rod", **rule))
     true = None
     if true_heights is not None:
         true = np.asarray(_flux({"height": jnp.asarray(true_heights, float)}, fil, field, freqs,
