@@ -101,7 +101,8 @@ def test_fitted_flux_equals_the_checked_program():
     checked = jax.jit(_library(fil, throw=True))
     value, se = inverse.propagate(res, checked)
     rod = checked({"height": jnp.asarray(HEIGHTS),
-                   "bending_modulus": _mixing_stage.RIGID_FACTOR * 2.5e-21})
+                   "bending_modulus": _mixing_stage.RIGID_FACTOR
+                   * max(2.5e-21, PARAMS["bending_modulus"])})
     true = checked({"height": jnp.asarray(true_heights)})
     for mine, ref in ((got["flux"], value), (got["stderr"], se), (got["rod_flux"], rod),
                       (got["true_flux"], true)):
