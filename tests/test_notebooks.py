@@ -29,8 +29,12 @@ def test_notebook_is_stored_without_outputs(path):
 # notebook compiles a two-condition fit (~1 min; tests/test_design.py checks inverse.design and
 # `jaxfil design`), the inference notebook its fits (~80 s; tests/test_inverse_*.py and
 # test_cli.py's chain run the same calls), the mixing notebook its sweeps (~90-120 s;
-# tests/test_mixing.py and test_cli.py's mixing command).
-SLOW_NOTEBOOKS = {"03_inference", "05_mixing", "06_design"}
+# tests/test_mixing.py and test_cli.py's mixing command), the forward-model notebook its first
+# compilations (~48 s; tests/test_mechanics.py, test_flow.py, test_dynamics.py) and the sweep
+# notebook its sweeps (~21 s; tests/test_sweep.py, test_sharding.py). The PIV notebook runs by
+# default.
+SLOW_NOTEBOOKS = {"01_forward_model", "03_inference", "04_frequency_sweep", "05_mixing",
+                  "06_design"}
 
 
 @pytest.mark.parametrize("path", [pytest.param(p, marks=pytest.mark.slow)
