@@ -103,17 +103,24 @@ class BeadChain:
     at_bound: bool = False
 
 
-def _initial_centres(signal, core, d):
-    """Bead centres from the peaks of the signal correlated with a bead-sized disk, plus one
-    bead in every part of the core farther than a radius from all of them."""
-    r = 0.5 * d
-    template = disk(max(1, int(round(r)))).astype(float)
+def disk_match_peaks(signal, core, d):
+    """The signal near ``core`` correlated with a bead-sized disk (diameter ``d`` px), and its
+    peaks on the core ((K, 2) row, col) at least 0.75 d apart."""
+    template = disk(max(1, int(round(0.5 * d)))).astype(float)
     match = ndimage.correlate(np.where(ndimage.binary_dilation(core, disk(1)), signal, 0.0),
                               template / template.sum(), mode="constant")
     # neighbours of a touching chain are a diameter apart; the necks between them are shallow
     # maxima of the match half a diameter from both
     peaks = peak_local_max(match, min_distance=max(1, int(round(0.75 * d))),
                            labels=core.astype(int), exclude_border=False)
+    return match, peaks
+
+
+def _initial_centres(signal, core, d):
+    """Bead centres from the peaks of the signal correlated with a bead-sized disk, plus one
+    bead in every part of the core farther than a radius from all of them."""
+    r = 0.5 * d
+    match, peaks = disk_match_peaks(signal, core, d)
     centres = [p[::-1].astype(float) for p in peaks]
     rows, cols = np.indices(core.shape)
     for _ in range(8):  # a bead the peaks missed (a neck's shallow maximum, a stuck tracer's)

@@ -26,13 +26,12 @@ import hashlib
 import numpy as np
 from scipy import ndimage
 from scipy.spatial import cKDTree
-from skimage.feature import peak_local_max
 from skimage.filters import gaussian, threshold_otsu
 from skimage.measure import label
 from skimage.morphology import dilation, disk, h_maxima, opening, reconstruction, white_tophat
 from skimage.restoration import inpaint_biharmonic
 
-from ._beads import BeadChain, _disks, beads_of_diameter, fit_bead_chain
+from ._beads import BeadChain, _disks, beads_of_diameter, disk_match_peaks, fit_bead_chain
 
 __all__ = ["FilamentSegmentation", "filament_mask", "segment_filament"]
 
@@ -184,11 +183,7 @@ def _neck_depth(signal, core, d):
     0.13-0.25, gaps 0.65 on tests/test_piv_beads.py's chains); a tube's only dips are noise and
     tracers (0.02-0.04 on tests/test_piv_geometry.py's tubes).
     """
-    template = disk(max(1, int(round(0.5 * d)))).astype(float)
-    match = ndimage.correlate(np.where(ndimage.binary_dilation(core, disk(1)), signal, 0.0),
-                              template / template.sum(), mode="constant")
-    peaks = peak_local_max(match, min_distance=max(1, int(round(0.75 * d))),
-                           labels=core.astype(int), exclude_border=False)
+    match, peaks = disk_match_peaks(signal, core, d)
     if len(peaks) < 3:
         return float("nan")
     distance, neighbour = cKDTree(peaks).query(peaks, k=2)
