@@ -108,6 +108,9 @@ def test_simulate_config_file_and_flag_precedence(tmp_path, capsys):
 
 
 # ---------------------------------------------------------------------------------- mixing
+# slow (50 s, the suite's budget): the mixing functions are tested in test_mixing.py and the
+# demo runs the fitted-flux stage through the CLI (test_demo.py)
+@pytest.mark.slow
 def test_mixing_compares_the_bent_filament_with_a_rod(tmp_path, capsys):
     """`jaxfil mixing` on a small case: the bent filament pumps upward, more at the higher
     frequency, the straight rod (the filament 1e5 times stiffer) does not; above step-out there

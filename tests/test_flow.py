@@ -149,7 +149,10 @@ def _test_points(state, n_grid=9):
                            [[5 * L, -3 * L, h], [0.51 * L, 0.0, h]]])
 
 
-@pytest.mark.parametrize("n_segments, wall", [(80, True), (40, True), (20, True), (80, False)])
+# N = 20 takes the closed-form near rule and N = 80 quadrature (test_flow_near_rule.py); N = 40
+# (1.5 segment lengths 2.7 um > radius) repeats the closed-form path (17 s) and runs with -m slow.
+@pytest.mark.parametrize("n_segments, wall", [
+    (80, True), pytest.param(40, True, marks=pytest.mark.slow), (20, True), (80, False)])
 def test_near_far_split_matches_the_closed_form(n_segments, wall):
     """The default near/far evaluation (Gauss-Legendre far away, closed form or order-6 rules
     close by) agrees with every segment in closed form. N = 40 and 20 are thinner than 1.5
