@@ -52,13 +52,19 @@ _MAX_NFEV_MORE = 100  # least-squares evaluations for each profile after the fir
 _MAX_BEADS, _MAX_PIXELS = 40, 15000  # larger fits are not tried (chains of 11-17 beads)
 _TRACER_AREA = 13  # px: a regional maximum at most this large beside the beads is a tracer
 _TRACER_SPOT = 2.0  # px about its maximum: the tracer's spot left out of the fit
+_TRACER_PSF = 0.75  # px: a tracer's spot (piv/_synthetic.py's particles), the residuals' filter
+_TRACER_SIGMAS = 3.0  # a residual blob this many smoothed-noise sigmas high is a tracer
+_TRACER_RING = 2.5  # px: where a tracer's smoothed blob has fallen off (to e^-5.6 of its peak)
 # the exponents of the physical profiles fitted: a uniform disk, a sphere's projected thickness,
 # a Gaussian blob (the family's upper end)
 _PHYSICAL_SHAPES = (0.0, 0.5, _GAUSSIAN)
 _SHAPE_COST = 2.0  # a profile held to a physical exponent may cost this much more (chi^2 + 4)
 _SHAPE_COST_FRACTION = 0.005  # or this fraction of the cost, if more
 _BLOB_BLUR = 0.4  # a blur above this fraction of the radius: a Gaussian blob
-_SPHERE_MARGIN = 1.0  # the sphere must lower the cost (chi^2 / 2) by more than this to win
+_SCREEN_BAND = 5.0  # a profile whose fit with the centres held costs this much (or 0.5 %)
+# more than its rival's is not fitted with them free (see screened)
+_SPHERE_MARGIN = 1.0  # the sphere must lower the cost (chi^2 / 2, in units of the residuals'
+# own scatter) by more than this to win
 _SUB = 1
 # _SUB x _SUB Gauss-Legendre points of a pixel (offsets from its centre, px) and their weights
 _GL_X, _GL_W = np.polynomial.legendre.leggauss(_SUB)
@@ -351,8 +357,12 @@ def _fit(img, sign, core, d, noise, centres=None):
     def raw(p):
         return (np.minimum(model(p)[0], saturated) - values) / sigma
 
+    # pixels left out after the first fit (0): tracers behind or beside the beads, seen in its
+    # residuals (see _tracer_spots)
+    weight = np.ones(n_pix)
+
     def residuals(p):
-        return raw(p)
+        return raw(p) * weight
 
     def jacobian(p):
         out, dist, dx, dy, grid, tab, prof, share, beads, lookup = model(p)
@@ -378,10 +388,12 @@ def _fit(img, sign, core, d, noise, centres=None):
         pix = np.broadcast_to(np.arange(n_pix), near.shape)
         first = 6 + 3 * near
         # d/dx of |x - c| is -(x - c) / dist: moving the bead right moves its profile right
-        np.add.at(jac, (pix, first), -amp * ((slope * dx) @ _SUB_WEIGHTS))
-        np.add.at(jac, (pix, first + 1), -amp * ((slope * dy) @ _SUB_WEIGHTS))
-        np.add.at(jac, (pix, first + 2), sign * share * (prof @ _SUB_WEIGHTS) * live)
-        return jac
+        # a pixel's near beads are distinct (cKDTree's k nearest): no index repeats, so plain
+        # assignment (np.add.at was a fifth of the Jacobian's time)
+        jac[pix, first] = -amp * ((slope * dx) @ _SUB_WEIGHTS)
+        jac[pix, first + 1] = -amp * ((slope * dy) @ _SUB_WEIGHTS)
+        jac[pix, first + 2] = sign * share * (prof @ _SUB_WEIGHTS) * live
+        return jac * weight[:, None]
 
     p0 = np.concatenate([[background, 0.0, 0.0, 0.5 * d, 0.0, 0.5],
                          np.column_stack([centres, amp0]).ravel()])
@@ -397,11 +409,14 @@ def _fit(img, sign, core, d, noise, centres=None):
 
     held = {"theta": True}  # the exponent is never a variable of the fit (see solve)
 
-    def solve(start, shape, max_nfev=100):
-        """least_squares from ``start`` with the exponent held at ``shape`` (not a variable)."""
+    def solve(start, shape, max_nfev=100, centres_free=True):
+        """least_squares from ``start`` with the exponent held at ``shape`` (not a variable);
+        with ``centres_free`` False the bead centres are held too."""
         start = start.copy()
         free = np.ones(len(start), dtype=bool)
         free[4] = False
+        if not centres_free:
+            free[6::3] = free[7::3] = False
         # it starts where its half-maximum radius is the start's (a sphere's R lies farther out
         # than a disk's)
         half = half_maximum_radius(start[3], np.expm1(start[4]), _seen(start[5]))
@@ -429,6 +444,19 @@ def _fit(img, sign, core, d, noise, centres=None):
         res.x = full(res.x)
         return res
 
+    def screened(start, shape, rival):
+        """The fit of ``shape``, its centres first held at ``start``'s; fitted with them only
+        where that comes within reach of the ``rival`` cost. Held, the cost is at most
+        0.01-0.9 above the full fit's on tests/test_bead_profiles.py's dark spheres and
+        benchmarks/piv.py's frame (a bead's centre does not depend on its profile) and the
+        least-squares steps see 2 + 3 + n columns, not 3 n more: a profile that loses by
+        more than the band costs a third as much."""
+        held_fit = solve(start, shape, max_nfev=_MAX_NFEV_MORE, centres_free=False)
+        held_fit.centres_held = True
+        if held_fit.cost > rival + max(_SCREEN_BAND, _SHAPE_COST_FRACTION * rival):
+            return held_fit
+        return solve(held_fit.x, shape, max_nfev=_MAX_NFEV_MORE)
+
     try:
         # The exponent, the radius and the blur trade against each other on a soft bead: fitted
         # freely, a sphere's exponent came out 0.34-0.70 and its R 3.83-4.22 px over noise seeds
@@ -441,38 +469,96 @@ def _fit(img, sign, core, d, noise, centres=None):
         # The best fit wins; the blob also where it fits about as well (a blob under a blur is
         # a sphere or a disk under a wider one).
         fits = {0.0: solve(p0, 0.0, max_nfev=200)}
-        fits[0.5] = solve(fits[0.0].x, 0.5, max_nfev=_MAX_NFEV_MORE)
+        # on a dark chain the tracers behind the beads' rims show through: left out where the
+        # first fit's residuals show them (a bright chain hides them; those beside it are out)
+        spots = (_tracer_spots(-raw(fits[0.0].x), rows, cols, img.shape) if sign < 0
+                 else np.zeros(n_pix, dtype=bool))
+        if spots.any():
+            weight[spots] = 0.0
+            fits[0.0] = solve(fits[0.0].x, 0.0, max_nfev=_MAX_NFEV_MORE)
+        fits[0.5] = screened(fits[0.0].x, 0.5, fits[0.0].cost)
         softer = fits[0.5].cost < fits[0.0].cost
         if softer:
-            fits[_GAUSSIAN] = solve(fits[0.5].x, _GAUSSIAN, max_nfev=_MAX_NFEV_MORE)
+            fits[_GAUSSIAN] = screened(fits[0.5].x, _GAUSSIAN, fits[0.5].cost)
         # The sphere wins only where it fits better by more than _SPHERE_MARGIN: a sphere under
         # a smaller blur and a disk under a larger one can be the same image to within the
         # noise, R 0.3 px apart (the generator's disks of 4 px, PSF 0.4 px, one frame of seeds
         # 0-5: the sphere cost 0.8 less, R 4.29 px, 16 % false pixels). The allowance of the
         # blob (below, >= 2) lost the real spheres of benchmarks/bead_profiles.py's dark chains
         # (covered 0.51-0.70): their costs are that close too
-        margin = _SPHERE_MARGIN
+        # in units of the noise the residuals show: the noise estimated from the image's
+        # neighbour differences was 1.1-1.4x the residuals' scatter on tests/test_bead_profiles.py's
+        # dark spheres (seeds 5-10), so a cost margin of 1 in its units was one of 1.2-1.9 in
+        # the noise's, and the sphere lost where it lowered chi^2 by ~2
+        margin = _SPHERE_MARGIN * _robust_scale(raw(fits[0.0].x)[weight > 0]) ** 2
         fit = min(fits.values(), key=lambda h: h.cost - (margin if h is fits[0.0] else 0.0))
         # A bead blurred by more than 0.4 of its radius has no edge left in the image: it is
         # taken as a Gaussian blob (R its e^-2 radius), which then fits as well (a sphere under
         # a blur of 1.6 px for R = 2.4 px, where the blob is 4 px; a sphere of 4 px under the
         # PSF of 1 px: 0.25); so is the blob wherever it fits about as well as the best
         allowed = fit.cost + max(_SHAPE_COST, _SHAPE_COST_FRACTION * fit.cost)
-        if fit.x[5] > _BLOB_BLUR * fit.x[3] and _GAUSSIAN not in fits:
-            fits[_GAUSSIAN] = solve(fit.x, _GAUSSIAN, max_nfev=_MAX_NFEV_MORE)
-        if _GAUSSIAN in fits and (fits[_GAUSSIAN].cost <= allowed
-                                  or fit.x[5] > _BLOB_BLUR * fit.x[3]):
+        if fit.x[5] > _BLOB_BLUR * fit.x[3]:  # the blob, whatever it costs
+            if _GAUSSIAN not in fits:
+                fits[_GAUSSIAN] = solve(fit.x, _GAUSSIAN, max_nfev=_MAX_NFEV_MORE)
+            elif getattr(fits[_GAUSSIAN], "centres_held", False):
+                fits[_GAUSSIAN] = solve(fits[_GAUSSIAN].x, _GAUSSIAN, max_nfev=_MAX_NFEV_MORE)
             fit = fits[_GAUSSIAN]
+        elif _GAUSSIAN in fits and fits[_GAUSSIAN].cost <= allowed:
+            fit = fits[_GAUSSIAN]
+        if getattr(fit, "centres_held", False):  # a screened fit won after all: its centres too
+            fit = solve(fit.x, float(np.expm1(fit.x[4])), max_nfev=_MAX_NFEV_MORE)
     except (ValueError, np.linalg.LinAlgError):
         return None
     _, radius, theta, blur, beads = unpack(fit.x)
     on_core = core[rows, cols]
-    rms = float(1.4826 * np.median(np.abs(raw(fit.x)[on_core])))
+    rms = _robust_scale(raw(fit.x)[on_core])
     return BeadChain(beads[:, :2].copy(), float(radius), float(blur), beads[:, 2].copy(),
                      _disks(core.shape, beads[:, :2], radius), rms, float(np.expm1(theta)),
                      half_maximum_radius(radius, float(np.expm1(theta)), _seen(blur)),
                      bool(np.isclose(radius, lower[3], rtol=1e-3)
                           or np.isclose(radius, upper[3], rtol=1e-3)))
+
+
+def _robust_scale(r):
+    """Robust scatter of residuals (1.4826 x their median absolute value)."""
+    return float(1.4826 * np.median(np.abs(r)))
+
+
+def _tracer_spots(excess, rows, cols, shape):
+    """Which fitted pixels lie within ``_TRACER_SPOT`` px of a tracer seen in the residuals.
+
+    ``excess`` is (image - model) / noise at the pixels (``rows``, ``cols``) of an image of
+    ``shape``. Tracers are bright against either polarity: behind a dark bead's rim one shows
+    through (``1 - profile`` of it), on the rim's slope, where it forms no regional maximum of
+    the image, but it is a compact bright blob of the residuals: a peak of the residuals
+    smoothed by the tracer's PSF (``_TRACER_PSF``, the matched filter) above ``_TRACER_SIGMAS``
+    of the smoothed noise, higher than twice the smoothed residual ``_TRACER_RING`` px around
+    it (a misfit of the beads' profile leaves rings and bands, not blobs).
+    """
+    res = np.zeros(shape)
+    fitted = np.zeros(shape, dtype=bool)
+    res[rows, cols], fitted[rows, cols] = excess, True
+    smooth = ndimage.gaussian_filter(res, _TRACER_PSF, mode="constant")
+    # the fitted pixels' share of the kernel: the smoothed residual of a pixel near the window's
+    # edge is not diluted by the pixels outside it
+    share = ndimage.gaussian_filter(fitted.astype(float), _TRACER_PSF, mode="constant")
+    smooth = np.where(share > 0.5, smooth / np.maximum(share, 1e-12), 0.0)
+    noise = 1.0 / (2.0 * np.sqrt(np.pi) * _TRACER_PSF)  # the smoothed unit white noise's sd
+    peaks = peak_local_max(smooth, min_distance=2, threshold_abs=_TRACER_SIGMAS * noise,
+                           exclude_border=False)
+    if len(peaks) == 0:
+        return np.zeros(len(rows), dtype=bool)
+    angles = np.linspace(0.0, 2.0 * np.pi, 16, endpoint=False)
+    ring_r = np.clip(peaks[:, :1] + _TRACER_RING * np.sin(angles), 0, shape[0] - 1)
+    ring_c = np.clip(peaks[:, 1:] + _TRACER_RING * np.cos(angles), 0, shape[1] - 1)
+    ring = np.median(ndimage.map_coordinates(smooth, [ring_r.ravel(), ring_c.ravel()],
+                                             order=1).reshape(ring_r.shape), axis=1)
+    top = smooth[peaks[:, 0], peaks[:, 1]]
+    peaks = peaks[top > 2.0 * np.maximum(ring, 0.0)]
+    if len(peaks) == 0:
+        return np.zeros(len(rows), dtype=bool)
+    near = cKDTree(peaks).query(np.column_stack([rows, cols]))[0]
+    return near <= _TRACER_SPOT
 
 
 def _disks(shape, centres, radius):
