@@ -536,13 +536,10 @@ def _tracer_spots(excess, rows, cols, shape):
     it (a misfit of the beads' profile leaves rings and bands, not blobs).
     """
     res = np.zeros(shape)
-    fitted = np.zeros(shape, dtype=bool)
-    res[rows, cols], fitted[rows, cols] = excess, True
+    res[rows, cols] = excess
+    # pixels outside the fit count as 0 (no excess): near the window's edge the filter is
+    # diluted, not renormalised (which raised the noise there and found spots in it)
     smooth = ndimage.gaussian_filter(res, _TRACER_PSF, mode="constant")
-    # the fitted pixels' share of the kernel: the smoothed residual of a pixel near the window's
-    # edge is not diluted by the pixels outside it
-    share = ndimage.gaussian_filter(fitted.astype(float), _TRACER_PSF, mode="constant")
-    smooth = np.where(share > 0.5, smooth / np.maximum(share, 1e-12), 0.0)
     noise = 1.0 / (2.0 * np.sqrt(np.pi) * _TRACER_PSF)  # the smoothed unit white noise's sd
     peaks = peak_local_max(smooth, min_distance=2, threshold_abs=_TRACER_SIGMAS * noise,
                            exclude_border=False)
