@@ -157,7 +157,9 @@ def frame_meat(jac_fields, devs_list, band: float) -> np.ndarray:
         dist = np.hypot(*(pts[:, None, :] - pts[None, :, :]).transpose(2, 0, 1)) / spacing
         near = (np.rint(dist) < band).astype(float)
         f = max(devs.n_frames, 2)
-        meat += f / (f - 1) * np.einsum("fiq,ij,fjr->qr", g, near, g)
+        # sum_f g_f^T near g_f as two products (the three-operand einsum looped over
+        # F P^2 p^2 terms: ~5 s of a second `jaxfil fit`)
+        meat += f / (f - 1) * np.einsum("fiq,fir->qr", g, np.einsum("ij,fjr->fir", near, g))
     # A banded estimate need not be positive semi-definite: clip its negative eigenvalues.
     meat = 0.5 * (meat + meat.T)
     evals, evecs = np.linalg.eigh(meat)

@@ -29,7 +29,7 @@ from scipy import stats as sps
 
 import jaxfil
 import piv
-from jaxfil._cache import exported_jit
+from jaxfil._cache import exported_jit, module_builtin
 from jaxfil._flow import uses_closed_form_near
 from jaxfil._steady import differentiable_at
 
@@ -373,14 +373,9 @@ def _fit_core(theta0, problem: JointProblem, model: JointModel, options: SolveOp
                       learning_rate=options.learning_rate)
 
 
-def _outcome_to_builtin(out: _lsq.SolverOutcome):
-    return (out.theta, out.residuals, out.jacobian, out.aux, out.success, out.n_steps, out.code)
-
-
 # Exported (jax.export) next to the persistent compilation cache when it is enabled: a second
 # process deserialises the traced program instead of tracing the LM loop and the model again.
-@exported_jit("fit_core", to_builtin=_outcome_to_builtin,
-              from_builtin=lambda out: _lsq.SolverOutcome(*out))
+@exported_jit("fit_core", **module_builtin(_lsq.SolverOutcome))
 def fit_core(theta0, problem: JointProblem, model: JointModel, options: SolveOptions):
     """Pure per-item core of :func:`fit`: optimise from ``theta0`` (free coordinates).
 

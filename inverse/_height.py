@@ -26,6 +26,7 @@ from scipy import stats as sps
 
 import jaxfil
 import piv
+from jaxfil._cache import exported_jit, module_builtin
 from jaxfil._checks import host_checked_call
 
 from . import _lsq
@@ -90,7 +91,10 @@ def _chi2_at(problem: HeightProblem, height):
     return jnp.where(valid, jnp.sum(r**2), jnp.inf)
 
 
-@eqx.filter_jit
+# Both exported (jax.export) next to the persistent compilation cache when it is enabled: a
+# second process deserialises their traced programs instead of tracing the LM loop and the rod
+# model again (~10 s of a second `jaxfil fit` at load ~3).
+@exported_jit("height_core", **module_builtin(_lsq.SolverOutcome))
 def height_core(problem: HeightProblem, theta0, max_steps: int = 100) -> _lsq.SolverOutcome:
     """Pure core of :func:`fit_height`: LM from ``theta0`` in ``ln(h - a)`` coordinates.
 
@@ -99,7 +103,18 @@ def height_core(problem: HeightProblem, theta0, max_steps: int = 100) -> _lsq.So
     return _lsq.lm_solve(_height_residuals, theta0, problem, max_steps=max_steps)
 
 
-_chi2_many = eqx.filter_jit(jax.vmap(_chi2_at, in_axes=(None, 0)))
+@exported_jit("height_chi2")
+def _chi2_many(problem: HeightProblem, heights):
+    """chi2 at each of ``heights`` (n,) (m; inf where the drag law does not hold)."""
+    return jax.vmap(_chi2_at, in_axes=(None, 0))(problem, heights)
+
+
+@exported_jit("height_coordinates")
+def _coordinate_map(transform: Transform, theta):
+    """Heights (m) and dh/dtheta at the coordinates ``theta`` (n,) (one compiled program: op by
+    op, the ~40 calls of a fit were ~1 s of eager dispatch)."""
+    return jax.vmap(lambda t: (transform.to_value(t[None])[0],
+                               transform.derivative(t[None])[0]))(theta)
 
 
 def _line_selection(field, length, lines):
@@ -211,12 +226,11 @@ def fit_height(avg, length, radius, omega, *, lines=(-0.25, 0.25), focal_plane=N
     problem = problem_for(h0)
     out = height_core(problem, jnp.zeros(1), max_steps)
     theta = np.asarray(out.theta)
-    h_fit = float(problem.transform.to_value(out.theta)[0])
+    h_fit = float(_coordinate_map(problem.transform, out.theta)[0][0])
     r, jac = np.asarray(out.residuals), np.asarray(out.jacobian)
 
     def transform_of(t):
-        t = jnp.asarray(t)
-        return problem.transform.to_value(t), problem.transform.derivative(t)
+        return _coordinate_map(problem.transform, jnp.asarray(t, dtype=float))
 
     st = statistics(jac, r, theta, transform_of, ("height",), ("ln(height - radius)",),
                     ([radius], [np.inf]), n_data=n, absolute_sigma=absolute_sigma,
@@ -290,8 +304,7 @@ def _profile(problem, theta, st, chi2_min, s2, q, h_fit, confidence):
     if not (np.isfinite(sd) and sd > 0):
         sd = 1.0
     thetas = theta[0] + np.linspace(-8.0, 8.0, _N_SCAN) * sd
-    heights = np.asarray(jax.vmap(lambda t: problem.transform.to_value(t[None])[0])(
-        jnp.asarray(thetas)))
+    heights = np.asarray(_coordinate_map(problem.transform, jnp.asarray(thetas))[0])
     chi2 = np.asarray(_chi2_many(problem, jnp.asarray(heights)))
     delta = (chi2 - chi2_min) / s2
     ci = crossings(heights, delta, q, h_fit)

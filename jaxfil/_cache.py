@@ -16,6 +16,7 @@ to the normal ``eqx.filter_jit`` path.
 from __future__ import annotations
 
 import collections
+import dataclasses
 import functools
 import hashlib
 import logging
@@ -146,6 +147,22 @@ def _export_key(name, dynamic_treedef, static, specs):
     return f"{name}-{hashlib.sha256(text.encode()).hexdigest()[:32]}.jaxexport"
 
 
+def _signature(name, folder, treedef, static, specs):
+    """A hashable stand-in for the export key within this process (the key itself hashes the
+    sources and formats every static leaf: ~0.1 ms that a warm ``steady_state`` call, itself
+    ~2 ms, should not pay on every call); None when a static leaf is not hashable."""
+    static_leaves, static_treedef = jax.tree_util.tree_flatten(static)
+    try:
+        signature = (name, folder, treedef, static_treedef,
+                     tuple((type(leaf), leaf) for leaf in static_leaves),
+                     tuple((s.shape, str(s.dtype), s.weak_type) for s in specs),
+                     jax.config.jax_enable_x64, traced_checks_skipped())
+        hash(signature)
+    except TypeError:
+        return None
+    return signature
+
+
 def _exported_call(name, fn, args, to_builtin, folder):
     """The jitted call of ``fn``'s exported program for ``args``' shapes: from this process,
     from the folder, or exported now (and stored); None when there is no stable key."""
@@ -153,6 +170,9 @@ def _exported_call(name, fn, args, to_builtin, folder):
     leaves, treedef = jax.tree_util.tree_flatten(dynamic)
     specs = [jax.ShapeDtypeStruct(x.shape, x.dtype, weak_type=getattr(x, "weak_type", False))
              for x in leaves]
+    signature = _signature(name, folder, treedef, static, specs)
+    if signature is not None and signature in _exported_calls:
+        return _exported_calls[signature], leaves
     key = _export_key(name, treedef, static, specs)
     if key is None:
         return None, leaves
@@ -180,6 +200,8 @@ def _exported_call(name, fn, args, to_builtin, folder):
         export_counts["written"] += 1
     call = jax.jit(exported.call)
     _exported_calls[key] = call
+    if signature is not None:
+        _exported_calls[signature] = call
     return call, leaves
 
 
@@ -198,7 +220,26 @@ def _write_atomically(path, data):
         raise
 
 
-def exported_jit(name: str, *, to_builtin, from_builtin):
+def module_builtin(cls) -> dict:
+    """``to_builtin`` and ``from_builtin`` for :func:`exported_jit` of a function that returns
+    an ``eqx.Module`` ``cls`` whose fields are arrays or builtin containers of arrays (built
+    by its dataclass ``__init__``): the fields as a tuple, in their order, and back."""
+    names = tuple(f.name for f in dataclasses.fields(cls))
+
+    def to_builtin(out):
+        return tuple(getattr(out, n) for n in names)
+
+    def from_builtin(values):
+        return cls(**dict(zip(names, values)))
+
+    return {"to_builtin": to_builtin, "from_builtin": from_builtin}
+
+
+def _identity(out):
+    return out
+
+
+def exported_jit(name: str, *, to_builtin=_identity, from_builtin=_identity):
     """``eqx.filter_jit`` of a pure function, whose compiled program a later process reuses
     without tracing it again (a decorator; see the module's docstring).
 
@@ -210,7 +251,8 @@ def exported_jit(name: str, *, to_builtin, from_builtin):
     **Arguments:**
     - `name`: the program's name in the cache folder.
     - `to_builtin`, `from_builtin`: the output as tuples / lists / dicts of arrays and back
-      (``jax.export`` serialises only those containers).
+      (``jax.export`` serialises only those containers); default unchanged (an array or such a
+      container already); :func:`module_builtin` for an ``eqx.Module``.
     """
     def decorate(fn):
         jitted = eqx.filter_jit(fn)

@@ -21,8 +21,10 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float
 
+from ._cache import exported_jit, module_builtin
 from ._checks import (
     check_steady_state_inputs,
+    host_checked,
     is_traced,
     jit_host_checked,
     traced_checks_skipped,
@@ -352,6 +354,20 @@ def _solve_traced(fil: Filament, field, frequency, height, viscosity, drag, q0, 
 _solve = jit_host_checked(_solve_traced, default=False)
 
 
+def _solve_checked_on_host(fil: Filament, field, frequency, height, viscosity, drag, q0, rtol,
+                           atol, max_steps, q0_groups):
+    with host_checked(True):
+        return _solve_traced(fil, field, frequency, height, viscosity, drag, q0, rtol, atol,
+                             max_steps, q0_groups)
+
+
+# The eager entry point's program (inputs checked on the host): ``_solve(...,
+# checked_on_host=True)``, also exported (jax.export) next to the persistent compilation cache
+# when that is enabled, so that a new process deserialises it instead of tracing the Newton loop
+# again (the step-out checks and fitted models of a second `jaxfil fit`).
+_solve_eager = exported_jit("steady_state", **module_builtin(SteadyState))(_solve_checked_on_host)
+
+
 def differentiable_at(state: SteadyState, fil: Filament, field, frequency, height, viscosity,
                       drag=None) -> SteadyState:
     """``state``, solved without derivatives (e.g. under ``stop_gradient``) at exactly these
@@ -430,8 +446,12 @@ def steady_state(fil: Filament, field, frequency, height, viscosity, drag=None, 
         q0, groups = _guess_from_state(initial, n), _groups_of_state(initial, fil)
     # Inputs checked here (eager) or failures flagged by the caller (an optimiser): the compiled
     # solve holds no host callback, so the persistent compilation cache stores it.
-    state = _solve(fil, field, frequency, height, viscosity, drag, q0, rtol, atol, max_steps,
-                   groups, checked_on_host=eager or traced_checks_skipped())
+    if eager:
+        state = _solve_eager(fil, field, frequency, height, viscosity, drag, q0, rtol, atol,
+                             max_steps, groups)
+    else:
+        state = _solve(fil, field, frequency, height, viscosity, drag, q0, rtol, atol, max_steps,
+                       groups, checked_on_host=traced_checks_skipped())
     if throw:
         if is_traced(state):
             message = ("steady_state found no rigidly co-rotating state: the frequency is probably "

@@ -151,8 +151,8 @@ def test_eager_steady_state_compiles_no_callback_a_users_jit_keeps_them():
     from jaxfil import _steady
 
     field, frequency, height, viscosity = CONFIG
-    solve = _steady._solve.lower(FIL, field, frequency, height, viscosity, None, None, 1e-11,
-                                 1e-11, 64, None, checked_on_host=True)
+    solve = _steady._solve_eager.lower(FIL, field, frequency, height, viscosity, None, None,
+                                       1e-11, 1e-11, 64, None)
     assert _callbacks(solve) == 0
     # Under the user's jit the same public call keeps its checks (drag law, step-out): the
     # callback count is what the test above would see if the eager path lost its host checks.

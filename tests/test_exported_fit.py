@@ -257,3 +257,126 @@ def test_exported_jit_stores_nothing_with_the_cache_off_or_a_host_callback(expor
     data = _Data(values=jnp.arange(1.0, 6.0), scale=2.0)
     _same(_exported(x, data, 3), eqx.filter_jit(_fn)(x, data, 3))
     assert not export_folder.exists() and "written" not in _cache.export_counts
+
+
+# ------------------------------------------------------- the other programs a `jaxfil fit` runs
+# Each compared once with its traced path (exported and compiled in this process; loading a
+# file is the mechanism tested above). N = 16 and a few points: every program compiles twice.
+def _close(a, b, rtol=1e-10):
+    """Every leaf of ``a`` equal to ``b``'s to ``rtol`` of the leaf's largest magnitude."""
+    for u, v in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
+        u, v = np.asarray(u, float), np.asarray(v, float)
+        scale = max(float(np.max(np.abs(v))), 1e-300) if v.size else 1.0
+        np.testing.assert_allclose(u, v, rtol=0, atol=rtol * scale)
+
+
+@pytest.fixture(scope="module")
+def exported_state(tmp_path_factory):
+    """Exporting on (a module's folder); the steady state (N = 16) by the exported program and
+    by the traced one, and the export counts after it."""
+    import jaxfil
+    from jaxfil import _steady
+
+    folder = tmp_path_factory.mktemp("exported")
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setitem(_cache._export_state, "folder", str(folder))
+        mp.setattr(_cache, "_exported_calls", {})
+        mp.setattr(_cache, "export_counts", type(_cache.export_counts)())
+        fil = jaxfil.Filament(72.4e-6, 2.13e-6, 2.7e-21, 3.3e-8, n_segments=16)
+        config = tuple(jnp.asarray(v) for v in (3.44e-3, 3.0, 11.6e-6, 1e-3))
+        traced = _steady._solve(fil, *config, None, None, 1e-11, 1e-11, 64, None,
+                                checked_on_host=True)
+        state = jaxfil.steady_state(fil, *config)
+        counts = dict(_cache.export_counts)
+        yield folder, fil, config, state, traced, counts
+
+
+def test_the_exported_steady_state_equals_the_traced_solve(exported_state):
+    import jaxfil
+
+    folder, fil, (field, frequency, height, viscosity), state, traced, counts = exported_state
+    assert counts == {"written": 1} and bool(state.converged)
+    assert [f.split("-")[0] for f in os.listdir(folder)] == ["steady_state"]
+    _close(state, traced)
+    assert int(state.n_steps) == int(traced.n_steps)
+    # Step-out still raises after the exported program (its status checked on the host).
+    with pytest.raises(jaxfil.SteppedOutError):
+        jaxfil.steady_state(fil, field, 100 * frequency, height, viscosity)
+
+
+def test_the_apps_exported_flow_equals_velocity_field(exported_state):
+    import jaxfil
+    from jaxfil.app import _shared
+
+    folder, _, _, state, _, _ = exported_state
+    grid = np.linspace(-60e-6, 60e-6, 5)
+    x, y = np.meshgrid(grid, grid)
+    pts = np.stack([x.ravel(), y.ravel(), np.full(x.size, 11.6e-6)], -1)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setitem(_cache._export_state, "folder", str(folder))
+        u = _shared.flow(state, pts, 2e-3)
+        assert "velocity_field" in [f.split("-")[0] for f in os.listdir(folder)]
+        with pytest.raises(ValueError, match="above the wall"):
+            _shared.flow(state, pts * np.array([1.0, 1.0, -1.0]))
+        with pytest.raises(ValueError, match="viscosity"):
+            _shared.flow(state, pts, -1e-3)
+    _close(u, jaxfil.velocity_field(state, pts, 2e-3))
+
+
+@pytest.mark.slow  # four compilations of the rod fit: ~20 s on 2 idle cores
+def test_the_exported_height_fit_equals_the_traced_one(export_folder, monkeypatch):
+    import jaxfil
+    import inverse
+    import piv
+
+    length, radius, omega, h = 72.4e-6, 2.13e-6, 2 * np.pi * 1.0, 5e-6
+    xs = np.linspace(-length, length, 9)  # nodes at x = +-L/4
+    gx, gy = np.meshgrid(xs, xs)
+    pts = np.stack([gx.ravel(), gy.ravel(), np.full(gx.size, h)], -1)
+    u = np.asarray(jaxfil.rod_velocity(jnp.asarray(pts), h, omega, radius, length))
+    sigma = 0.01 * np.abs(u[:, 1]).max()
+    noisy = u[:, :2] + np.random.default_rng(3).normal(0.0, sigma, (len(u), 2))
+    avg = piv.VectorField(x=gx, y=gy, u=noisy[:, 0].reshape(gx.shape),
+                          v=noisy[:, 1].reshape(gx.shape),
+                          stderr=np.full((2,) + gx.shape, sigma), unit="m")
+
+    def fitted():
+        res = inverse.fit_height(avg, length, radius, omega)
+        return (res.params["height"], res.stderr["height"], res.chi2, res.n_steps,
+                res.profile.chi2, np.asarray(res.model[0].v)[np.isfinite(res.model[0].v)])
+
+    monkeypatch.setitem(_cache._export_state, "folder", None)
+    traced = fitted()  # eqx.filter_jit's path
+    monkeypatch.setitem(_cache._export_state, "folder", str(export_folder))
+    exported = fitted()
+    # height_core and the chi-square scan (one program for the scan and the profile)
+    assert sorted(f.split("-")[0] for f in os.listdir(export_folder)) == [
+        "height_chi2", "height_core"]
+    assert abs(exported[0] - h) < 4 * exported[1]  # and the fit found the truth
+    assert exported[3] == traced[3]
+    _close(exported, traced)
+
+
+def test_the_frames_meat_is_the_banded_sum_over_frames():
+    from inverse import _covariance
+
+    rng = np.random.default_rng(0)
+    n_frames, n_pts, p = 4, 9, 3
+    xs = np.arange(3.0) * 1e-6
+    points = np.stack(np.meshgrid(xs, xs), -1).reshape(-1, 2)
+    devs = _covariance.FrameDeviations(u=rng.normal(size=(n_frames, n_pts, 2)), points=points,
+                                       n_frames=n_frames)
+    jac = rng.normal(size=(n_pts, 2, p))
+    meat = _covariance.frame_meat([jac], [devs], band=1.5)
+    # sum over frames and node pairs less than 1.5 grid spacings apart, term by term
+    expected = np.zeros((p, p))
+    for f in range(n_frames):
+        g = [devs.u[f, i] @ jac[i] for i in range(n_pts)]
+        for i in range(n_pts):
+            for j in range(n_pts):
+                if np.rint(np.hypot(*(points[i] - points[j])) / 1e-6) < 1.5:
+                    expected += np.outer(g[i], g[j])
+    expected *= n_frames / (n_frames - 1)
+    evals, evecs = np.linalg.eigh(expected)
+    expected = (evecs * np.clip(evals, 0.0, None)) @ evecs.T
+    np.testing.assert_allclose(meat, expected, rtol=1e-12, atol=1e-12 * np.abs(expected).max())

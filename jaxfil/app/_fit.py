@@ -9,11 +9,14 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
+import jax.numpy as jnp
 import numpy as np
 
 import inverse
 import jaxfil
 import piv
+from jaxfil._cache import exported_jit
+from jaxfil._checks import host_checked
 from jaxfil.io import write_hdf5
 
 from ._shared import (
@@ -248,6 +251,17 @@ def fit_stage(averages: Sequence, frequencies: Sequence[float], *, params, n_seg
     return out
 
 
+@exported_jit("perpendicular_drag")
+def _perpendicular_drag(length, radius, heights, viscosity):
+    """zeta_perp (Pa s) at each height (m); NaN where the drag law does not hold (no traced
+    checks: a height there is then not usable as a start). Exported next to the persistent
+    cache: a second `jaxfil fit` neither traces nor dispatches it op by op."""
+    with host_checked(True):
+        zeta_perp = jaxfil.drag_coefficients(length, radius, heights, viscosity)[1]
+    valid = jaxfil.drag_law_valid(length, radius, heights) & (viscosity > 0)
+    return jnp.where(valid, zeta_perp, jnp.nan)
+
+
 def _initial_heights(height_fits, freqs, start, fields):
     """Starting heights of the joint fit: the height fits' estimates, where they are finite and
     leave the frequency well below step-out; else the lowest height that does.
@@ -261,10 +275,9 @@ def _initial_heights(height_fits, freqs, start, fields):
     # One drag-law call for the scan and the fits' heights (op by op per height it was ~6 s of
     # eager dispatch at load ~6 in a second `jaxfil fit`).
     usable = np.isfinite(fits) & (fits > radius)
-    _, zperp = jaxfil.drag_coefficients(length, radius,
-                                        np.concatenate([scan, np.where(usable, fits, scan[0])]),
-                                        start["viscosity"])
-    zperp = np.asarray(zperp)
+    zperp = np.asarray(_perpendicular_drag(
+        *(jnp.asarray(v, dtype=float) for v in (length, radius, np.concatenate(
+            [scan, np.where(usable, fits, scan[0])]), start["viscosity"]))))
     heights = []
     for k, (h, f, field) in enumerate(zip(fits, freqs, fields)):
         # rigid-rod estimate 12 mu0 M H / (2 pi zeta_perp L^2)
