@@ -61,6 +61,7 @@ _PHYSICAL_SHAPES = (0.0, 0.5, _GAUSSIAN)
 _SHAPE_COST = 2.0  # a profile held to a physical exponent may cost this much more (chi^2 + 4)
 _SHAPE_COST_FRACTION = 0.005  # or this fraction of the cost, if more
 _BLOB_BLUR = 0.4  # a blur above this fraction of the radius: a Gaussian blob
+_MAX_NFEV_HELD = 30  # evaluations of a rival profile's fit with the centres held
 _SCREEN_BAND = 5.0  # a profile whose fit with the centres held costs this much (or 0.5 %)
 # more than its rival's is not fitted with them free (see screened)
 _SPHERE_MARGIN = 1.0  # the sphere must lower the cost (chi^2 / 2, in units of the residuals'
@@ -451,7 +452,9 @@ def _fit(img, sign, core, d, noise, centres=None):
         benchmarks/piv.py's frame (a bead's centre does not depend on its profile) and the
         least-squares steps see 2 + 3 + n columns, not 3 n more: a profile that loses by
         more than the band costs a third as much."""
-        held_fit = solve(start, shape, max_nfev=_MAX_NFEV_MORE, centres_free=False)
+        # (30 evaluations: held fits of bead chains converged in 15; a smooth bar's, which no
+        # profile fits, ran to 100 and then were freed all the same)
+        held_fit = solve(start, shape, max_nfev=_MAX_NFEV_HELD, centres_free=False)
         held_fit.centres_held = True
         if held_fit.cost > rival + max(_SCREEN_BAND, _SHAPE_COST_FRACTION * rival):
             return held_fit

@@ -215,3 +215,19 @@ def test_tracer_spots_are_compact_bright_blobs_of_the_residuals():
     spots = spots_of(excess + noise)
     assert spots[near == 0].all()  # every tracer found (its peak may move a px in the noise)
     assert spots_of(noise).mean() < 0.03
+
+
+def test_a_smooth_tube_is_not_taken_for_beads():
+    """A noisy tube (Gaussian cross-section, no modulation along it) among tracers: no bead
+    model (the beads would overlap, or the residuals exceed the noise); the threshold mask."""
+    rng = np.random.default_rng(2)
+    rows, cols = np.indices(SHAPE)
+    x0, y0, a = 75.0, 65.0, np.deg2rad(23.0)
+    along = (cols - x0) * np.cos(a) + (rows - y0) * np.sin(a)
+    across = -(cols - x0) * np.sin(a) + (rows - y0) * np.cos(a)
+    tube = np.exp(-2 * across**2 / RADIUS**2) * (np.abs(along) <= 50)
+    tracers = ndimage.gaussian_filter((rng.random(SHAPE) < 0.02).astype(float), 0.75) * 1.2
+    img = 0.05 + np.maximum(0.8 * tube, tracers) + 0.02 * rng.standard_normal(SHAPE)
+    seg = piv.segment_filament(img)
+    assert seg.beads is None
+    assert seg.ok and seg.core.sum() > 0.5 * (tube > 0.5).sum()
