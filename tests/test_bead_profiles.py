@@ -96,10 +96,12 @@ def test_bead_profile_is_the_blurred_bead():
 
 
 # Known gap, kept visible (strict: the test fails once it passes, so that the mark goes): on
-# this dark Gaussian-blob chain one frame's absolute angle is 0.36 deg off and the fitted e^-2
-# radius 0.01-0.08 px small (covered ~0.95).
-_BLOB_GAP = pytest.mark.xfail(strict=True, reason="dark Gaussian blobs: angle 0.36 deg > 0.2 on "
-                              "one frame, R 0.01-0.08 px small (covered ~0.95)")
+# this dark Gaussian-blob chain the frame's absolute angle is 0.50 deg off (0.36 before the
+# tracers behind the rims were left out; covered now 1.000): the mid-part direction through 10
+# centres scattering 0.08 px rms (0.03-0.06 with no tracers drawn, which still leaves 0.30 deg
+# on seed 6: at half the bright contrast one frame cannot reach 0.2 deg on every seed).
+_BLOB_GAP = pytest.mark.xfail(strict=True, reason="dark Gaussian blobs: angle 0.50 deg > 0.2 on "
+                              "this frame (centres 0.08 px rms)")
 
 
 @pytest.fixture(scope="module", params=[("sphere", "bright"),
