@@ -96,10 +96,12 @@ def test_bead_profile_is_the_blurred_bead():
 
 
 # Known gap, kept visible (strict: the test fails once it passes, so that the mark goes): on
-# this dark Gaussian-blob chain one frame's absolute angle is 0.36 deg off and the fitted e^-2
-# radius 0.01-0.08 px small (covered ~0.95).
-_BLOB_GAP = pytest.mark.xfail(strict=True, reason="dark Gaussian blobs: angle 0.36 deg > 0.2 on "
-                              "one frame, R 0.01-0.08 px small (covered ~0.95)")
+# this dark Gaussian-blob chain the frame's absolute angle is 0.50 deg off (0.36 before the
+# tracers behind the rims were left out; covered now 1.000): the mid-part direction through 10
+# centres scattering 0.08 px rms (0.03-0.06 with no tracers drawn, which still leaves 0.30 deg
+# on seed 6: at half the bright contrast one frame cannot reach 0.2 deg on every seed).
+_BLOB_GAP = pytest.mark.xfail(strict=True, reason="dark Gaussian blobs: angle 0.50 deg > 0.2 on "
+                              "this frame (centres 0.08 px rms)")
 
 
 @pytest.fixture(scope="module", params=[("sphere", "bright"),
@@ -215,3 +217,19 @@ def test_tracer_spots_are_compact_bright_blobs_of_the_residuals():
     spots = spots_of(excess + noise)
     assert spots[near == 0].all()  # every tracer found (its peak may move a px in the noise)
     assert spots_of(noise).mean() < 0.03
+
+
+def test_a_smooth_tube_is_not_taken_for_beads():
+    """A noisy tube (Gaussian cross-section, no modulation along it) among tracers: no bead
+    model (the beads would overlap, or the residuals exceed the noise); the threshold mask."""
+    rng = np.random.default_rng(2)
+    rows, cols = np.indices(SHAPE)
+    x0, y0, a = 75.0, 65.0, np.deg2rad(23.0)
+    along = (cols - x0) * np.cos(a) + (rows - y0) * np.sin(a)
+    across = -(cols - x0) * np.sin(a) + (rows - y0) * np.cos(a)
+    tube = np.exp(-2 * across**2 / RADIUS**2) * (np.abs(along) <= 50)
+    tracers = ndimage.gaussian_filter((rng.random(SHAPE) < 0.02).astype(float), 0.75) * 1.2
+    img = 0.05 + np.maximum(0.8 * tube, tracers) + 0.02 * rng.standard_normal(SHAPE)
+    seg = piv.segment_filament(img)
+    assert seg.beads is None
+    assert seg.ok and seg.core.sum() > 0.5 * (tube > 0.5).sum()
