@@ -12,8 +12,9 @@ programs (``jaxfil._cache.exported_jit``: the joint fit's ``fit_core``, the heig
 first stored. ``--compare /work/main`` runs the same pairs with another source tree too,
 interleaved (first runs of both, then second runs of both), so that both meet the same load.
 
-Measured (2-core AMD EPYC, session 8, load 1.9-4.5, interleaved with main 92086f1): see the
-README's speed table, item 1 (second `jaxfil fit` of the full demo's three averages, N = 32).
+Measured (2-core Xeon @ 2.00GHz, session 8, ``--compare`` with main 92086f1, interleaved):
+a second `jaxfil fit` of the full demo's three averages (N = 32) at load 3.8-4.4: 25.4 s after
+176.2 s (main 29.1 s after 139.3 s); the second `jaxfil demo --quick`: README, speed table.
 """
 
 from __future__ import annotations

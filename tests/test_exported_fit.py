@@ -7,7 +7,9 @@ missed), gives the first's numbers, and the normal ``eqx.filter_jit`` path is ta
 same numbers, wherever the export cannot be used (a traced call, the cache off, a changed shape,
 a damaged file, a program with a host callback). The default suite runs the two processes on a
 small exported program (a joint fit's first process alone costs over a minute on 2 cores); the
-joint fit itself, in two processes and against the cache-off path, is under ``-m slow``.
+joint fit itself, in two processes and against the cache-off path, is under ``-m slow``. The
+other programs a second `jaxfil fit` runs exported (the eager steady state, the app's flow, the
+height fit's; the latter under ``-m slow``) against their traced paths to 1e-10.
 """
 
 import json
@@ -143,9 +145,11 @@ def two_processes(tmp_path_factory):
 @pytest.mark.slow
 def test_a_second_process_loads_the_exported_fit(two_processes):
     folder, first, after_first, second = two_processes
-    assert first["counts"] == {"written": 1}
-    assert len(_exports(folder)) == 1
-    assert second["counts"] == {"loaded": 1}  # nothing traced for export, no fallback
+    # fit_core and the eager steady state the script solves first
+    assert first["counts"] == {"written": 2}
+    assert sorted(f.split("-")[0] for f in _exports(folder)) == ["exported/fit_core",
+                                                                  "exported/steady_state"]
+    assert second["counts"] == {"loaded": 2}  # nothing traced for export, no fallback
     # No new program compiled or stored: everything the second process runs was in the cache.
     assert _entries(folder) == after_first
     assert second["misses"] == 0 and second["hits"] > 0
@@ -172,7 +176,8 @@ def test_the_exported_fit_equals_the_normal_path_and_a_new_shape_exports_anew(tw
     assert second["n_steps"] == reference["n_steps"]
     # Another data size is another program: exported anew, the first export left alone.
     other = _fit_in_new_process(folder, n_points=6)
-    assert other["counts"] == {"written": 1} and len(_exports(folder)) == 2
+    assert other["counts"] == {"written": 1, "loaded": 1} and len(_exports(folder)) == 3
+    assert sum("fit_core" in f for f in _exports(folder)) == 2
     assert other["converged"]
 
 
