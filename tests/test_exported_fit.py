@@ -354,9 +354,10 @@ def test_the_exported_height_fit_equals_the_traced_one(export_folder, monkeypatc
     traced = fitted()  # eqx.filter_jit's path
     monkeypatch.setitem(_cache._export_state, "folder", str(export_folder))
     exported = fitted()
-    # height_core and the chi-square scan (one program for the scan and the profile)
+    # height_core, the chi-square scan (one program for the scan and the profile) and the
+    # coordinate map (at the fit's point and on the profile's grid: two shapes)
     assert sorted(f.split("-")[0] for f in os.listdir(export_folder)) == [
-        "height_chi2", "height_core"]
+        "height_chi2", "height_coordinates", "height_coordinates", "height_core"]
     assert abs(exported[0] - h) < 4 * exported[1]  # and the fit found the truth
     assert exported[3] == traced[3]
     _close(exported, traced)
