@@ -21,8 +21,8 @@ import argparse
 import os
 import sys
 
-import numpy as np
 import jax
+import numpy as np
 
 _here = os.path.dirname(os.path.abspath(__file__))
 # benchmarks/piv.py and inverse.py would shadow the packages
@@ -30,14 +30,17 @@ sys.path[:] = [p for p in sys.path if os.path.abspath(p or ".") != _here]
 sys.path.insert(0, os.path.dirname(_here))
 sys.path.insert(0, os.path.join(os.path.dirname(_here), "tests"))
 
-import piv  # noqa: E402
-import jaxfil  # noqa: E402
-from inverse import _fit  # noqa: E402
-from piv._field import FLAG_REPLACED, FLAG_VALID  # noqa: E402
+import test_calibration_images as cal  # noqa: E402
 from scipy.spatial import cKDTree  # noqa: E402
 
-import test_calibration_images as cal  # noqa: E402
+import jaxfil  # noqa: E402
+import piv  # noqa: E402
+from inverse import _fit  # noqa: E402
 from jaxfil.app._shared import flow  # noqa: E402
+from piv._field import FLAG_REPLACED, FLAG_VALID  # noqa: E402
+
+sys.path.append(_here)  # after the packages: now only for the shared helpers
+from _common import sibling  # noqa: E402
 
 SETUP = cal._setup()
 APP, P, TRUTH, STATE = SETUP["app"], SETUP["p"], SETUP["truth"], SETUP["state"]
@@ -97,19 +100,8 @@ def linear_step(data, frames):
 def ideal_field(f, angle, centre, window, order=4):
     """Frame ``f`` with its vectors replaced by the true model averaged over an image-aligned
     square of side ``window`` px (order x order Gauss-Legendre) at its own positions."""
-    x_g, w_g = np.polynomial.legendre.leggauss(order)
-    ox, oy = np.meshgrid(0.5 * window * x_g, 0.5 * window * x_g)
-    weights = np.outer(w_g, w_g).ravel() / 4
-    a = np.deg2rad(angle + 0.5 * 360.0 * F * DT)  # mid-exposure, as average_stage
-    rot = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
-    x, y = np.asarray(f.x, float).ravel(), np.asarray(f.y, float).ravel()
-    px = np.stack([x[:, None] + ox.ravel()[None], y[:, None] + oy.ravel()[None]], -1)
-    co = (px - centre) @ rot  # co-rotating px (view below: no mirror)
-    q = np.concatenate([co.reshape(-1, 2) * IMAGING.pixel_size,
-                        np.full((co.size // 2, 1), float(STATE.height))], axis=1)
-    u = flow(STATE, q)[:, :2].reshape(len(x), -1, 2)
-    u = np.einsum("nqc,q->nc", u, weights) * DT / IMAGING.pixel_size @ rot.T
-    return f.replace(u=u[:, 0].reshape(f.x.shape), v=u[:, 1].reshape(f.x.shape))
+    return sibling("full_demo_bias").ideal_field(f, angle, centre, STATE, F, DT, window,
+                                                 order=order, pixel_size=IMAGING.pixel_size)
 
 
 def vector_errors(seqs, window):
