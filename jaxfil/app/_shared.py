@@ -23,7 +23,7 @@ from tqdm import tqdm
 import jaxfil
 from jaxfil._cache import exported_jit
 from jaxfil._checks import host_checked
-from jaxfil._flow import uses_closed_form_near
+from jaxfil._flow import _velocity_inputs, uses_closed_form_near
 from jaxfil.io import read_hdf5
 
 #: The paper's filament 0 (Table 1), SI units.
@@ -131,18 +131,6 @@ _exported_flow = exported_jit("velocity_field")(_flow_checked_on_host)
 _CHUNK = 512  # points per velocity_field call: one compiled shape for any number of points
 
 
-def _check_flow_inputs(state, pts, viscosity):
-    """velocity_field's own input checks, on the host (its program then holds none)."""
-    if pts.ndim != 2 or pts.shape[-1] != 3:
-        raise ValueError(f"points must have shape (P, 3), got {pts.shape}")
-    wall = bool(np.isfinite(np.asarray(state.height)))
-    if not np.all(np.isfinite(pts)) or (wall and np.any(pts[:, 2] < 0.0)):
-        raise ValueError("points must be finite and above the wall (z >= 0)")
-    eta = np.asarray(state.viscosity if viscosity is None else viscosity, dtype=float)
-    if not np.all(eta > 0):
-        raise ValueError(f"viscosity must be positive, got {eta}")
-
-
 def flow(state, points, viscosity=None) -> np.ndarray:
     """Lab-frame fluid velocity (m/s) around a steady state at co-rotating points (P, 3) (m).
 
@@ -153,7 +141,8 @@ def flow(state, points, viscosity=None) -> np.ndarray:
     n = len(pts)
     if n == 0:
         return np.zeros((0, 3))
-    _check_flow_inputs(state, pts, viscosity)
+    # velocity_field's own input checks, eagerly on the host (its exported program holds none)
+    _velocity_inputs(state, jnp.asarray(pts), viscosity)
     if viscosity is not None:
         viscosity = jnp.asarray(viscosity, dtype=float)  # an array: no program per value
     closed = uses_closed_form_near(state.radius, state.length, state.nodes.shape[-2] - 1)
