@@ -65,7 +65,12 @@ def relaxation():
 def test_jacobian_through_simulate_with_a_schedule_matches_finite_differences(relaxation):
     """d nodes / d (ln A, ln(h - a), ln M) by forward-mode autodiff through the steady state and
     the switched-off solve, against fourth-order central differences (step 1e-2: truncation
-    ~1e-8, the solver's noise at tolerance 1e-10 / step ~1e-8), to 1e-5 of each column's size."""
+    ~1e-8). The differences carry the adaptive solver's noise (its step sequence changes with
+    the parameters; tolerance 1e-10): measured at steps 5e-3, 1e-2, 2e-2 as 2.7e-6, 1.2e-5,
+    8.6e-6 of the ln A column's size at its worst element (not monotonic in the step: noise, not
+    truncation), 5e-6 of its norm, and the worst element's value depends on the CPU. So each
+    element within 1e-4 of its column's size and each column within 3e-5 in norm: an error of
+    the derivative itself shows at 1e-3 or more."""
     schedule, nodes, jac = relaxation
     prob = problem(RELAX_TIMES, schedule)
     step = 1e-2
@@ -76,7 +81,8 @@ def test_jacobian_through_simulate_with_a_schedule_matches_finite_differences(re
         fd = (8.0 * (f[1] - f[-1]) - (f[2] - f[-2])) / (12.0 * step)
         scale = np.max(np.abs(jac[..., k]))
         assert scale > 1e-3 * L  # the data do depend on every parameter
-        np.testing.assert_allclose(jac[..., k], fd, rtol=0, atol=1e-5 * scale)
+        np.testing.assert_allclose(jac[..., k], fd, rtol=0, atol=1e-4 * scale)
+        assert np.linalg.norm(jac[..., k] - fd) <= 3e-5 * np.linalg.norm(jac[..., k])
 
 
 # --------------------------------------------------------------------------- the physics
