@@ -111,14 +111,18 @@ def test_joint_fit_is_compiled_once_per_machine(tmp_path):
     np.testing.assert_allclose(bending, 2.7e-21, rtol=1e-2)
 
 
-def test_no_cache_writes_nothing_and_the_library_leaves_jax_alone(tmp_path):
+def test_no_cache_writes_nothing_and_the_library_leaves_jax_alone(tmp_path, monkeypatch):
     folder = tmp_path / "cache"
     off = _run({"JAXFIL_CACHE_DIR": str(folder), "JAXFIL_NO_CACHE": "1"})
     assert off["folder"] is None and off["config_dir"] is None and off["hits"] == 0
     assert not folder.exists()
-    # An explicit folder is honoured too; JAXFIL_NO_CACHE still wins over it.
-    off = _run({"JAXFIL_NO_CACHE": "1"}, "rod", str(tmp_path / "explicit"))
-    assert off["folder"] is None and not (tmp_path / "explicit").exists()
+    # An explicit folder is honoured too; JAXFIL_NO_CACHE still wins over it and leaves JAX's
+    # configuration as it was (here: the test session's cache; in this process, not a new one).
+    monkeypatch.setenv("JAXFIL_NO_CACHE", "1")
+    before = jax.config.jax_compilation_cache_dir
+    assert jaxfil.enable_compilation_cache(tmp_path / "explicit") is None
+    assert not (tmp_path / "explicit").exists()
+    assert jax.config.jax_compilation_cache_dir == before
 
 
 def test_default_folder_follows_xdg_and_jaxfil_cache_dir(monkeypatch, tmp_path):

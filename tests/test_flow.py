@@ -320,6 +320,12 @@ def test_velocity_scales_with_omega_not_viscosity():
     np.testing.assert_allclose(u2, -2.0 * u1, rtol=1e-12, atol=1e-25)
 
 
+# slow (~60 s, its own gradient program through the steady state and the flow): the default
+# suite checks the same chain's derivatives against central differences in
+# test_inverse_fit::test_jacobian_and_gradient_match_central_differences (d field / d (ln h,
+# ln A, ln M)), test_mechanics::test_steady_state_gradients_match_finite_differences and
+# test_mixing::test_flux_of_fit_parameters_and_its_gradient.
+@pytest.mark.slow
 def test_gradient_of_field_loss_matches_finite_differences(fil):
     """d/d(log h, log A, log M) of a scalar of the steady flow, central differences, rel < 1e-6."""
     pts = jnp.asarray(plane_grid(5, 0.9 * L, H))
