@@ -5,35 +5,33 @@ Importing inverse enables float64 in JAX. SI units throughout the public API; re
 written with :func:`jaxfil.io.write_hdf5` via ``result.to_groups()``.
 """
 
+import pkgutil as _pkgutil
+
 import jax as _jax
+import lazy_loader as _lazy
 
 _jax.config.update("jax_enable_x64", True)
 
-from ._batch import BatchFit as BatchFit  # noqa: E402
-from ._batch import fit_batch as fit_batch  # noqa: E402
-from ._design import Candidate as Candidate  # noqa: E402
-from ._design import DesignResult as DesignResult  # noqa: E402
-from ._design import MeasuredNoise as MeasuredNoise  # noqa: E402
-from ._design import design as design  # noqa: E402
-from ._design import measured_noise as measured_noise  # noqa: E402
-from ._fit import COVARIANCE_METHODS as COVARIANCE_METHODS  # noqa: E402
-from ._fit import DEFAULT_FREE as DEFAULT_FREE  # noqa: E402
-from ._fit import PARAMETERS as PARAMETERS  # noqa: E402
-from ._fit import JointModel as JointModel  # noqa: E402
-from ._fit import JointProblem as JointProblem  # noqa: E402
-from ._fit import Prepared as Prepared  # noqa: E402
-from ._fit import SolveOptions as SolveOptions  # noqa: E402
-from ._fit import fit as fit  # noqa: E402
-from ._fit import fit_core as fit_core  # noqa: E402
-from ._fit import prepare as prepare  # noqa: E402
-from ._fit import profile_likelihood as profile_likelihood  # noqa: E402
-from ._fit import weak_components as weak_components  # noqa: E402
-from ._height import fit_height as fit_height  # noqa: E402
-from ._propagate import propagate as propagate  # noqa: E402
-from ._result import FitResult as FitResult  # noqa: E402
-from ._result import ParameterTable as ParameterTable  # noqa: E402
-from ._result import ProfileLikelihood as ProfileLikelihood  # noqa: E402
-from ._stats import Identifiability as Identifiability  # noqa: E402
-from ._transient import TransientFit as TransientFit  # noqa: E402
-from ._transient import fit_transient as fit_transient  # noqa: E402
-from ._transient import transient_solution as transient_solution  # noqa: E402
+# The public API: submodule -> the names it exports. Each is imported on first use (PEP 562):
+# the joint and height fits load neither diffrax (`fit_transient`) nor the design code.
+_EXPORTS = {
+    "_batch": ["BatchFit", "fit_batch"],
+    "_design": ["Candidate", "DesignResult", "MeasuredNoise", "design", "measured_noise"],
+    "_fit": ["COVARIANCE_METHODS", "DEFAULT_FREE", "JointModel", "JointProblem", "PARAMETERS",
+             "Prepared", "SolveOptions", "fit", "fit_core", "prepare", "profile_likelihood",
+             "weak_components"],
+    "_height": ["fit_height"],
+    "_propagate": ["propagate"],
+    "_result": ["FitResult", "ParameterTable", "ProfileLikelihood"],
+    "_stats": ["Identifiability"],
+    "_transient": ["TransientFit", "fit_transient", "transient_solution"],
+}
+__getattr__, _lazy_names, _ = _lazy.attach(
+    __name__, submodules=[m.name for m in _pkgutil.iter_modules(__path__)], submod_attrs=_EXPORTS)
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_lazy_names()))
+
+
+__all__ = sorted(name for names in _EXPORTS.values() for name in names)

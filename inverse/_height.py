@@ -22,7 +22,6 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from scipy import stats as sps
 
 import jaxfil
 import piv
@@ -33,7 +32,7 @@ from . import _lsq
 from ._data import field_data
 from ._params import KIND_LOWER, Transform
 from ._result import FitResult, ParameterTable, ProfileLikelihood
-from ._stats import crossings, statistics
+from ._stats import chi2_quantile_1, crossings, statistics
 from ._window import check_window, shape_matrices, window_points
 
 # Scan for the starting height: h - a from 1e-3 L to 30 L, and h = inf (the unbounded fluid). Every
@@ -238,7 +237,7 @@ def fit_height(avg, length, radius, omega, *, lines=(-0.25, 0.25), focal_plane=N
     # Unbounded-fluid test: is chi2 at h = inf within the chi-square quantile of the minimum?
     chi2_fit = float(st.chi2)
     s2 = 1.0 if absolute_sigma else st.residual_variance
-    q = float(sps.chi2.ppf(confidence, 1))
+    q = chi2_quantile_1(confidence)
     chi2_min = min(chi2_fit, chi2_inf, float(np.nanmin(chi2_scan)))
     delta_inf = (chi2_inf - chi2_min) / s2
     unbounded = bool(np.isfinite(delta_inf) and delta_inf < q)

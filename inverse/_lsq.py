@@ -21,9 +21,6 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
-import optax.tree_utils as otu
-import optimistix as optx
 
 from jaxfil._checks import host_checked_call
 
@@ -164,6 +161,10 @@ def lm_solve(fn, theta0, args, *, loss="linear", f_scale=1.0, rtol=1e-8, atol=1e
 
 @host_checked_call
 def _lm_solve(fn, theta0, args, loss, f_scale, rtol, atol, max_steps):
+    # Imported when a fit is traced: a process that loads its fits' exported programs (a second
+    # `jaxfil fit`) never traces one and so skips optimistix's import.
+    import optimistix as optx
+
     safe = guarded(fn)
 
     def evaluate(theta):
@@ -216,6 +217,8 @@ def lm_solve_reference(fn, theta0, args, *, loss="linear", f_scale=1.0, rtol=1e-
 
 @host_checked_call
 def _lm_solve_optimistix(fn, theta0, args, loss, f_scale, rtol, atol, max_steps):
+    import optimistix as optx  # when traced (see _lm_solve)
+
     safe = guarded(fn)
 
     def robust(theta):
@@ -273,6 +276,9 @@ def scalar_solve(fn, theta0, args, *, method="lbfgs", loss="linear", f_scale=1.0
 
 @host_checked_call
 def _scalar_solve(fn, theta0, args, method, loss, f_scale, tol, max_steps, learning_rate):
+    import optax  # when traced (see _lm_solve)
+    import optax.tree_utils as otu
+
     safe = guarded(fn)
 
     def value(theta):

@@ -13,7 +13,23 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
-from scipy import stats as sps
+from scipy import special
+
+# The few quantiles the tables need, from scipy.special: the same functions scipy.stats calls
+# (chi2.ppf -> 2 gammaincinv(df/2, q), t.sf -> stdtr(df, -x), t.ppf -> stdtrit(df, q)), without
+# importing scipy.stats (~1.4 s of a `jaxfil fit` process's start on 2 cores).
+
+
+def chi2_quantile_1(confidence: float) -> float:
+    """The ``confidence`` quantile of the chi-square distribution with one degree of freedom
+    (``scipy.stats.chi2.ppf(confidence, 1)``): a profile's threshold of Delta chi^2."""
+    return float(2.0 * special.gammaincinv(0.5, confidence))
+
+
+def t_two_sided_p(t, dof):
+    """Two-sided p-value of the t statistics ``t`` with ``dof`` degrees of freedom
+    (``2 scipy.stats.t.sf(|t|, dof)``)."""
+    return 2.0 * special.stdtr(dof, -np.abs(t))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -168,8 +184,8 @@ def statistics(jacobian, residuals, theta, transform_of, names, labels, bounds, 
         corr = cov / np.sqrt(np.outer(np.diag(cov), np.diag(cov)))
         t = values / se
     if dof > 0:
-        pval = 2.0 * sps.t.sf(np.abs(t), dof)
-        q = sps.t.ppf(0.5 + confidence / 2.0, dof)
+        pval = t_two_sided_p(t, dof)
+        q = special.stdtrit(dof, 0.5 + confidence / 2.0)  # scipy.stats.t.ppf
     else:
         pval = np.full(p, np.nan)
         q = np.inf

@@ -10,38 +10,41 @@ import os as _os
 # on 2 cores); one thread unless the user chose otherwise. Must precede the numpy/jax import.
 _os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
+import pkgutil as _pkgutil  # noqa: E402
+
 import jax as _jax  # noqa: E402
+import lazy_loader as _lazy  # noqa: E402
 
 _jax.config.update("jax_enable_x64", True)
 
-from ._cache import enable_compilation_cache as enable_compilation_cache  # noqa: E402
-from ._drag import drag_coefficients as drag_coefficients  # noqa: E402
-from ._drag import drag_law_valid as drag_law_valid  # noqa: E402
-from ._dynamics import Solution as Solution  # noqa: E402
-from ._dynamics import simulate as simulate  # noqa: E402
-from ._filament import Filament as Filament  # noqa: E402
-from ._schedule import FieldSchedule as FieldSchedule  # noqa: E402
-from ._flow import rod_velocity as rod_velocity  # noqa: E402
-from ._flow import velocity_field as velocity_field  # noqa: E402
-from ._kernels import wall_source_doublet as wall_source_doublet  # noqa: E402
-from ._kernels import wall_stokeslet as wall_stokeslet  # noqa: E402
-from ._filament import inextensible_projection as inextensible_projection  # noqa: E402
-from ._steady import SteadyState as SteadyState  # noqa: E402
-from ._tracers import TracerPaths as TracerPaths  # noqa: E402
-from ._tracers import tracer_paths as tracer_paths  # noqa: E402
-from ._steady import SteppedOutError as SteppedOutError  # noqa: E402
-from ._steady import steady_state as steady_state  # noqa: E402
-from ._sweep import Sweep as Sweep  # noqa: E402
-from ._sweep import frequency_sweep as frequency_sweep  # noqa: E402
-from ._mixer_design import MixerDesign as MixerDesign  # noqa: E402
-from ._mixer_design import axial_flux_of_parameters as axial_flux_of_parameters  # noqa: E402
-from ._mixer_design import mixing_measure as mixing_measure  # noqa: E402
-from ._mixer_design import optimize_mixer as optimize_mixer  # noqa: E402
-from ._mixing import TracerMixing as TracerMixing  # noqa: E402
-from ._mixing import axial_flux as axial_flux  # noqa: E402
-from ._mixing import circle_integrals as circle_integrals  # noqa: E402
-from ._mixing import cylinder_outflow as cylinder_outflow  # noqa: E402
-from ._mixing import dissipated_power as dissipated_power  # noqa: E402
-from ._mixing import tracer_mixing as tracer_mixing  # noqa: E402
+# The public API: submodule -> the names it exports. Each is imported on first use (PEP 562), so
+# that a process pays only for what it touches: `jaxfil fit` never loads diffrax (`simulate`,
+# `tracer_paths`) or optimistix (`optimize_mixer`). Private submodules (`jaxfil._steady`) and
+# `io`, `distributed` resolve as attributes on first use too.
+_EXPORTS = {
+    "_cache": ["enable_compilation_cache"],
+    "_drag": ["drag_coefficients", "drag_law_valid"],
+    "_dynamics": ["Solution", "simulate"],
+    "_filament": ["Filament", "inextensible_projection"],
+    "_flow": ["rod_velocity", "velocity_field"],
+    "_kernels": ["wall_source_doublet", "wall_stokeslet"],
+    "_mixer_design": ["MixerDesign", "axial_flux_of_parameters", "mixing_measure",
+                      "optimize_mixer"],
+    "_mixing": ["TracerMixing", "axial_flux", "circle_integrals", "cylinder_outflow",
+                "dissipated_power", "tracer_mixing"],
+    "_schedule": ["FieldSchedule"],
+    "_steady": ["SteadyState", "SteppedOutError", "steady_state"],
+    "_sweep": ["Sweep", "frequency_sweep"],
+    "_tracers": ["TracerPaths", "tracer_paths"],
+}
+__getattr__, _lazy_names, _ = _lazy.attach(
+    __name__, submodules=[m.name for m in _pkgutil.iter_modules(__path__)], submod_attrs=_EXPORTS)
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_lazy_names()))
+
+
+__all__ = sorted(name for names in _EXPORTS.values() for name in names)
 
 __version__ = "0.1.0"

@@ -6,8 +6,6 @@ import dataclasses
 
 import numpy as np
 
-from ._average import checked_angles_and_centres
-from ._centreline import Centreline, _resample
 from ._physical import _check as _check_mapping
 
 __all__ = ["CorotatingShape", "corotating_shape", "points_to_physical"]
@@ -159,6 +157,11 @@ def corotating_shape(centrelines, angles, centres, *, n_points=None, out_unit=No
         For mismatched shapes, non-finite angles or centres, or fewer than two usable centre
         lines (no standard error).
     """
+    # Here, not at the top: reading a shape file (CorotatingShape, as `jaxfil fit` does) should
+    # not load the image code (scikit-image) and the averaging (scipy.spatial, scipy.ndimage).
+    from ._average import checked_angles_and_centres
+    from ._centreline import Centreline, _resample
+
     for name, val in dict(angle_sd=angle_sd, scale_sd=scale_sd, centre_sd=centre_sd,
                           line_sd=line_sd).items():
         if not (np.isfinite(val) and val >= 0):

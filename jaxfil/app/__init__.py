@@ -33,65 +33,33 @@ are in ``_shared``, below every stage; the demo and :mod:`jaxfil.app.cli` chain 
 above. See ``docs/architecture.md``.
 """
 
-import importlib as _importlib
+import pkgutil as _pkgutil
+
+import lazy_loader as _lazy
 
 # Loaded on first use (PEP 562), so that ``jaxfil --help`` does not wait for piv, inverse and
-# matplotlib: public name -> (module, name in it).
+# matplotlib: stage module -> the public names it exports.
 _EXPORTS = {
-    "average_stage": ("_average", "average_stage"),
-    "default_radii": ("_average", "default_radii"),
-    "read_average": ("_average", "read_average"),
-    "write_average": ("_average", "write_average"),
-    "demo_settings": ("_demo", "demo_settings"),
-    "run_demo": ("_demo", "run_demo"),
-    "estimate": ("_fit", "estimate"),
-    "exclude_near_filament": ("_fit", "exclude_near_filament"),
-    "fit_stage": ("_fit", "fit_stage"),
-    "height_lines": ("_fit", "height_lines"),
-    "near_cutoff": ("_fit", "near_cutoff"),
-    "read_fit": ("_fit", "read_fit"),
-    "read_phase_lag": ("_fit", "read_phase_lag"),
-    "write_fit": ("_fit", "write_fit"),
-    "Imaging": ("_images", "Imaging"),
-    "read_images": ("_images", "read_images"),
-    "synthesize": ("_images", "synthesize"),
-    "write_images": ("_images", "write_images"),
-    "fitted_flux": ("_mixing_stage", "fitted_flux"),
-    "mixing_stage": ("_mixing_stage", "mixing_stage"),
-    "read_fitted_flux": ("_mixing_stage", "read_fitted_flux"),
-    "read_mixing": ("_mixing_stage", "read_mixing"),
-    "write_fitted_flux": ("_mixing_stage", "write_fitted_flux"),
-    "write_mixing": ("_mixing_stage", "write_mixing"),
-    "piv_stage": ("_piv", "piv_stage"),
-    "read_piv": ("_piv", "read_piv"),
-    "write_piv": ("_piv", "write_piv"),
-    "report_stage": ("_report", "report_stage"),
-    "summary_text": ("_report", "summary_text"),
-    "DEMO_FREQUENCIES": ("_shared", "DEMO_FREQUENCIES"),
-    "DEMO_HEIGHTS": ("_shared", "DEMO_HEIGHTS"),
-    "FILAMENT_0": ("_shared", "FILAMENT_0"),
-    "Group": ("_shared", "Group"),
-    "PivSettings": ("_shared", "PivSettings"),
-    "StageMissing": ("_shared", "StageMissing"),
-    "circle_integrals": ("_shared", "circle_integrals"),
-    "flow": ("_shared", "flow"),
-    "read_simulation": ("_simulate", "read_simulation"),
-    "write_simulation": ("_simulate", "write_simulation"),
-    "simulate_stage": ("_simulate", "simulate_stage"),
-    "simulation_figures": ("_simulate", "simulation_figures"),
-    "SCHEMAS": ("_schemas", "SCHEMAS"),
+    "_average": ["average_stage", "default_radii", "read_average", "write_average"],
+    "_demo": ["demo_settings", "run_demo"],
+    "_fit": ["estimate", "exclude_near_filament", "fit_stage", "height_lines", "near_cutoff",
+             "read_fit", "read_phase_lag", "write_fit"],
+    "_images": ["Imaging", "read_images", "synthesize", "write_images"],
+    "_mixing_stage": ["fitted_flux", "mixing_stage", "read_fitted_flux", "read_mixing",
+                      "write_fitted_flux", "write_mixing"],
+    "_piv": ["piv_stage", "read_piv", "write_piv"],
+    "_report": ["report_stage", "summary_text"],
+    "_shared": ["DEMO_FREQUENCIES", "DEMO_HEIGHTS", "FILAMENT_0", "Group", "PivSettings",
+                "StageMissing", "circle_integrals", "flow"],
+    "_simulate": ["read_simulation", "simulate_stage", "simulation_figures", "write_simulation"],
+    "_schemas": ["SCHEMAS"],
 }
-__all__ = sorted(_EXPORTS)
-
-
-def __getattr__(name):
-    if name not in _EXPORTS:
-        raise AttributeError(f"module 'jaxfil.app' has no attribute {name!r}")
-    module, attr = _EXPORTS[name]
-    value = getattr(_importlib.import_module(f"{__name__}.{module}"), attr)
-    globals()[name] = value
-    return value
+__getattr__, _lazy_names, _ = _lazy.attach(
+    __name__, submodules=[m.name for m in _pkgutil.iter_modules(__path__)], submod_attrs=_EXPORTS)
 
 
 def __dir__():
-    return sorted(set(globals()) | set(_EXPORTS))
+    return sorted(set(globals()) | set(_lazy_names()))
+
+
+__all__ = sorted(name for names in _EXPORTS.values() for name in names)
