@@ -25,7 +25,6 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from scipy import stats as sps
 
 import jaxfil
 import piv
@@ -55,7 +54,7 @@ from ._params import (
 )
 from ._result import FitResult, ParameterTable, ProfileLikelihood
 from ._shape_data import shape_arrays, shape_residuals
-from ._stats import coordinate_labels, crossings, statistics
+from ._stats import chi2_quantile_1, coordinate_labels, crossings, statistics, t_two_sided_p
 from ._window import check_window, point_windows, window_points
 
 PARAMETERS = ("height", "bending_modulus", "magnetization", "field", "viscosity",
@@ -335,6 +334,40 @@ def full_theta(theta_free, problem: JointProblem, model: JointModel):
     return jnp.where(problem.hold, problem.theta_fixed, full)
 
 
+# The host side of a fit (the result's tables, the profiles' grids, the existence checks) maps
+# coordinates to values with these compiled programs, one each: called op by op, every map was
+# ~25 eager operations, each a program that a new process lowers and looks up in the compilation
+# cache (~10-20 ms apiece on 2 cores, ~1 s of a second `jaxfil fit`). Same operations, so the
+# same numbers.
+@eqx.filter_jit
+def _full_values(theta_free, problem: JointProblem, model: JointModel):
+    """The full coordinate vector and the parameter values (SI) at the free coordinates."""
+    full = full_theta(theta_free, problem, model)
+    return full, problem.transform.to_value(full)
+
+
+@jax.jit
+def _component_value(transform, theta_full, j, t):
+    """Value (SI) of component ``j`` with its coordinate set to ``t``, the others at
+    ``theta_full``."""
+    return transform.to_value(theta_full.at[j].set(t))[j]
+
+
+@jax.jit
+def _free_values_and_derivatives(transform, theta_full, free_index, t):
+    """Values and d value / d theta of the free components at free coordinates ``t``."""
+    full = theta_full.at[free_index].set(t)
+    return transform.to_value(full)[free_index], transform.derivative(full)[free_index]
+
+
+@eqx.filter_jit
+def _field_inputs(values, problem: JointProblem, model: JointModel):
+    """Per-field heights, A, M, field amplitudes, the viscosity and whether the drag law holds
+    at each field's height, at the full value vector ``values``."""
+    h, a_mod, m_mag, field, eta, *_ = _unpack(values, model)
+    return h, a_mod, m_mag, field, eta, jaxfil.drag_law_valid(problem.length, problem.radius, h)
+
+
 def prior_residuals(values, problem: JointProblem):
     """(n,) residuals of the Gaussian priors on ln(value); 0 where there is none."""
     w = problem.prior_weight
@@ -406,6 +439,14 @@ def _physical_bounds(radius):
             "angle_offset": (-np.inf, np.inf), "centre_offset": (-np.inf, np.inf)}
 
 
+def _on_device(x):
+    """``jnp.asarray(x)`` without an eager program: jax stages a numpy array through one compiled
+    per shape (``lax.stage``), which a new process lowers and looks up in the cache."""
+    if not isinstance(x, (bool, int, float, np.ndarray, np.generic, jax.Array)):
+        x = np.asarray(x)  # a list; a Python scalar stays weakly typed, as jnp.asarray keeps it
+    return jax.device_put(x)
+
+
 def _transform(spec: ParameterSpec, initial: dict, bounds: dict, lengths) -> Transform:
     """The coordinate map; ``bounds[name]`` are scalars or arrays of the parameter's shape (the
     height's lower bound is each field's filament radius); ``lengths`` (K,) scale the offsets."""
@@ -423,9 +464,10 @@ def _transform(spec: ParameterSpec, initial: dict, bounds: dict, lengths) -> Tra
         highs += list(hi)
         refs += list(np.asarray(initial[name], dtype=float).reshape(-1))
         scales += list(scale)
-    return Transform(jnp.asarray(kinds), jnp.asarray(lows, dtype=float),
-                     jnp.asarray(highs, dtype=float), jnp.asarray(refs, dtype=float),
-                     jnp.asarray(scales, dtype=float))
+    return Transform(_on_device(np.asarray(kinds)), _on_device(np.asarray(lows, dtype=float)),
+                     _on_device(np.asarray(highs, dtype=float)),
+                     _on_device(np.asarray(refs, dtype=float)),
+                     _on_device(np.asarray(scales, dtype=float)))
 
 
 def _initial_heights(fields, frequencies, lengths, radii, lines):
@@ -698,15 +740,14 @@ def prepare(avgs, fil, field=3.44e-3, frequencies=(1.0,), viscosity=1e-3, *, fre
     model = JointModel(tuple(int(f.n_segments) for f in fils), free_index, k, order,
                        bool(vectorize), w_order, tuple(shapes), filament_of,
                        near_rules.pop() if len(near_rules) == 1 else None)
+    d = _on_device
     problem = JointProblem(
-        jnp.asarray(points), jnp.asarray(values), jnp.asarray(sigma), jnp.asarray(mask),
-        jnp.asarray(freqs), jnp.asarray(focal), jnp.asarray(depth), jnp.asarray(lengths),
-        jnp.asarray(radii), jnp.zeros(spec.size), transform, jnp.asarray(side),
-        jnp.asarray(prior_mean), jnp.asarray(prior_weight), jnp.zeros(spec.size, dtype=bool),
-        jnp.asarray(lag), jnp.asarray(lag_sigma), jnp.asarray(lag_mask),
-        jnp.asarray(shape_points), jnp.asarray(shape_sigma), jnp.asarray(shape_mask))
+        d(points), d(values), d(sigma), d(mask), d(freqs), d(focal), d(depth), d(lengths),
+        d(radii), d(np.zeros(spec.size)), transform, d(side), d(prior_mean), d(prior_weight),
+        d(np.zeros(spec.size, dtype=bool)), d(lag), d(lag_sigma), d(lag_mask), d(shape_points),
+        d(shape_sigma), d(shape_mask))
     options = SolveOptions(method, loss, float(f_scale), max_steps)
-    theta0 = jnp.zeros(len(free_index))
+    theta0 = d(np.zeros(len(free_index)))
     return Prepared(theta0, problem, model, options, spec, tuple(datas), tuple(fields),
                     tuple(float(f) for f in freqs), tuple(notes), used_priors)
 
@@ -1100,7 +1141,7 @@ def _hold_weak(out, prep: Prepared, weak, span, step, confidence, absolute_sigma
     names = prep.spec.component_names(free_only=True)
     tr = problem.transform
     n_data = int(np.asarray(problem.mask).sum())
-    q = float(sps.chi2.ppf(confidence, 1))
+    q = chi2_quantile_1(confidence)
     dof = max(n_data - (len(free_index) - len(weak)), 1)
 
     def residual_variance(outcome):
@@ -1112,7 +1153,7 @@ def _hold_weak(out, prep: Prepared, weak, span, step, confidence, absolute_sigma
                                 * z)) / dof, 1e-300)
 
     def free_values(outcome, prob):
-        return np.asarray(tr.to_value(full_theta(outcome.theta, prob, model)))[free_index]
+        return np.asarray(_full_values(outcome.theta, prob, model)[1])[free_index]
 
     # The walk starts where the unconstrained fit ended (on the weak direction's ridge: holding
     # the weak component anywhere else with the others left there can put the start past
@@ -1176,7 +1217,7 @@ def _hold_weak(out, prep: Prepared, weak, span, step, confidence, absolute_sigma
         best, problem = points[ts[k_best]][:2]
         theta = np.asarray(best.theta)
         ends = crossings(ts, delta, q, ts[k_best])
-        ends = [float(tr.to_value(jnp.asarray(problem.theta_fixed).at[full_j].set(t))[full_j])
+        ends = [float(_component_value(tr, problem.theta_fixed, full_j, t))
                 if np.isfinite(t) else None for t in ends]
         if tr.kind[full_j] == KIND_UPPER:  # a decreasing map: the ends swap
             ends = ends[::-1]
@@ -1200,8 +1241,8 @@ def _hold_weak(out, prep: Prepared, weak, span, step, confidence, absolute_sigma
             ridge_profiles.append(RidgeProfile(
                 ts[k_ok], delta[k_ok], np.asarray([values[k] for k in k_ok]),
                 bool(delta[k_ok[0]] > q), bool(delta[k_ok[-1]] > q)))
-        held_values = np.asarray([float(tr.to_value(jnp.asarray(problem.theta_fixed)
-                                                     .at[full_j].set(t))[full_j]) for t in ts])
+        held_values = np.asarray([float(_component_value(tr, problem.theta_fixed, full_j, t))
+                                  for t in ts])
         fitted = np.asarray([values[k] if k in values else np.full(len(free_index), np.nan)
                              for k in range(len(ts))])
         profiles[names[j]] = ProfileLikelihood(
@@ -1224,12 +1265,13 @@ STEP_OUT_PROFILE_STEP = 0.25
 
 def _states_exist(problem, model, values) -> bool:
     """Whether every field's steady state exists at the full value vector ``values`` (host)."""
-    h, a_mod, m_mag, field, eta, *_ = (np.asarray(x) for x in _unpack(jnp.asarray(values), model))
+    h, a_mod, m_mag, field, eta, drag_ok = (np.asarray(x) for x in _field_inputs(
+        np.asarray(values, dtype=float), problem, model))
     lengths, radii = np.asarray(problem.length), np.asarray(problem.radius)
     for i in range(model.n_fields):
         fil = jaxfil.Filament(lengths[i], radii[i], a_mod[i], m_mag[i],
                               n_segments=model.n_segments[i])
-        if not (bool(jaxfil.drag_law_valid(lengths[i], radii[i], h[i])) and bool(
+        if not (bool(drag_ok[i]) and bool(
                 jaxfil.steady_state(fil, field[i], float(problem.frequencies[i]), h[i], eta,
                                     throw=False).converged)):
             return False
@@ -1268,8 +1310,7 @@ def _step_out_bound(out, problem, prep: Prepared, held, span, confidence, absolu
     free_index = np.asarray(model.free_index, dtype=int)
     names = prep.spec.component_names(free_only=True)
     tr = problem.transform
-    theta_full = np.asarray(full_theta(out.theta, problem, model))
-    values = np.asarray(tr.to_value(jnp.asarray(theta_full)))
+    theta_full, values = (np.asarray(x) for x in _full_values(out.theta, problem, model))
     candidates = [j for j, n in enumerate(names)
                   if n.split("[")[0] == "magnetization" and j not in held]
     at = []
@@ -1280,7 +1321,7 @@ def _step_out_bound(out, problem, prep: Prepared, held, span, confidence, absolu
             at.append(j)
     if not at or not _states_exist(problem, model, values):
         return None
-    q = float(sps.chi2.ppf(confidence, 1))
+    q = chi2_quantile_1(confidence)
     n_data = int(np.asarray(problem.mask).sum())
     dof = max(n_data - (len(free_index) - len(held)), 1)
 
@@ -1345,12 +1386,11 @@ def _step_out_bound(out, problem, prep: Prepared, held, span, confidence, absolu
         if not ok.any():
             continue
         lo_t, hi_t = crossings(ts, delta, q, ts[k_best])
-        to_value = lambda t: float(tr.to_value(  # noqa: E731
-            jnp.asarray(theta_full).at[full_j].set(t))[full_j])
+        to_value = lambda t: float(_component_value(tr, theta_full, full_j, t))  # noqa: E731
         lower = to_value(lo_t) if np.isfinite(lo_t) else to_value(ts[0])  # step-out below
         profile_ci[names[j]] = (lower, to_value(hi_t) if np.isfinite(hi_t) else None)
-        free_vals = {k: np.asarray(tr.to_value(full_theta(points[ts[k]][0].theta,
-                                                          points[ts[k]][1], model)))[free_index]
+        free_vals = {k: np.asarray(_full_values(points[ts[k]][0].theta, points[ts[k]][1],
+                                                model)[1])[free_index]
                      for k in np.flatnonzero(ok)}
         for k in np.flatnonzero(ok & (delta <= q)):
             ridge_delta.append(float(delta[k]))
@@ -1377,7 +1417,7 @@ def _step_out_bound(out, problem, prep: Prepared, held, span, confidence, absolu
     if best_out is None:
         return None
     # Hold M (and the components held before) at M's best profile point and re-fit the rest.
-    best_full = np.asarray(full_theta(best_out.theta, best_prob, model))
+    best_full = np.asarray(_full_values(best_out.theta, best_prob, model)[0])
     hold = jnp.asarray(prep.problem.hold).at[free_index[sorted(set(held) | set(at))]].set(True)
     final_problem = eqx.tree_at(lambda p: (p.theta_fixed, p.hold), problem,
                                 (jnp.asarray(best_full), hold))
@@ -1397,16 +1437,16 @@ def _step_out_hint(problem, model, values, ok_fields, freqs):
     with its rigid-rod step-out estimate."""
     if np.all(np.asarray(ok_fields)):
         return ""
-    h, a_mod, m_mag, field, eta, *_ = (np.asarray(x) for x in _unpack(values, model))
+    h, a_mod, m_mag, field, eta, drag_ok = (np.asarray(x) for x in _field_inputs(
+        np.asarray(values, dtype=float), problem, model))
     lengths, radii = np.asarray(problem.length), np.asarray(problem.radius)
     # One failed field fails the whole evaluation (inverse._lsq), so ask each field on its own.
     bad = []
     for i in range(model.n_fields):
         fil = jaxfil.Filament(lengths[i], radii[i], a_mod[i], m_mag[i],
                               n_segments=model.n_segments[i])
-        valid = bool(jaxfil.drag_law_valid(lengths[i], radii[i], h[i]))
-        if not (valid and bool(jaxfil.steady_state(fil, field[i], float(freqs[i]), h[i], eta,
-                                                   throw=False).converged)):
+        if not (bool(drag_ok[i]) and bool(jaxfil.steady_state(
+                fil, field[i], float(freqs[i]), h[i], eta, throw=False).converged)):
             bad.append(i)
     if not bad:
         return ""
@@ -1521,7 +1561,7 @@ def _marginal(st, ridge, held, bounds, confidence):
     ``estimate -+ sqrt(q) SE``).
     """
     deltas, values, profiles = ridge
-    q = float(sps.chi2.ppf(confidence, 1))
+    q = chi2_quantile_1(confidence)
     se_c = np.asarray(st.stderr, dtype=float)
     free = np.ones(len(se_c), dtype=bool)
     free[list(held)] = False
@@ -1544,7 +1584,7 @@ def _marginal(st, ridge, held, bounds, confidence):
     with np.errstate(divide="ignore", invalid="ignore"):
         corr = cov / np.sqrt(np.outer(np.diag(cov), np.diag(cov)))
         t = est / se
-    pval = 2.0 * sps.t.sf(np.abs(t), st.dof) if st.dof > 0 else np.full(len(se), np.nan)
+    pval = t_two_sided_p(t, st.dof) if st.dof > 0 else np.full(len(se), np.nan)
     # for comparison: the SE conditional on the held values, and the union's larger half-width
     # over sqrt(q) (the SE reported before, conservative where a ridge is curved)
     record = {"stderr_conditional": se_c,
@@ -1589,13 +1629,11 @@ def _assemble(out, problem, model, options, spec, datas, fields, freqs, absolute
         jac, model.n_fields, datas, frames, r)
     ok_fields = np.asarray(out.aux["ok"])
     free_index = np.asarray(model.free_index, dtype=int)
-    theta_full = np.asarray(full_theta(out.theta, problem, model))
-    values = np.asarray(problem.transform.to_value(jnp.asarray(theta_full)))
+    theta_full, values = (np.asarray(x) for x in _full_values(out.theta, problem, model))
     tr = problem.transform
 
     def transform_of(t):
-        full = jnp.asarray(theta_full).at[free_index].set(jnp.asarray(t))
-        return tr.to_value(full)[free_index], tr.derivative(full)[free_index]
+        return _free_values_and_derivatives(tr, theta_full, free_index, np.asarray(t, float))
 
     comp_names = spec.component_names(free_only=True)
     kinds = np.asarray(tr.kind)[free_index]
@@ -1775,8 +1813,7 @@ def profile_likelihood(result: FitResult, name: str, values=None, *, n_points: i
     s2 = 1.0 if ctx["absolute_sigma"] else result.residual_variance
     chi2_min = min(ctx["objective"], float(np.nanmin(chi2)))
     delta = ctx.get("profile_scale", 1.0) * (chi2 - chi2_min) / s2
-    q = float(sps.chi2.ppf(confidence, 1))
-    grid = np.asarray([float(tr.to_value(jnp.asarray(theta_hat).at[full_j].set(t))[full_j])
-                       for t in thetas])
+    q = chi2_quantile_1(confidence)
+    grid = np.asarray([float(_component_value(tr, theta_hat, full_j, t)) for t in thetas])
     ci = crossings(grid, delta, q, float(result.table.estimate[j]))
     return ProfileLikelihood(name, grid, chi2, delta, conv, q, ci, confidence)
