@@ -60,30 +60,27 @@ def test_a_lazy_name_resolves_to_its_module_object():
     from jaxfil._flow import velocity_field as defined
 
     assert velocity_field is defined is jaxfil.velocity_field
+    assert jaxfil.simulate is sys.modules["jaxfil._dynamics"].simulate
+    assert piv.filament_mask is sys.modules["piv._mask"].filament_mask
     assert piv.VectorField is sys.modules["piv._field"].VectorField
     assert inverse.fit is sys.modules["inverse._fit"].fit
+    assert jaxfil.app.fit_stage is sys.modules["jaxfil.app._fit"].fit_stage
+    assert jaxfil._cache is sys.modules["jaxfil._cache"]  # private submodules as attributes too
     with pytest.raises(AttributeError):
         jaxfil.no_such_name  # noqa: B018
 
 
 def test_a_fit_process_does_not_import_what_it_does_not_use():
-    """A fresh interpreter imports the command line and the fit stage's modules (what ``jaxfil
-    fit`` imports before it reads its files); then the lazy names of the unused parts load."""
+    """A fresh interpreter imports the command line and the modules ``jaxfil fit`` runs (the
+    stage, the height and joint fits, the line integrals, the file readers)."""
     code = f"""
 import json, sys
 import jaxfil.app.cli
 from jaxfil.app import _average, _fit
 import inverse._fit, inverse._height, piv._integrals, piv.io
-loaded = sorted(m for m in {NOT_FOR_A_FIT!r} if m in sys.modules)
-simulate, mask = jaxfil.simulate, piv.filament_mask  # the lazy names, resolved on use
-print(json.dumps([loaded, simulate.__module__, mask.__module__, "diffrax" in sys.modules,
-                  "skimage" in sys.modules]))
+print(json.dumps(sorted(m for m in {NOT_FOR_A_FIT!r} if m in sys.modules)))
 """
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                           cwd=ROOT, timeout=300)
     assert proc.returncode == 0, proc.stderr
-    loaded, simulate_module, mask_module, diffrax_now, skimage_now = json.loads(
-        proc.stdout.strip().splitlines()[-1])
-    assert loaded == []
-    assert (simulate_module, mask_module) == ("jaxfil._dynamics", "piv._mask")
-    assert diffrax_now and skimage_now
+    assert json.loads(proc.stdout.strip().splitlines()[-1]) == []
