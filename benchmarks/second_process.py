@@ -1,20 +1,31 @@
 """Compile once per machine (issue 16, item 1): a first and a second `jaxfil demo --quick` and
 `jaxfil fit`, each in a new process, with one fresh cache folder per pair.
 
-    python benchmarks/second_process.py [--only fit|demo] [--averages A1.h5 A2.h5 ...]
-                                        [--compare OTHER_TREE]
+    python benchmarks/second_process.py [--only fit|demo|imports] [--averages A1.h5 A2.h5 ...]
+                                        [--compare OTHER_TREE] [--repeat N] [--keep DIR]
 
 Without ``--averages`` the fit pair fits the averages the first demo wrote (N = 32, as the
-demo). Prints the wall time of each run, the load average before it and the second's share of
-the first. A second run loads the compiled programs (JAX's persistent cache) and the exported
-programs (``jaxfil._cache.exported_jit``: the joint fit's ``fit_core``, the height fit's
-``height_core`` and chi-square scan, the eager ``steady_state`` and the app's flow) that the
-first stored. ``--compare /work/main`` runs the same pairs with another source tree too,
-interleaved (first runs of both, then second runs of both), so that both meet the same load.
+demo); a ``jaxfil demo --quick --out DIR`` run once gives ``DIR/average_*.h5`` to pass instead
+(a few minutes). Prints the wall and CPU time of each run, the load average before it and the
+second's share of the first. A second run loads the compiled programs (JAX's persistent cache)
+and the exported programs (``jaxfil._cache.exported_jit``: the joint fit's ``fit_core``, the
+height fit's ``height_core`` and chi-square scan, the eager ``steady_state`` and the app's flow)
+that the first stored. ``--compare /work/main`` runs the same pairs with another source tree
+too, interleaved (first runs of both, then second runs of both), so that both meet the same
+load; ``--repeat N`` runs N rounds of second runs (medians printed); ``--keep DIR`` keeps the
+caches and the fit files (``fit<run>_<tree>.h5``, to compare them). ``--only imports``: the
+wall time of fresh interpreters importing the command line, and the fit's modules, alternated
+between the trees (``--repeat`` rounds), with the number of modules loaded.
 
 Measured (2-core Xeon @ 2.00GHz, session 8, ``--compare`` with main 92086f1, interleaved):
 a second `jaxfil fit` of the full demo's three averages (N = 32) at load 3.8-4.4: 25.4 s after
 176.2 s (main 29.1 s after 139.3 s); the second `jaxfil demo --quick`: README, speed table.
+Session 9 (2-core AMD EPYC, ``--compare`` with main ae0f019, lazy imports): a second `jaxfil
+fit` of the quick demo's three averages at load 4.6-5.2, ``--repeat 3``: 8.4 s median (8.2,
+8.4, 10.5 s; CPU 5.4 s) after 90.7 s, main 14.1 s (10.7, 14.1, 14.1 s; CPU 7.3 s) after
+100.5 s; the fit files equal to 1.5e-16. ``--only imports --repeat 5`` at load 4.5:
+``import jaxfil.app.cli`` 2.41 s (main 2.96 s), the fit's modules 3.36 s, 1237 modules (main
+5.19 s, 1925).
 """
 
 from __future__ import annotations
