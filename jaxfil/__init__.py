@@ -20,7 +20,8 @@ _jax.config.update("jax_enable_x64", True)
 # The public API: submodule -> the names it exports. Each is imported on first use (PEP 562), so
 # that a process pays only for what it touches: `jaxfil fit` never loads diffrax (`simulate`,
 # `tracer_paths`) or optimistix (`optimize_mixer`). Private submodules (`jaxfil._steady`) and
-# `io`, `distributed` resolve as attributes on first use too.
+# `io`, `distributed` resolve as attributes on first use too; `app` does not (the model layer
+# never loads the application, not even with lazy_loader's EAGER_IMPORT=1).
 _EXPORTS = {
     "_cache": ["enable_compilation_cache"],
     "_drag": ["drag_coefficients", "drag_law_valid"],
@@ -38,7 +39,8 @@ _EXPORTS = {
     "_tracers": ["TracerPaths", "tracer_paths"],
 }
 __getattr__, _lazy_names, _ = _lazy.attach(
-    __name__, submodules=[m.name for m in _pkgutil.iter_modules(__path__)], submod_attrs=_EXPORTS)
+    __name__, submodules=[m.name for m in _pkgutil.iter_modules(__path__) if m.name != "app"],
+    submod_attrs=_EXPORTS)
 
 
 def __dir__():
