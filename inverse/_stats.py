@@ -17,7 +17,7 @@ from scipy import special
 
 # The few quantiles the tables need, from scipy.special: the same functions scipy.stats calls
 # (chi2.ppf -> 2 gammaincinv(df/2, q), t.sf -> stdtr(df, -x), t.ppf -> stdtrit(df, q)), without
-# importing scipy.stats (~1.4 s of a `jaxfil fit` process's start on 2 cores).
+# importing scipy.stats (0.8-1.4 s of a `jaxfil fit` process's start on 2 cores at load 4-7).
 
 
 def chi2_quantile_1(confidence: float) -> float:
