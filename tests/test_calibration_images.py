@@ -147,6 +147,15 @@ def seed_result(seed, setup, at_centroids=True):
                      "se": float(np.ravel(res.stderr[name])[0]),
                      **{k.replace("stderr", "se"): v[component] for k, v in compare.items()},
                      "residual_se_ratio": ratio.get(component, float("nan"))}
+    # the held components' walked profiles (held value, delta, the others re-fitted there, SI)
+    # for post hoc readings of the others' uncertainty
+    out["profiles"] = {k: {"values": np.asarray(pr.values, float).tolist(),
+                           "delta": np.asarray(pr.delta, float).tolist(),
+                           "converged": np.asarray(pr.converged, bool).tolist(),
+                           "fitted": None if pr.fitted is None
+                           else np.asarray(pr.fitted, float).tolist()}
+                       for k, pr in (res.profiles or {}).items()}
+    out["names"] = list(res.names)
     return out
 
 
