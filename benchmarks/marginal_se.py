@@ -11,6 +11,19 @@ likelihood-weighted marginal one (now reported), A's profile with M re-fitted al
 ridge), and, where M is determined, M's own profile with A and h re-fitted (A free), which
 says where the truth lies on it. ~1 min a seed on a loaded 2-core machine.
 ``draw``: the figures (default docs/gallery/m_marginal.png) and the table of figures.
+
+    python benchmarks/marginal_se.py reread SEEDS.jsonl [MORE.jsonl ...] [--first 0 --stop 60]
+
+``reread`` (issue 14, s9; post hoc, no fits): the seeds of ``tests/_calibration_chunk.py run``
+(``seed_result`` records A's walked profile), M's SE next to the held A read in other ways
+from the same profile: conditional on the held A; the likelihood-weighted marginal flat in
+ln A (reported; again with the span's floor raised by 1.5 and 3, to show its dependence on
+the span); and three readings of M's profile with A profiled inside its walked range, built
+as the fit's union is (``min_t delta_A(t) + ((m - M(t)) / se_c)^2``): its 95 % interval's
+width / (2 sqrt(q)), its delta <= 1 interval's half-width, and its sd as a density in M (flat
+in M: the plateau's length in ln A does not enter). Then the determined M split by whether
+that 95 % interval reaches the step-out limit M_c (the ridge closed by step-out, not by the
+data; M_c: the median estimate of the seeds at step-out).
 """
 
 import argparse
@@ -176,15 +189,129 @@ def draw(records, path):
     fig.savefig(path, dpi=90)
 
 
+Q95 = 3.841458820694124  # chi-square(1) at 0.95
+
+
+def _linear(x, xp, fp):
+    """``fp(xp)`` at ``x``, linear inside, constant past the ends (no extrapolation)."""
+    return np.interp(x, xp, fp)
+
+
+def ridge_profile(t, delta, m_ridge, se_conditional, grid):
+    """M's profile with the held coordinate ``t`` profiled inside its walked range, on
+    ``grid`` (M values): ``min_t delta(t) + ((m - M(t)) / se_conditional)^2``, the walked
+    points joined linearly (the signed root of delta and M in t), zero at its minimum."""
+    tt = np.linspace(t[0], t[-1], 2001)
+    root = _linear(tt, t, np.sqrt(np.clip(delta, 0.0, None)))
+    mm = _linear(tt, t, m_ridge)
+    prof = np.min(root[None] ** 2 + ((grid[:, None] - mm[None]) / se_conditional) ** 2, axis=1)
+    return prof - prof.min()
+
+
+def _weighted_se(t, delta, m_ridge, estimate, se_conditional, floor):
+    """The fit's likelihood-weighted marginal SE (flat in t from ``floor``)."""
+    from inverse._fit import RidgeProfile, _ridge_second_moment
+
+    keep = t >= floor - 1e-9
+    if keep.sum() < 2:
+        return np.nan
+    values = np.stack([t[keep], m_ridge[keep]], axis=1)
+    prof = RidgeProfile(t[keep], delta[keep], values, False, bool(delta[keep][-1] > Q95))
+    second = _ridge_second_moment(prof, np.array([t[keep][np.argmin(delta[keep])], estimate]))
+    return float(np.sqrt(se_conditional**2 + second[1, 1]))
+
+
+def reread(paths, seeds):
+    """Post hoc readings of the determined M's SE on stored calibration seeds (see module)."""
+    records = {}
+    for path in paths:
+        for line in open(path):
+            r = json.loads(line)
+            if r["seed"] in seeds:
+                records[r["seed"]] = r
+    records = [records[k] for k in sorted(records)]
+    step_out = [r["magnetization"]["estimate"] for r in records
+                if r["magnetization"].get("at_step_out")]
+    m_c = float(np.median(step_out)) if step_out else 0.0
+    print(f"{len(records)} seeds; M at step-out in {len(step_out)}, M_c (their median) "
+          f"{m_c:.4g} A m")
+    rows = []
+    for r in records:
+        m = r["magnetization"]
+        prof = r.get("profiles", {}).get("bending_modulus")
+        if m["held"] or prof is None or prof.get("fitted") is None:
+            continue
+        i_m = r["names"].index("magnetization")
+        fitted = np.asarray(prof["fitted"], float)
+        t, delta = np.log(np.asarray(prof["values"], float)), np.asarray(prof["delta"], float)
+        ok = (np.isfinite(delta) & np.all(np.isfinite(fitted), axis=1)
+              & np.asarray(prof["converged"], bool))
+        order = np.argsort(t[ok])
+        t, delta, m_ridge = t[ok][order], delta[ok][order], fitted[ok, i_m][order]
+        est, se_c, se_w = m["estimate"], m["se_conditional"], m["se"]
+        truth = est - m["z"] * se_w
+        grid = est + np.linspace(-8.0, 8.0, 4001) * max(se_w, se_c, m["se_union"])
+        dm = ridge_profile(t, delta, m_ridge, se_c, grid)
+        lo_q, hi_q = grid[dm <= Q95].min(), grid[dm <= Q95].max()
+        lo_1, hi_1 = grid[dm <= 1.0].min(), grid[dm <= 1.0].max()
+        w = np.exp(-dm / 2)
+        row = {"seed": r["seed"], "truth": truth, "estimate": est, "conditional": se_c,
+               "weighted": se_w, "union": m["se_union"],
+               "weighted, floor +1.5": _weighted_se(t, delta, m_ridge, est, se_c, t[0] + 1.5),
+               "weighted, floor +3": _weighted_se(t, delta, m_ridge, est, se_c, t[0] + 3.0),
+               "profile 95 % width / 2 sqrt(q)": (hi_q - lo_q) / (2 * np.sqrt(Q95)),
+               "profile delta <= 1 half-width": (hi_1 - lo_1) / 2,
+               "profile sd, flat in M": float(np.sqrt(np.sum(w * (grid - est) ** 2) / w.sum())),
+               "interval": (lo_q, hi_q), "open_to_step_out": bool(lo_q <= 1.1 * m_c),
+               "recomputed weighted": _weighted_se(t, delta, m_ridge, est, se_c, t[0]),
+               "delta at the truth": float(np.interp(truth, grid, dm))}
+        rows.append(row)
+        print(f"seed {row['seed']:2d}: error {100 * (est / truth - 1):+6.1f} %, SE (% of the "
+              f"truth) conditional {100 * se_c / truth:.1f}, weighted {100 * se_w / truth:.1f} "
+              f"(recomputed {100 * row['recomputed weighted'] / truth:.1f}), profile interval "
+              f"[{lo_q / truth:.2f}, {hi_q / truth:.2f}] x the truth"
+              f"{', reaches step-out' if row['open_to_step_out'] else ''}")
+    keys = ("conditional", "weighted", "weighted, floor +1.5", "weighted, floor +3", "union",
+            "profile 95 % width / 2 sqrt(q)", "profile delta <= 1 half-width",
+            "profile sd, flat in M")
+    for label, sel in (("all determined M", rows),
+                       ("ridge closed by the data", [x for x in rows
+                                                     if not x["open_to_step_out"]]),
+                       ("ridge open to step-out", [x for x in rows if x["open_to_step_out"]])):
+        if not sel:
+            continue
+        truth = np.asarray([x["truth"] for x in sel])
+        err = np.asarray([x["estimate"] for x in sel]) - truth
+        inside = [x["interval"][0] <= x["truth"] <= x["interval"][1] for x in sel]
+        print(f"{label}: {len(sel)}, error mean {100 * np.mean(err / truth):+.1f} % (sd "
+              f"{100 * np.std(err / truth, ddof=1) if len(sel) > 1 else np.nan:.1f} %), truth "
+              f"inside the profile interval in {sum(inside)}, delta at the truth mean "
+              f"{np.mean([x['delta at the truth'] for x in sel]):.2f}")
+        for k in keys:
+            se = np.asarray([x[k] for x in sel])
+            z = err / se
+            print(f"  {k:32s} median SE {100 * np.median(se / truth):5.1f} %, z mean "
+                  f"{np.mean(z):+.2f}, rms {np.sqrt(np.mean(z**2)):.2f}, 2-SE coverage "
+                  f"{np.mean(np.abs(z) <= 2):.3f}")
+    return rows
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("action", choices=("run", "draw"))
-    parser.add_argument("jsonl")
+    parser.add_argument("action", choices=("run", "draw", "reread"))
+    parser.add_argument("jsonl", nargs="+" if "reread" in sys.argv[1:2] else None)
+    parser.add_argument("--first", type=int, default=0)
+    parser.add_argument("--stop", type=int, default=60)
     parser.add_argument("seeds", nargs="*", type=int,
                         default=[21, 35, 58, 26, 54, 42, 29, 55, 38, 50])
     parser.add_argument("--store", default="/tmp/a14/piv_store")
     parser.add_argument("--out", default=os.path.join(os.path.dirname(_here), "docs", "gallery",
                                                       "m_marginal.png"))
+    if "reread" in sys.argv[1:2]:
+        parser.set_defaults(seeds=[])
+        args, _ = parser.parse_known_args()
+        reread(args.jsonl, range(args.first, args.stop))
+        return
     args = parser.parse_args()
     if args.action == "run":
         jaxfil.enable_compilation_cache()
