@@ -53,7 +53,19 @@ converged, h's and M's errors as above): h 0.980 / +0.06 / 1.12; M determined in
 conservative, ~1.5x, not calibrated; its SE conditional on the held A would give 0.926 / 1.40
 (too small). Seed 10's A ("determined") z +4.2. Pooled: the 78 determined estimates 0.974 /
 1.09, all 150 statements 0.987: inside the bands. ``seed_result`` records the conditional and
-the union SEs too (``se_conditional``, ``se_union``).
+the union SEs too (``se_conditional``, ``se_union``), and A's walked profile (``profiles``:
+held values, delta, every free component re-fitted there) for post hoc readings
+(``python benchmarks/marginal_se.py reread``).
+
+One run on one code version (session s9-c14: main ae0f019 plus that record, seeds 0-59 each
+through the whole pipeline by one ``_calibration_chunk.py run``, 21 min at load ~6-7): 60 of 60
+converged; A held in 60, truth inside its profile interval in 60; h 2-SE coverage 0.883, z
+mean +0.47, z rms 1.21 (error +1.9 %, sd 4.2 %, median SE 3.5 %): h alone is outside the
+bands, biased high; M at step-out in 28, truth inside its profile interval in 27; M determined
+in 32: coverage 1.000, z mean +0.06, z rms 0.67 (error +3.9 %, sd 11.4 %, median SE 17.9 %:
+conservative). Pooled over the 92 determined estimates 0.924 / 1.06 and all 180 statements
+0.956: every assertion below holds, but the pooled z rms is h's too-small SE averaged with M's
+too-large one, not a calibration of either (README "Uncertainties of the fits").
 """
 
 import numpy as np
