@@ -65,9 +65,11 @@ bands, biased high; M at step-out in 28, truth inside its profile interval in 27
 in 32: coverage 1.000, z mean +0.06, z rms 0.67 (error +3.9 %, sd 11.4 %, median SE 17.9 %:
 conservative). Pooled over the 92 determined estimates 0.924 / 1.06 and all 180 statements
 0.956: every assertion below holds, but the pooled z rms is h's too-small SE averaged with M's
-too-large one, not a calibration of either (README "Uncertainties of the fits"). h's bias is
-the synthetic filament's new drawing (77b492c): the same seeds with the drawing before it
-give h 0.950 / +0.16 / 1.15 (error +0.8 %; paired difference +1.1 +- 0.4 %).
+too-large one, not a calibration of either (README "Uncertainties of the fits"). Seeds 60-99
+on the same code: h 1.000 / +0.02 / 1.03; over the 100 seeds h 0.930 / +0.29 / 1.14 (error
++1.3 +- 0.4 %), M determined in 52: 1.000 / +0.21 / 0.65, pooled 0.954 / 1.00 (152), all 300
+statements 0.973. Not the filament drawing of 77b492c: the 100 seeds with the drawing before it
+give h +1.45 % against +1.30 % (difference -0.15 +- 0.37 %).
 """
 
 import numpy as np
