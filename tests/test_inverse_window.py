@@ -144,6 +144,12 @@ def test_window_averaged_data_fitted_without_bias_by_the_windowed_model():
     assert win.chi2 < pt.chi2
 
 
+# slow (~45 s, its own reverse-mode program of the windowed model): the windowed model is the
+# point model at the window's nodes, averaged; the default suite checks that model's reverse-
+# and forward-mode derivatives against central differences
+# (test_inverse_fit::test_jacobian_and_gradient_match_central_differences) and fits through the
+# windowed model (the tests above and below, and the demo's fit).
+@pytest.mark.slow
 def test_gradient_of_the_windowed_loss_matches_central_differences():
     true = _true_fields()
     field = _as_field(true["window"] * 1.02, 0.01 * np.abs(true["window"]).max())
