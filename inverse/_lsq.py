@@ -149,7 +149,10 @@ def lm_solve(fn, theta0, args, *, loss="linear", f_scale=1.0, rtol=1e-8, atol=1e
     without tangents, so the solver's state at the last accepted point already holds everything
     the outcome needs: the model appears once in the compiled program. (The previous version,
     :func:`lm_solve_reference`, evaluated the final Jacobian in a second forward-mode pass, a
-    second copy of the model in the program.) Measured against the hand-written LM in one
+    second copy of the model in the program.) The model is also *traced* once: optimistix
+    traces the residual function's primal and then its JVP rule, and both evaluate one jaxpr of
+    the model and its Jacobian (:func:`jax.closure_convert`; tracing it twice was ~4 of the ~13 s
+    of tracing a first joint fit at load ~4). Measured against the hand-written LM in one
     ``lax.while_loop`` that replaced this for a while (``benchmarks/lm_choice.py``, README
     "Fits: compile and warm time"): the same compile time and warm time within noise, so the
     library's solver is used.
@@ -176,16 +179,21 @@ def _lm_solve(fn, theta0, args, loss, f_scale, rtol, atol, max_steps):
         (jg, jr), (g, r, aux) = jax.jacfwd(both, has_aux=True)(theta)
         return g, jg, (r, jr, aux)
 
+    # Traced once: optimistix traces the residual function's primal (closure conversion) and
+    # then, under `linearize`, its JVP rule; both evaluate this one jaxpr instead of tracing the
+    # model (and its forward-mode Jacobian) twice. The same operations, so the same program.
+    evaluate_traced, consts = jax.closure_convert(evaluate, theta0)
+
     # (See the docstring.) The state's aux is that of its last accepted point.
     @jax.custom_jvp
     def residuals(theta):
-        g, _, extra = evaluate(theta)
+        g, _, extra = evaluate_traced(theta, *consts)
         return g, extra
 
     @residuals.defjvp
     def _(primals, tangents):
         (theta,), (t,) = primals, tangents
-        g, jg, extra = evaluate(theta)
+        g, jg, extra = evaluate_traced(theta, *consts)
         return (g, extra), (jg @ t, jax.tree_util.tree_map(_zero_tangent, extra))
 
     solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol)

@@ -1,6 +1,6 @@
 """The fast paths of issue 16 against the reference paths they replace.
 
-- :func:`inverse._lsq.lm_solve` (Levenberg-Marquardt in one while loop, the model traced once)
+- :func:`inverse._lsq.lm_solve` (Levenberg-Marquardt, the model traced once)
   against :func:`inverse._lsq.lm_solve_reference` (``optimistix.LevenbergMarquardt``) on an
   analytic model and on a small joint fit;
 - :func:`jaxfil._steady.differentiable_at` (the implicit derivative attached to a state solved
@@ -42,6 +42,23 @@ def test_lm_matches_the_optimistix_reference(loss):
     np.testing.assert_allclose(new.theta, ref.theta, rtol=1e-7, atol=1e-9)
     np.testing.assert_allclose(new.residuals, ref.residuals, rtol=1e-6, atol=1e-7)
     np.testing.assert_allclose(new.jacobian, ref.jacobian, rtol=1e-6, atol=1e-7)
+
+
+def test_lm_traces_the_model_once():
+    # optimistix traces the residual function's primal (closure conversion) and, under
+    # `linearize`, its JVP rule: both evaluate one traced jaxpr, so the model's Python runs once
+    # per compiled fit (it ran twice before: half the trace time of a first joint fit).
+    calls = []
+
+    def counted(theta, y):
+        calls.append(1)
+        return _exponential(theta, y)
+
+    y = 2.0 * np.exp(-1.3 * X) + 0.1
+    out = jax.jit(lambda yy: _lsq.lm_solve(counted, jnp.zeros(3), yy))(y)
+    assert len(calls) == 1
+    assert int(out.code) == 0
+    np.testing.assert_allclose(out.theta, [1.0, 0.3, 0.1], atol=1e-8)
 
 
 @pytest.mark.slow  # two compilations of a joint fit: ~230 s at load 9, ~60 s idle
