@@ -3,6 +3,7 @@ two-condition joint fits, a fit with phase-lag and shape data.
 
     python benchmarks/inverse.py [--n-segments 80] [--grid 37] [--repeat 5]
                                  [--only speed|two-condition|design|phase-shape|relaxation]
+    python benchmarks/inverse.py --only demo-fit --demo DIR
 
 Synthetic data from the forward model (the paper's filament 0: L = 72.4 um, a = 2.13 um,
 A = 2.7e-21 J m, M = 3.3e-8 A m, mu0 H = 3.44 mT, eta = 1e-3 Pa s) on a ``--grid`` x ``--grid``
@@ -28,6 +29,15 @@ averaged field over +-L in the filament's plane, 0.3 % Gaussian noise:
 - one condition (filament 0, 3.44 mT, 3 Hz) with its phase lag measured to 1 degree and its
   co-rotating centre line (25 points, 50 nm noise per coordinate) as data (``phase_lags=``,
   ``shapes=``): first call and warm call, SE(A)/A and SE(M)/M.
+
+``--only demo-fit --demo DIR``: the fit stage of ``jaxfil demo --quick`` (height fits, joint
+fit with its profile walk and step-out checks, frames covariance, fitted models; the demo's
+settings) on ``DIR/average_{1,3,5}Hz.h5`` (a ``jaxfil demo --quick --out DIR`` run), as the
+demo's first run meets it: a fresh process with an empty compilation cache (a new temporary
+folder). Prints its wall and CPU time, the trace, lowering and XLA compile seconds and the number
+of programs compiled. Measured (session 9, 2-core AMD EPYC, load 7.5, this tree after the
+single-trace LM): 122.1 s wall, 58.5 s CPU; trace / lowering / XLA 14.0 / 4.1 / 72.8 s (wall,
+XLA multithreaded); 75 programs; 6 profile fits of the undetermined A.
 
 ``--only speed`` runs just the one-fit and three-frequency fits (no loss/gradient part): the
 side-by-side old-vs-new comparison runs it from two worktrees, interleaved. Every first call is
@@ -88,12 +98,14 @@ _COMPILE_EVENTS = ("/jax/core/compile/jaxpr_trace_duration",
                    "/jax/core/compile/jaxpr_to_mlir_module_duration",
                    "/jax/core/compile/backend_compile_duration")
 _compile_seconds = [0.0, 0]
+_compile_split = dict.fromkeys(_COMPILE_EVENTS, 0.0)  # seconds per event
 
 
 def _on_duration(event, duration, **_):
     if event in _COMPILE_EVENTS:
         _compile_seconds[0] += duration
         _compile_seconds[1] += event == _COMPILE_EVENTS[-1]
+        _compile_split[event] += duration
 
 
 jax.monitoring.register_event_duration_secs_listener(_on_duration)
@@ -121,14 +133,56 @@ def median_time(fn, *args, repeat=5):
     return float(np.median([timed(fn, *args)[0] for _ in range(repeat)]))
 
 
+def demo_fit(folder, report):
+    """The quick demo's fit stage on ``folder``'s averages, first run (empty cache)."""
+    import tempfile
+
+    from jaxfil.app._average import read_average
+    from jaxfil.app._demo import FILAMENT_0, demo_settings
+    from jaxfil.app._fit import fit_stage, near_cutoff
+
+    imaging, settings, n_segments, options = demo_settings(True)
+    params = dict(FILAMENT_0)
+    fields, distances, frames, freqs = [], [], [], []
+    for f in (1, 3, 5):
+        avg, info, p = read_average(os.path.join(folder, f"average_{f}Hz.h5"))
+        fields.append(avg)
+        distances.append(info["distance"])
+        frames.append(info["frames"])
+        freqs.append(float(p["frequency"]))
+    jaxfil.enable_compilation_cache(tempfile.mkdtemp(prefix="jaxfil-first-fit-"))
+    start = {"bending_modulus": 2.0 * params["bending_modulus"],
+             "magnetization": 0.6 * params["magnetization"]}
+    print(f"the quick demo's fit stage on {folder}, first run (empty cache), {load()}")
+    before = dict(_compile_split), _compile_seconds[1]
+    wall, cpu = time.perf_counter(), time.process_time()
+    res = fit_stage(fields, freqs, params=params, n_segments=n_segments, initial=start,
+                    free=options["free"], distances=distances,
+                    near_cutoff=near_cutoff(settings.window, imaging.pixel_size),
+                    window=np.atleast_1d(settings.window)[-1] * imaging.pixel_size,
+                    averaging_radius=settings.radius * imaging.pixel_size,
+                    window_order=options["window_order"], frames=frames, progress=False)
+    wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
+    split = [_compile_split[e] - before[0][e] for e in _COMPILE_EVENTS]
+    report("fit stage, first run", wall, note=f"CPU {cpu:.1f} s, {load()}")
+    report("  trace / lower / XLA compile", sum(split),
+           note="{:.1f} / {:.1f} / {:.1f} s, {} programs".format(
+               *split, _compile_seconds[1] - before[1]))
+    joint = res["joint"]
+    print(f"    joint fit: {joint.message}; profile fits {joint.context.get('profile_fits')}, "
+          f"step-out fits {joint.context.get('step_out_fits')}")
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--n-segments", type=int, default=80)
     parser.add_argument("--grid", type=int, default=37)
     parser.add_argument("--repeat", type=int, default=5)
     parser.add_argument("--only", choices=("speed", "two-condition", "design", "phase-shape",
-                                           "relaxation"),
+                                           "relaxation", "demo-fit"),
                         default=None, help="run only this part")
+    parser.add_argument("--demo", default=None,
+                        help="with --only demo-fit: a `jaxfil demo --quick --out` folder")
     args = parser.parse_args()
     n, grid = args.n_segments, args.grid
 
@@ -136,6 +190,10 @@ def main():
         print(f"  {name:<58s} {value:>10.4g} {unit:<3s} {note}", flush=True)
 
     print(f"machine: {machine(jax=f'{jax.__version__} on {jax.devices()[0]}')}")
+    if args.only == "demo-fit":
+        if args.demo is None:
+            parser.error("--only demo-fit needs --demo DIR")
+        return demo_fit(args.demo, report)
     print(f"filament 0, N = {n} segments, {grid} x {grid} field over +-L, free {FREE}")
     if args.only == "two-condition":
         return two_conditions(n, grid, report)
