@@ -101,20 +101,13 @@ def axial_flux_of_parameters(params: dict, fil: Filament, field, frequencies, vi
       :func:`inverse.propagate`): ``throw=True`` keeps the checks as ``eqx.error_if`` inside the
       program (it raises at run time; such a program is compiled again in every process),
       ``throw=False`` traces the same callback-free program: NaN where there is no steady state,
-      and the inputs are not checked (check them first, e.g. by an eager call).
+      and the inputs are not checked (check them first: an eager call or
+      :func:`check_flux_of_parameters`, then :func:`raise_if_stepped_out` on the values).
 
     **Returns:** (F,) m^3/s, upward positive.
     """
-    # Other entries of a fit (e.g. nuisance angle offsets) do not change the flow: ignored.
-    if "height" not in params:
-        raise ValueError("params must contain 'height' (m), one per frequency or a scalar")
-    frequencies = jnp.atleast_1d(jnp.asarray(frequencies, dtype=float))
-    heights = jnp.broadcast_to(jnp.asarray(params["height"], dtype=float), frequencies.shape)
-    changes = {k: params[k] for k in _FIT_PARAMETERS if k in params}
-    fil = fil.replace(**{k: jnp.asarray(v, dtype=float) for k, v in changes.items()})
-    fil = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype=float), fil)
-    field, viscosity, disk_offset, disk_radius = (
-        jnp.asarray(v, dtype=float) for v in (field, viscosity, disk_offset, disk_radius))
+    fil, field, frequencies, heights, viscosity, disk_offset, disk_radius = _flux_inputs(
+        params, fil, field, frequencies, viscosity, disk_offset, disk_radius)
     eager = not is_traced(fil, field, frequencies, heights, viscosity, disk_offset, disk_radius)
     if eager:
         _check_flux_inputs(fil, field, frequencies, heights, viscosity, disk_offset, disk_radius)
@@ -125,14 +118,48 @@ def axial_flux_of_parameters(params: dict, fil: Filament, field, frequencies, vi
                                disk_radius, int(n_radial), int(n_angular), traced_throw,
                                checked_on_host=not traced_throw)
     if eager and throw:
-        bad = ~np.isfinite(np.asarray(flux))
-        if bad.any():
-            raise SteppedOutError(
-                "axial_flux_of_parameters: no rigidly co-rotating state at "
-                + ", ".join(f"f = {f:g} Hz, h = {h:.3g} m" for f, h in
-                            zip(np.asarray(frequencies)[bad], np.asarray(heights)[bad]))
-                + " (above step-out?)")
+        raise_if_stepped_out(frequencies, heights, flux)
     return flux
+
+
+def check_flux_of_parameters(params: dict, fil: Filament, field, frequencies, viscosity, *,
+                             disk_offset: float = 0.25, disk_radius: float = 0.5) -> None:
+    """On the host, the input checks of an eager :func:`axial_flux_of_parameters` call, without
+    running it: for a caller that evaluates it under a trace with ``throw=False`` (e.g. in
+    :func:`inverse.propagate`) and then calls :func:`raise_if_stepped_out` on the values.
+    Raises ``ValueError`` naming the argument."""
+    _check_flux_inputs(*_flux_inputs(params, fil, field, frequencies, viscosity, disk_offset,
+                                     disk_radius))
+
+
+def raise_if_stepped_out(frequencies, heights, flux) -> None:
+    """Raise :class:`SteppedOutError` naming the (frequency (Hz), height (m)) pairs where `flux`
+    is not finite: no rigidly co-rotating state (above step-out)."""
+    frequencies = np.atleast_1d(np.asarray(frequencies, dtype=float))
+    heights = np.broadcast_to(np.asarray(heights, dtype=float), frequencies.shape)
+    bad = ~np.isfinite(np.asarray(flux))
+    if bad.any():
+        raise SteppedOutError(
+            "axial_flux_of_parameters: no rigidly co-rotating state at "
+            + ", ".join(f"f = {f:g} Hz, h = {h:.3g} m" for f, h in
+                        zip(frequencies[bad], heights[bad]))
+            + " (above step-out?)")
+
+
+def _flux_inputs(params, fil, field, frequencies, viscosity, disk_offset, disk_radius):
+    """The arguments of the flux program from a fit's params dict: float arrays, the heights
+    broadcast to the frequencies, the fitted entries in the filament."""
+    # Other entries of a fit (e.g. nuisance angle offsets) do not change the flow: ignored.
+    if "height" not in params:
+        raise ValueError("params must contain 'height' (m), one per frequency or a scalar")
+    frequencies = jnp.atleast_1d(jnp.asarray(frequencies, dtype=float))
+    heights = jnp.broadcast_to(jnp.asarray(params["height"], dtype=float), frequencies.shape)
+    changes = {k: params[k] for k in _FIT_PARAMETERS if k in params}
+    fil = fil.replace(**{k: jnp.asarray(v, dtype=float) for k, v in changes.items()})
+    fil = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype=float), fil)
+    field, viscosity, disk_offset, disk_radius = (
+        jnp.asarray(v, dtype=float) for v in (field, viscosity, disk_offset, disk_radius))
+    return fil, field, frequencies, heights, viscosity, disk_offset, disk_radius
 
 
 #: The entries of a fit's parameter dict that change the filament (besides the heights).

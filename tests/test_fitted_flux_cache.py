@@ -10,12 +10,16 @@ program a user's ``jit`` with ``throw=True`` still gets, with the same values (s
 clear errors.
 """
 
+import contextlib
+import logging
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 import jaxfil
+from jaxfil._mixer_design import check_flux_of_parameters
 from jaxfil.app import _mixing_stage
 from jaxfil.app._shared import FILAMENT_0, model_filament
 
@@ -66,8 +70,10 @@ def test_fitted_flux_checks_its_inputs_on_the_host():
         flux(HEIGHTS, disk_radius=0.0)
     # The app names which of its fluxes failed.
     with pytest.raises(ValueError, match=r"fitted_flux \(rod\).*radius"):
-        _mixing_stage._flux({"height": np.array([3e-6, 1e-6])}, fil, PARAMS["field"], FREQS,
-                            PARAMS["viscosity"], RULE["n_radial"], RULE["n_angular"], "rod")
+        with _mixing_stage._naming("rod"):
+            check_flux_of_parameters(
+                {"height": np.array([3e-6, 1e-6])}, fil, PARAMS["field"], FREQS,
+                PARAMS["viscosity"])
 
 
 def _fit_result(heights, bending, magnetization, relative_se=0.02):
@@ -87,6 +93,25 @@ def _fit_result(heights, bending, magnetization, relative_se=0.02):
         method="lm", loss="linear", n_steps=1, confidence=0.95)
 
 
+@contextlib.contextmanager
+def _compilations_of(name):
+    """The list of JAX's "Compiling jit(<name>)" log messages issued inside the block."""
+    messages = []
+
+    class Record(logging.Handler):
+        def emit(self, record):
+            if f"Compiling jit({name})" in record.getMessage():
+                messages.append(record.getMessage()[:200])
+
+    handler, logger = Record(level=logging.WARNING), logging.getLogger("jax")
+    logger.addHandler(handler)
+    try:
+        with jax.log_compiles(True):
+            yield messages
+    finally:
+        logger.removeHandler(handler)
+
+
 @pytest.mark.slow
 def test_fitted_flux_equals_the_checked_program():
     """The demo's figures against the program with the traced checks (``throw=True`` under
@@ -96,7 +121,13 @@ def test_fitted_flux_equals_the_checked_program():
     fil = model_filament(PARAMS, 16)
     res = _fit_result(HEIGHTS, 2.5e-21, 3.4e-8)
     true_heights = HEIGHTS * 1.05
-    got = _mixing_stage.fitted_flux(res, PARAMS, FREQS, 16, true_heights=true_heights, **RULE)
+    with _compilations_of("_flux_per_frequency_traced") as compiled:
+        got = _mixing_stage.fitted_flux(res, PARAMS, FREQS, 16, true_heights=true_heights,
+                                        **RULE)
+    # The rod and the true filament reuse the delta method's program (the flux and its
+    # Jacobian) instead of compiling the flux alone (two programs before; none if an earlier
+    # test of this process compiled it).
+    assert len(compiled) <= 1, compiled
 
     checked = jax.jit(_library(fil, throw=True))
     value, se = inverse.propagate(res, checked)

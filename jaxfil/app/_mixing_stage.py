@@ -15,6 +15,8 @@ stored for the streamline figure.
 
 from __future__ import annotations
 
+import contextlib
+import dataclasses
 import os
 
 import equinox as eqx
@@ -23,6 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import jaxfil
+from jaxfil._mixer_design import check_flux_of_parameters, raise_if_stepped_out
 from jaxfil.io import write_hdf5
 
 from . import plot
@@ -283,13 +286,11 @@ def mixing_figures(out_dir, mixing):
 _FLUX_PARAMETERS = ("bending_modulus", "magnetization", "length", "radius")
 
 
-def _flux(params, fil, field, frequencies, viscosity, n_radial, n_angular, what, throw=True):
-    """:func:`jaxfil.axial_flux_of_parameters` (the disk L/4 above, radius L/2), its errors
-    naming which flux (`what`) failed."""
+@contextlib.contextmanager
+def _naming(what):
+    """Input and step-out errors raised inside name which flux (`what`) failed."""
     try:
-        return jaxfil.axial_flux_of_parameters(params, fil, field, frequencies, viscosity,
-                                               n_radial=n_radial, n_angular=n_angular,
-                                               throw=throw)
+        yield
     except (ValueError, jaxfil.SteppedOutError) as err:
         raise type(err)(f"fitted_flux ({what}): {err}") from err
 
@@ -303,11 +304,10 @@ def fitted_flux(result, params, frequencies, n_segments, *, true_heights=None, n
     parameter the flux depends on is held by the fit (not determined by the data), the SE is
     conditional on its held value, and the group says so (attribute ``held``). Also the flux of
     the straight rod at the fitted heights (1e5 times the stiffer of the fitted and the given
-    A) and, given
-    `true_heights`, of the true filament (``params``' A and M). The flux is one compiled program
-    without host callbacks (the library checks the inputs on the host and raises
-    :class:`jaxfil.SteppedOutError` after it), so a second process loads it from the persistent
-    cache.
+    A) and, given `true_heights`, of the true filament (``params``' A and M). All three are
+    evaluated by one compiled program, the flux and its Jacobian, without host callbacks (the
+    inputs are checked on the host, :class:`jaxfil.SteppedOutError` raised after it), so a
+    second process loads it from the persistent cache.
 
     **Arguments:**
     - `result`: the joint :class:`inverse.FitResult` (per-frequency heights, A, M).
@@ -325,32 +325,44 @@ def fitted_flux(result, params, frequencies, n_segments, *, true_heights=None, n
     freqs = np.asarray(frequencies, float)
     field, eta = params["field"], params["viscosity"]
     rule = dict(n_radial=int(n_radial), n_angular=int(n_angular))
-    fitted = {k: jnp.asarray(v, dtype=float) for k, v in result.params.items()
-              if k in _FLUX_PARAMETERS + ("height",)}
     heights = np.asarray(result.params["height"], float)
-    # Eagerly first: the inputs checked on the host, a missing steady state raised; then the
-    # delta method traces the same callback-free program (throw=False), which the persistent
-    # compilation cache stores.
-    _flux(fitted, fil, field, freqs, eta, what="fitted filament", **rule)
-
-    # One propagation: conditional on the held components when the fit holds one the flux
-    # depends on (otherwise the two modes agree).
     relevant = ("height",) + _FLUX_PARAMETERS
     held = any(not np.all(np.asarray(ok)) for name, ok in (result.determined or {}).items()
                if name in relevant)
-    value, se = inverse.propagate(
-        result, lambda p: _flux(p, fil, field, freqs, eta, what="fitted filament", throw=False,
-                                **rule), held="conditional" if held else "nan")
+
+    def flux_of(p):
+        return jaxfil.axial_flux_of_parameters(p, fil, field, freqs, eta, throw=False, **rule)
+
+    def through_one_program(what, changes):
+        """The flux at the fit's parameters with `changes`, by the delta method's program (the
+        flux and its forward-mode Jacobian, the Jacobian discarded): the rod and the true
+        filament reuse that one compiled program instead of compiling the flux alone again
+        (XLA 6 s of the quick demo's 22 s stage). Inputs checked on the host first, a missing
+        steady state raised after."""
+        p = dict(result.params, **changes)
+        with _naming(what):
+            check_flux_of_parameters(p, fil, field, freqs, eta)
+            value, se = inverse.propagate(dataclasses.replace(result, params=p), flux_of,
+                                          held="conditional" if held else "nan")
+            raise_if_stepped_out(freqs, p["height"], value)
+        return value, se
+
+    # One propagation: conditional on the held components when the fit holds one the flux
+    # depends on (otherwise the two modes agree).
+    value, se = through_one_program("fitted filament", {})
     # The rod is stiffer than the filament by RIGID_FACTOR whatever the fit held A at: a held A
     # at the floppy end of its profile (0.005 x the truth in image-level seeds) times 1e5 left a
-    # magnetoelastic number ~0.4, a rod still bent and pumping.
+    # magnetoelastic number ~0.4, a rod still bent and pumping. It and the true filament take
+    # the given filament's M, L, a (what `fil` holds), set explicitly so that the program's
+    # arguments are those of the fitted filament's.
+    given = {k: getattr(fil, k) for k in _FLUX_PARAMETERS if k in result.params}
     stiff = max(float(result.params["bending_modulus"]), float(params["bending_modulus"]))
-    rod = np.asarray(_flux({"height": jnp.asarray(heights), "bending_modulus": RIGID_FACTOR
-                            * stiff}, fil, field, freqs, eta, what="rod", **rule))
+    rod, _ = through_one_program("rod", dict(given, height=heights,
+                                             bending_modulus=RIGID_FACTOR * stiff))
     true = None
     if true_heights is not None:
-        true = np.asarray(_flux({"height": jnp.asarray(true_heights, float)}, fil, field, freqs,
-                                eta, what="true filament", **rule))
+        true, _ = through_one_program("true filament", dict(
+            given, height=np.asarray(true_heights, float)))
     return group_content(SCHEMA, "fitted_flux", {
         "frequencies": freqs, "flux": value, "stderr": np.asarray(se),
         "rod_flux": rod, "heights": heights, "true_flux": true},
