@@ -64,6 +64,8 @@ _BLOB_BLUR = 0.4  # a blur above this fraction of the radius: a Gaussian blob
 _MAX_NFEV_HELD = 30  # evaluations of a rival profile's fit with the centres held
 _SCREEN_BAND = 5.0  # a profile whose fit with the centres held costs this much (or 0.5 %)
 # more than its rival's is not fitted with them free (see screened)
+_TOUCHING = 0.1  # beads whose gaps are at most this fraction of their diameter touch (the
+# chains drawn touching along a bent centre line leave 0.3-0.5 px between 8 px beads)
 _SPHERE_MARGIN = 1.0  # the sphere must lower the cost (chi^2 / 2, in units of the residuals'
 # own scatter) by more than this to win
 _SUB = 1
@@ -495,6 +497,16 @@ def _fit(img, sign, core, d, noise, centres=None):
         # the noise's, and the sphere lost where it lowered chi^2 by ~2
         margin = _SPHERE_MARGIN * _robust_scale(raw(fits[0.0].x)[weight > 0]) ** 2
         fit = min(fits.values(), key=lambda h: h.cost - (margin if h is fits[0.0] else 0.0))
+        # Within that margin the frame does not tell a sphere from a disk 15 % smaller under a
+        # 20 % wider blur (dark spheres under a PSF of 1 px, benchmarks/bead_profiles.py seeds
+        # 0-5: the sphere cheaper by 3.5 on average, sd 2; on 5 of 48 frames within the margin,
+        # taken as disks of R 3.38-3.41 px for 4, covered 0.71-0.73). Beads in a chain touch
+        # (magnetic attraction) unless the image shows gaps: where the sphere's beads touch
+        # (R half their spacing) and the disk's do not, the sphere is taken if it fits as well
+        if (fit is fits[0.0] and fits[0.5].cost <= fit.cost + max(
+                _SHAPE_COST, _SHAPE_COST_FRACTION * fit.cost)
+                and _touching(*unpack(fits[0.5].x)[1::3]) and not _touching(*unpack(fit.x)[1::3])):
+            fit = fits[0.5]
         # A bead blurred by more than 0.4 of its radius has no edge left in the image: it is
         # taken as a Gaussian blob (R its e^-2 radius), which then fits as well (a sphere under
         # a blur of 1.6 px for R = 2.4 px, where the blob is 4 px; a sphere of 4 px under the
@@ -520,6 +532,16 @@ def _fit(img, sign, core, d, noise, centres=None):
                      half_maximum_radius(radius, float(np.expm1(theta)), _seen(blur)),
                      bool(np.isclose(radius, lower[3], rtol=1e-3)
                           or np.isclose(radius, upper[3], rtol=1e-3)))
+
+
+def _touching(radius, beads):
+    """Whether beads of ``radius`` px at ``beads[:, :2]`` (x, y) touch their neighbours: the
+    median gap to the nearest one (spacing less the diameter) at most ``_TOUCHING`` of the
+    diameter, and no overlap beyond that."""
+    if len(beads) < 2:
+        return False
+    spacing = np.median(cKDTree(beads[:, :2]).query(beads[:, :2], k=2)[0][:, 1])
+    return bool(abs(spacing - 2.0 * radius) <= _TOUCHING * 2.0 * radius)
 
 
 def _robust_scale(r):
