@@ -404,7 +404,7 @@ def _segment_uncached(img, polarity, bead_diameter, threshold, min_size, opening
             # pieces can be (half a diameter's gap plus twice a Gaussian blob's spread: 3.1
             # radii of its half-maximum piece)
             wider_gap = max(wider_gap, _chain_gap(kept, max_gap=3.1 * fitted.half_radius))
-            if not wider_gap > gap + 0.5:
+            if not wider_gap > gap:
                 break
             wider, wider_runner_up = _group(kept, wider_gap)
             if not wider.sum() > (kept & _grow(core, 1.0)).sum():

@@ -22,24 +22,25 @@ SHAPE = (130, 150)
 SUPER = 6
 
 
-def _bead_centres(angle_deg):
-    """Centres of the beads spaced 2 R + GAP in arc length along an S, rotated by the angle."""
-    length = N_BEADS * 2 * RADIUS + (N_BEADS - 1) * GAP
+def _bead_centres(angle_deg, gap=GAP):
+    """Centres of the beads spaced 2 R + ``gap`` in arc length along an S, rotated by the
+    angle."""
+    length = N_BEADS * 2 * RADIUS + (N_BEADS - 1) * gap
     s = np.linspace(-1.0, 1.0, 4001)
     line = np.column_stack([s * length / 2, 0.1 * length * s**3])
     arc = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(line, axis=0).T))])
-    at = (arc[-1] - (N_BEADS - 1) * (2 * RADIUS + GAP)) / 2 + np.arange(N_BEADS) * (2 * RADIUS
-                                                                                    + GAP)
+    at = (arc[-1] - (N_BEADS - 1) * (2 * RADIUS + gap)) / 2 + np.arange(N_BEADS) * (2 * RADIUS
+                                                                                    + gap)
     pts = np.column_stack([np.interp(at, arc, line[:, 0]), np.interp(at, arc, line[:, 1])])
     a = np.deg2rad(angle_deg)
     rot = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
     return pts @ rot.T + [(SHAPE[1] - 1) / 2, (SHAPE[0] - 1) / 2]
 
 
-def _chain_image(kind, polarity, angle_deg, seed):
-    """Image of the chain and its bead centres."""
+def _chain_image(kind, polarity, angle_deg, seed, gap=GAP):
+    """Image of the chain (beads ``gap`` px apart) and its bead centres."""
     rng = np.random.default_rng(seed)
-    centres = _bead_centres(angle_deg)
+    centres = _bead_centres(angle_deg, gap)
     ys, xs = np.mgrid[0:SHAPE[0] * SUPER, 0:SHAPE[1] * SUPER]
     xs, ys = (xs + 0.5) / SUPER - 0.5, (ys + 0.5) / SUPER - 0.5
     beads = np.zeros(xs.shape)
@@ -170,6 +171,25 @@ def test_dark_sphere_chain_with_gaps_is_not_split(seed):
           f"{seg.beads.radius:.3f} px, p {seg.beads.shape:g}, centres within {off.max():.3f} px")
     assert off.max() < 0.5, off
     assert covered >= 0.96 and false <= 0.05, (covered, false)
+
+
+@pytest.mark.parametrize("seed", [0, 7, 8, 9])
+def test_dark_touching_spheres_are_spheres(seed):
+    """Dark touching spheres (10 beads, PSF 1 px) on seeds where a disk 15 % smaller under a
+    20 % wider blur fitted as well, within the sphere margin (before issue 13's stop 9: disks of
+    R 3.38-3.41 px for 4 on 6 of seeds 0-11, covered 0.71-0.73): the sphere, whose beads touch,
+    is taken where the disk's would leave gaps. Covered >= 98 % and false <= 5 % on these seeds
+    (measured 0.982-0.990, false <= 0.012; over seeds 0-11 0.956-1.000, R 3.92-4.03 px)."""
+    img, centres = _chain_image("sphere", "dark", angle_deg=23.0, seed=seed, gap=0.0)
+    seg = piv.segment_filament(img)
+    assert seg.ok and seg.beads is not None and len(seg.beads.centres) == N_BEADS
+    truth = _truth(centres)
+    covered = (seg.core & truth).sum() / truth.sum()
+    false = (seg.core & ~truth).sum() / truth.sum()
+    print(f"\n[dark touching spheres, seed {seed}] covered {covered:.3f}, false {false:.3f}, "
+          f"R {seg.beads.radius:.3f} px, p {seg.beads.shape:g}")
+    assert seg.beads.shape == 0.5
+    assert covered >= 0.98 and false <= 0.05, (covered, false)
 
 
 def test_dark_blob_chains_leave_the_tracers_behind_their_rims_out():
