@@ -100,7 +100,10 @@ def test_bead_profile_is_the_blurred_bead():
 # this dark Gaussian-blob chain the frame's absolute angle is 0.50 deg off (0.36 before the
 # tracers behind the rims were left out; covered now 1.000): the mid-part direction through 10
 # centres scattering 0.08 px rms (0.03-0.06 with no tracers drawn, which still leaves 0.30 deg
-# on seed 6: at half the bright contrast one frame cannot reach 0.2 deg on every seed).
+# on seed 6). What sets it (issue 13, stop 9): the direction is the slope at the middle of
+# y = p1 x + p3 x^3 + p5 x^5 through the 8 centres of the mid-part, and p1 of that fit scatters
+# 0.19 deg per 0.05 px of centre noise (a straight line's would 0.04 deg, a cubic's 0.10): one
+# frame of 10 beads cannot reach 0.2 deg; a sequence averages it (0.08 deg worst frame).
 _BLOB_GAP = pytest.mark.xfail(strict=True, reason="dark Gaussian blobs: angle 0.50 deg > 0.2 on "
                               "this frame (centres 0.08 px rms)")
 
@@ -157,7 +160,8 @@ def test_dark_sphere_chain_with_gaps_is_not_split(seed):
     ~1.4-1.8 in the noise's units; seed 9's sphere lowers the cost by 1.2), and the tracers seen
     through the beads' rims (1 - profile) are left out of the refit (centres 0.06-0.07 px rms,
     before 0.10). Seeds 6 and 7 stay disks (R 3.40-3.42 px): there the sphere fits worse,
-    also without any tracer, so no margin can choose it.
+    also without any tracer, so no margin can choose it, and with gaps the beads' touching
+    (test_dark_touching_spheres_are_spheres) says nothing either.
     """
     img, centres = _chain_image("sphere", "dark", angle_deg=23.0, seed=seed)
     seg = piv.segment_filament(img)
