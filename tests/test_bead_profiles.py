@@ -196,6 +196,21 @@ def test_dark_touching_spheres_are_spheres(seed):
     assert covered >= 0.98 and false <= 0.05, (covered, false)
 
 
+@pytest.mark.slow
+def test_dark_touching_spheres_over_seeds():
+    """Seeds 0-11 of the touching dark spheres: every one a sphere chain of all 10 beads,
+    covered >= 95 % (measured 0.956-1.000; 0.71-0.73 on the 6 seeds fitted as disks before)."""
+    for seed in range(12):
+        img, centres = _chain_image("sphere", "dark", angle_deg=23.0, seed=seed, gap=0.0)
+        seg = piv.segment_filament(img)
+        assert seg.ok and seg.beads is not None and len(seg.beads.centres) == N_BEADS, seed
+        truth = _truth(centres)
+        covered = (seg.core & truth).sum() / truth.sum()
+        false = (seg.core & ~truth).sum() / truth.sum()
+        assert seg.beads.shape == 0.5, seed
+        assert covered >= 0.95 and false <= 0.05, (seed, covered, false)
+
+
 def test_dark_blob_chains_leave_the_tracers_behind_their_rims_out():
     """Dark Gaussian-blob chains with gaps (seeds 5-8; 10 beads, tracers at 2 % density seen
     through the beads' rims): covered >= 98 % and false <= 5 % on each, centres within 0.1 px
