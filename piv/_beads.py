@@ -502,10 +502,14 @@ def _fit(img, sign, core, d, noise, centres=None):
         # 0-5: the sphere cheaper by 3.5 on average, sd 2; on 5 of 48 frames within the margin,
         # taken as disks of R 3.38-3.41 px for 4, covered 0.71-0.73). Beads in a chain touch
         # (magnetic attraction) unless the image shows gaps: where the sphere's beads touch
-        # (R half their spacing) and the disk's do not, the sphere is taken if it fits as well
+        # (see _touching) and the disk's do not, the sphere is taken if it fits as well
+        def beads_touch(h):
+            _, radius, _, _, beads = unpack(h.x)
+            return _touching(radius, beads)
+
         if (fit is fits[0.0] and fits[0.5].cost <= fit.cost + max(
                 _SHAPE_COST, _SHAPE_COST_FRACTION * fit.cost)
-                and _touching(*unpack(fits[0.5].x)[1::3]) and not _touching(*unpack(fit.x)[1::3])):
+                and beads_touch(fits[0.5]) and not beads_touch(fit)):
             fit = fits[0.5]
         # A bead blurred by more than 0.4 of its radius has no edge left in the image: it is
         # taken as a Gaussian blob (R its e^-2 radius), which then fits as well (a sphere under
