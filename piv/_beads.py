@@ -524,7 +524,17 @@ def _fit(img, sign, core, d, noise, centres=None):
             fit = fits[_GAUSSIAN]
         elif _GAUSSIAN in fits and fits[_GAUSSIAN].cost <= allowed:
             fit = fits[_GAUSSIAN]
-        if getattr(fit, "centres_held", False):  # a screened fit won after all: its centres too
+        # On a bright chain the tracers beside the beads show above the beads' tails (the
+        # chain hides only those behind it), on the tails' slope, where most form no regional
+        # maximum to be left out above: benchmarks/bead_profiles.py's bright Gaussian chains
+        # with gaps kept 48-70 tracers in the fit, R 0.03 px small. Once the profile is chosen
+        # (looked for before the choice, they turned one of tests/test_piv_beads.py's gapped
+        # disk frames into spheres 0.3 px large), those off the core are left out of its refit
+        more = (_tracer_spots(-raw(fit.x), rows, cols, img.shape) & ~core[rows, cols]
+                & (weight > 0) if sign > 0 else np.zeros(n_pix, dtype=bool))
+        if more.any():
+            weight[more] = 0.0
+        if more.any() or getattr(fit, "centres_held", False):  # a screened fit: centres too
             fit = solve(fit.x, float(np.expm1(fit.x[4])), max_nfev=_MAX_NFEV_MORE)
     except (ValueError, np.linalg.LinAlgError):
         return None

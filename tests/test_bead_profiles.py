@@ -122,9 +122,10 @@ def test_soft_beads_with_gaps_are_one_filament(soft_chain):
     the fitted physical radius; the mid-part angle within 0.2 deg. Before this model
     (benchmarks/bead_profiles.py) such chains split or kept 4-85 % of the beads' pixels.
 
-    The issue's covered >= 98 % is NOT reached here: the fitted radius comes out 0.01-0.08 px
-    small (sphere 3.971 px for 4: covered 0.972, false 0.000, angle +0.107 deg), so the bound
-    asserted is 96 %, with false <= 5 %.
+    The sphere's radius came out 0.03 px small (3.972 px for 4: covered 0.972) until issue 13's
+    stop 9, the tracers showing above the beads' tails being in the fit; left out of the chosen
+    profile's refit: R 3.985 px, covered 0.980, false 0.000, angle +0.126 deg. Asserted: covered
+    >= 97.5 %, false <= 5 %.
     """
     kind, img, centres = soft_chain
     seg = piv.segment_filament(img)
@@ -144,7 +145,7 @@ def test_soft_beads_with_gaps_are_one_filament(soft_chain):
     print(f"\n[{kind}] covered {covered:.3f}, false {false:.3f}, R {b.radius:.3f} px, "
           f"p {b.shape:g}, blur {b.blur:.3f} px, half-maximum radius {b.half_radius:.2f} px, "
           f"angle error {err:+.3f} deg")
-    assert covered >= 0.96 and false <= 0.05, (covered, false)
+    assert covered >= 0.975 and false <= 0.05, (covered, false)
 
 
 @pytest.mark.parametrize("seed", [9, 10])
