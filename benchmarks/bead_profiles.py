@@ -21,7 +21,14 @@ the dark composition reuse piv/_synthetic.py's helpers; the beads do not.
 ``--prior``: the user gives the bead diameter (``bead_diameter=8``; mask = disks of that radius
 around the bead centres, grouping distance one diameter).
 
+``--pool``: the sequence mode. Each seed's 4 frames are fitted freely, their bead profile chosen
+by the summed cost and the radius pooled (``piv._mask.pooled_bead_model``), then every frame
+segmented with that model held (``bead_diameter=model``); per frame covered / false, free
+(before) and pooled (after), the frames the pool flagged, and the angles.
+
     PYTHONPATH=$PWD OPENBLAS_NUM_THREADS=1 python benchmarks/bead_profiles.py [n_seeds] [--prior]
+    PYTHONPATH=$PWD OPENBLAS_NUM_THREADS=1 python benchmarks/bead_profiles.py [n_seeds] --pool \
+        [--method median] [kind ...]
 """
 
 from __future__ import annotations
@@ -184,6 +191,58 @@ def measure(kind, polarity, gap, seed, prior=False):
     return np.array(rows, dtype=float), err
 
 
+def _covered_false(img, truth, given):
+    mask = piv.filament_mask(img, dilation_radius=0, strict=False, **given)
+    return (mask & truth).sum() / truth.sum(), (mask & ~truth).sum() / truth.sum()
+
+
+def measure_pooled(kind, polarity, gap, seed, method):
+    """Per frame (covered, false) free and pooled, the pool's flags, its model, both angle
+    errors (max over the frames)."""
+    from piv._mask import pooled_bead_model
+
+    frames, beads, _, angles = sequence(kind, polarity, gap, seed)
+    model, flagged, _ = pooled_bead_model(frames, method=method)
+    given = {} if model is None else dict(bead_diameter=model)
+    rows = [(*_covered_false(img, true_mask(c), {}), *_covered_false(img, true_mask(c), given))
+            for img, c in zip(frames, beads)]
+    errs = []
+    for g in ({}, given):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)
+            try:
+                errs.append(np.abs(_angle_error(piv.rotation_angles(frames, **g), angles)).max())
+            except ValueError:
+                errs.append(np.nan)
+    return np.array(rows), flagged, model, errs
+
+
+def main_pooled(n_seeds=6, method="inverse_variance", kinds=("sphere", "gauss")):
+    print(f"sequence mode: pooled bead model ({method}); {n_seeds} seeds x {N_FRAMES} frames; "
+          "covered min/median, false max: free -> pooled; flagged: frames the pool flagged; "
+          "profile: the pool's choice per seed (d disk, s sphere, g blob); R: pooled, min-max")
+    t0 = time.perf_counter()
+    for kind in kinds:
+        for polarity in ("bright", "dark"):
+            for gap in (0.0, 3.0):
+                rows, flags, shapes, radii, errs = [], 0, "", [], []
+                for seed in range(n_seeds):
+                    r, f, model, e = measure_pooled(kind, polarity, gap, seed, method)
+                    rows.append(r)
+                    flags += int(f.sum())
+                    shapes += "-" if model is None else {0.0: "d", 0.5: "s"}.get(model.shape, "g")
+                    radii.append(np.nan if model is None else model.radius)
+                    errs.append(e)
+                r, e = np.vstack(rows), np.array(errs)
+                name = f"{polarity}, {'touching' if gap == 0 else 'gaps 3 px'}"
+                print(f"{kind:7s} {name:16s} covered {r[:, 0].min():.3f}/{np.median(r[:, 0]):.3f}"
+                      f" -> {r[:, 2].min():.3f}/{np.median(r[:, 2]):.3f}  false "
+                      f"{r[:, 1].max():.3f} -> {r[:, 3].max():.3f}  flagged {flags}/{len(r)}  "
+                      f"profile {shapes}  R {np.nanmin(radii):.3f}-{np.nanmax(radii):.3f}  angle "
+                      f"{np.nanmax(e[:, 0]):.3f} -> {np.nanmax(e[:, 1]):.3f} deg", flush=True)
+    print(f"({time.perf_counter() - t0:.0f} s)")
+
+
 def _nan(f, x):
     return f(x) if np.isfinite(x).any() else np.nan
 
@@ -216,5 +275,16 @@ def main(n_seeds=4, prior=False):
 
 
 if __name__ == "__main__":
-    args = [a for a in sys.argv[1:] if a != "--prior"]
-    main(int(args[0]) if args else 4, "--prior" in sys.argv[1:])
+    argv = sys.argv[1:]
+    method = "inverse_variance"
+    if "--method" in argv:
+        method = argv.pop(argv.index("--method") + 1)
+        argv.remove("--method")
+    flags = {a for a in argv if a.startswith("--")}
+    args = [a for a in argv if not a.startswith("--")]
+    n = int(args[0]) if args and args[0].isdigit() else None
+    if "--pool" in flags:
+        kinds = tuple(a for a in args if not a.isdigit()) or ("sphere", "gauss")
+        main_pooled(n or 6, method, kinds)
+    else:
+        main(n or 4, "--prior" in flags)

@@ -29,8 +29,8 @@ from skimage.feature import peak_local_max
 from skimage.measure import label
 from skimage.morphology import disk, h_maxima
 
-__all__ = ["BeadChain", "bead_profile", "beads_of_diameter", "fit_bead_chain",
-           "half_maximum_radius"]
+__all__ = ["BeadChain", "BeadModel", "bead_profile", "beads_of_diameter", "fit_bead_chain",
+           "half_maximum_radius", "pool_bead_models"]
 
 _WINDOW = 3.0  # px beyond the segmented core that the fit sees (the rim's tail and background)
 _LOSS_SCALE = 2.5  # noise sigmas: residuals beyond this weigh less and less (Cauchy)
@@ -110,6 +110,35 @@ class BeadChain:
     shape: float = float("nan")
     half_radius: float = float("nan")
     at_bound: bool = False
+    radius_se: float = float("nan")
+    profile_fits: tuple = ()
+
+
+@dataclasses.dataclass(frozen=True)
+class BeadModel:
+    """A bead chain's profile, held in a frame's fit (a sequence's pooled one, see
+    :func:`pool_bead_models`); given as ``bead_diameter=`` it stands for the diameter ``2 R``.
+
+    Attributes
+    ----------
+    radius : float
+        Bead radius R, px.
+    shape : float
+        Profile exponent p (0 disk, 0.5 sphere, 1e6 Gaussian blob; :func:`bead_profile`).
+    blur : float
+        Sigma of the Gaussian blur, px.
+    radius_se : float
+        Standard error of ``radius``, px (NaN where not measured).
+    """
+
+    radius: float
+    shape: float
+    blur: float
+    radius_se: float = float("nan")
+
+    @property
+    def diameter(self) -> float:
+        return 2.0 * self.radius
 
 
 def disk_match_peaks(signal, core, d):
@@ -225,11 +254,12 @@ def half_maximum_radius(radius, shape, blur):
     return float(grid[j - 1] + 0.01 * (prof[j - 1] - 0.5) / (prof[j - 1] - prof[j]))
 
 
-def fit_bead_chain(img, sign, core, d, noise) -> BeadChain | None:
+def fit_bead_chain(img, sign, core, d, noise, held=None) -> BeadChain | None:
     """Fit the bead model to ``img`` near the segmented ``core``; None when it does not hold.
 
     ``sign`` is +1 for a bright chain, -1 for a dark one; ``d`` the bead diameter estimate, px;
-    ``noise`` the pixel noise sigma, image units.
+    ``noise`` the pixel noise sigma, image units; ``held`` a :class:`BeadModel` whose profile
+    (radius, exponent, blur) the fit holds (only the centres, amplitudes and background free).
     """
     # the fit sees the filament's box only (a bead and the window beyond the core)
     rows, cols = np.nonzero(core)
@@ -238,7 +268,7 @@ def fit_bead_chain(img, sign, core, d, noise) -> BeadChain | None:
     box = (slice(r0, rows.max() + margin + 1), slice(c0, cols.max() + margin + 1))
     centres = None
     for _ in range(3):
-        fit = _fit(img[box], sign, core[box], d, noise, centres)
+        fit = _fit(img[box], sign, core[box], d, noise, centres, held)
         if fit is None:
             return None
         keep = _real_beads(fit)
@@ -267,8 +297,9 @@ def _distinct(centres, amp, radius):
     return keep
 
 
-def _fit(img, sign, core, d, noise, centres=None):
-    """One least-squares fit of the model from ``centres`` (default: found in the image)."""
+def _fit(img, sign, core, d, noise, centres=None, held_profile=None):
+    """One least-squares fit of the model from ``centres`` (default: found in the image), the
+    profile held at ``held_profile`` (a :class:`BeadModel`) where given."""
     window = ndimage.distance_transform_edt(~core) <= _WINDOW
     background = float(np.median(img[window & ~ndimage.binary_dilation(core, disk(2))]))
     saturated = float(img.max()) if (img == img.max()).sum() >= 3 else np.inf
@@ -412,14 +443,18 @@ def _fit(img, sign, core, d, noise, centres=None):
 
     held = {"theta": True}  # the exponent is never a variable of the fit (see solve)
 
-    def solve(start, shape, max_nfev=100, centres_free=True):
+    def solve(start, shape, max_nfev=100, centres_free=True, profile_free=True):
         """least_squares from ``start`` with the exponent held at ``shape`` (not a variable);
-        with ``centres_free`` False the bead centres are held too."""
+        with ``centres_free`` False the bead centres are held too, with ``profile_free`` False
+        the radius and the blur (at ``start``'s)."""
         start = start.copy()
         free = np.ones(len(start), dtype=bool)
         free[4] = False
         if not centres_free:
             free[6::3] = free[7::3] = False
+        if not profile_free:
+            free[3] = free[5] = False
+            return fit_free(start, free, max_nfev)
         # it starts where its half-maximum radius is the start's (a sphere's R lies farther out
         # than a disk's)
         half = half_maximum_radius(start[3], np.expm1(start[4]), _seen(start[5]))
@@ -432,6 +467,10 @@ def _fit(img, sign, core, d, noise, centres=None):
         else:
             start[3] *= half / half_maximum_radius(start[3], shape, _seen(start[5]))
         start[4] = np.log1p(shape)
+        return fit_free(start, free, max_nfev)
+
+    def fit_free(start, free, max_nfev):
+        """least_squares over the parameters ``free`` (the others at ``start``'s)."""
         lo, hi = lower[free], upper[free]
 
         def full(z):
@@ -445,7 +484,18 @@ def _fit(img, sign, core, d, noise, centres=None):
                             loss="cauchy", f_scale=_LOSS_SCALE, x_scale="jac",
                             max_nfev=max_nfev, xtol=1e-6, ftol=1e-6)
         res.x = full(res.x)
+        res.radius_se = radius_se(res, free)
         return res
+
+    def radius_se(res, free):
+        """R's standard error from the fit's Jacobian (Gauss-Newton, the robust loss's
+        weights), in the residuals' own scatter, px; NaN where R is held."""
+        if not free[3]:
+            return float("nan")
+        jac = res.jac
+        scale = _robust_scale(raw(res.x)[weight > 0])
+        cov = np.linalg.pinv(jac.T @ jac)
+        return float(np.sqrt(max(cov[int(free[:3].sum()), int(free[:3].sum())], 0.0)) * scale)
 
     def screened(start, shape, rival):
         """The fit of ``shape``, its centres first held at ``start``'s; fitted with them only
@@ -473,57 +523,73 @@ def _fit(img, sign, core, d, noise, centres=None):
         # covered 0.78-0.80 of benchmarks/bead_profiles.py's ring beads, against 1.0 as disks.)
         # The best fit wins; the blob also where it fits about as well (a blob under a blur is
         # a sphere or a disk under a wider one).
-        fits = {0.0: solve(p0, 0.0, max_nfev=200)}
-        # on a dark chain the tracers behind the beads' rims show through: left out where the
-        # first fit's residuals show them (a bright chain hides them; those beside it are out)
-        spots = (_tracer_spots(-raw(fits[0.0].x), rows, cols, img.shape) if sign < 0
-                 else np.zeros(n_pix, dtype=bool))
-        if spots.any():
-            weight[spots] = 0.0
-            fits[0.0] = solve(fits[0.0].x, 0.0, max_nfev=_MAX_NFEV_MORE)
-        fits[0.5] = screened(fits[0.0].x, 0.5, fits[0.0].cost)
-        softer = fits[0.5].cost < fits[0.0].cost
-        if softer:
-            fits[_GAUSSIAN] = screened(fits[0.5].x, _GAUSSIAN, fits[0.5].cost)
-        # The sphere wins only where it fits better by more than _SPHERE_MARGIN: a sphere under
-        # a smaller blur and a disk under a larger one can be the same image to within the
-        # noise, R 0.3 px apart (the generator's disks of 4 px, PSF 0.4 px, one frame of seeds
-        # 0-5: the sphere cost 0.8 less, R 4.29 px, 16 % false pixels). The allowance of the
-        # blob (below, >= 2) lost the real spheres of benchmarks/bead_profiles.py's dark chains
-        # (covered 0.51-0.70): their costs are that close too
-        # in units of the noise the residuals show: the noise estimated from the image's
-        # neighbour differences was 1.1-1.4x the residuals' scatter on tests/test_bead_profiles.py's
-        # dark spheres (seeds 5-10), so a cost margin of 1 in its units was one of 1.2-1.9 in
-        # the noise's, and the sphere lost where it lowered chi^2 by ~2
-        margin = _SPHERE_MARGIN * _robust_scale(raw(fits[0.0].x)[weight > 0]) ** 2
-        fit = min(fits.values(), key=lambda h: h.cost - (margin if h is fits[0.0] else 0.0))
-        # Within that margin the frame does not tell a sphere from a disk 15 % smaller under a
-        # 20 % wider blur (dark spheres under a PSF of 1 px, benchmarks/bead_profiles.py seeds
-        # 0-5: the sphere cheaper by 3.5 on average, sd 2; on 5 of 48 frames within the margin,
-        # taken as disks of R 3.38-3.41 px for 4, covered 0.71-0.73). Beads in a chain touch
-        # (magnetic attraction) unless the image shows gaps: where the sphere's beads touch
-        # (see _touching) and the disk's do not, the sphere is taken if it fits as well
-        def beads_touch(h):
-            _, radius, _, _, beads = unpack(h.x)
-            return _touching(radius, beads)
+        if held_profile is not None:
+            # the sequence's profile: only the centres, amplitudes and background are fitted
+            shape = float(held_profile.shape)
+            start = p0.copy()
+            start[3], start[4], start[5] = held_profile.radius, np.log1p(shape), held_profile.blur
+            fit = solve(start, shape, max_nfev=200, profile_free=False)
+            spots = (_tracer_spots(-raw(fit.x), rows, cols, img.shape) if sign < 0
+                     else np.zeros(n_pix, dtype=bool))
+            if spots.any():
+                weight[spots] = 0.0
+                fit = solve(fit.x, shape, max_nfev=_MAX_NFEV_MORE, profile_free=False)
+            fits = {shape: fit}
+        else:
+            fits = {0.0: solve(p0, 0.0, max_nfev=200)}
+            # on a dark chain the tracers behind the beads' rims show through: left out where the
+            # first fit's residuals show them (a bright chain hides them; those beside it are out)
+            spots = (_tracer_spots(-raw(fits[0.0].x), rows, cols, img.shape) if sign < 0
+                     else np.zeros(n_pix, dtype=bool))
+            if spots.any():
+                weight[spots] = 0.0
+                fits[0.0] = solve(fits[0.0].x, 0.0, max_nfev=_MAX_NFEV_MORE)
+            fits[0.5] = screened(fits[0.0].x, 0.5, fits[0.0].cost)
+            softer = fits[0.5].cost < fits[0.0].cost
+            if softer:
+                fits[_GAUSSIAN] = screened(fits[0.5].x, _GAUSSIAN, fits[0.5].cost)
+            # The sphere wins only where it fits better by more than _SPHERE_MARGIN: a sphere under
+            # a smaller blur and a disk under a larger one can be the same image to within the
+            # noise, R 0.3 px apart (the generator's disks of 4 px, PSF 0.4 px, one frame of seeds
+            # 0-5: the sphere cost 0.8 less, R 4.29 px, 16 % false pixels). The allowance of the
+            # blob (below, >= 2) lost the real spheres of benchmarks/bead_profiles.py's dark chains
+            # (covered 0.51-0.70): their costs are that close too
+            # in units of the noise the residuals show: the noise estimated from the image's
+            # neighbour differences was 1.1-1.4x the residuals' scatter on tests/test_bead_profiles.py's
+            # dark spheres (seeds 5-10), so a cost margin of 1 in its units was one of 1.2-1.9 in
+            # the noise's, and the sphere lost where it lowered chi^2 by ~2
+            margin = _SPHERE_MARGIN * _robust_scale(raw(fits[0.0].x)[weight > 0]) ** 2
+            fit = min(fits.values(), key=lambda h: h.cost - (margin if h is fits[0.0] else 0.0))
+            # Within that margin the frame does not tell a sphere from a disk 15 % smaller under a
+            # 20 % wider blur (dark spheres under a PSF of 1 px, benchmarks/bead_profiles.py seeds
+            # 0-5: the sphere cheaper by 3.5 on average, sd 2; on 5 of 48 frames within the margin,
+            # taken as disks of R 3.38-3.41 px for 4, covered 0.71-0.73). Beads in a chain touch
+            # (magnetic attraction) unless the image shows gaps: where the sphere's beads touch
+            # (see _touching) and the disk's do not, the sphere is taken if it fits as well
+            def beads_touch(h):
+                _, radius, _, _, beads = unpack(h.x)
+                return _touching(radius, beads)
 
-        if (fit is fits[0.0] and fits[0.5].cost <= fit.cost + max(
-                _SHAPE_COST, _SHAPE_COST_FRACTION * fit.cost)
-                and beads_touch(fits[0.5]) and not beads_touch(fit)):
-            fit = fits[0.5]
-        # A bead blurred by more than 0.4 of its radius has no edge left in the image: it is
-        # taken as a Gaussian blob (R its e^-2 radius), which then fits as well (a sphere under
-        # a blur of 1.6 px for R = 2.4 px, where the blob is 4 px; a sphere of 4 px under the
-        # PSF of 1 px: 0.25); so is the blob wherever it fits about as well as the best
-        allowed = fit.cost + max(_SHAPE_COST, _SHAPE_COST_FRACTION * fit.cost)
-        if fit.x[5] > _BLOB_BLUR * fit.x[3]:  # the blob, whatever it costs
-            if _GAUSSIAN not in fits:
-                fits[_GAUSSIAN] = solve(fit.x, _GAUSSIAN, max_nfev=_MAX_NFEV_MORE)
-            elif getattr(fits[_GAUSSIAN], "centres_held", False):
-                fits[_GAUSSIAN] = solve(fits[_GAUSSIAN].x, _GAUSSIAN, max_nfev=_MAX_NFEV_MORE)
-            fit = fits[_GAUSSIAN]
-        elif _GAUSSIAN in fits and fits[_GAUSSIAN].cost <= allowed:
-            fit = fits[_GAUSSIAN]
+            if (fit is fits[0.0] and fits[0.5].cost <= fit.cost + max(
+                    _SHAPE_COST, _SHAPE_COST_FRACTION * fit.cost)
+                    and beads_touch(fits[0.5]) and not beads_touch(fit)):
+                fit = fits[0.5]
+            # A bead blurred by more than 0.4 of its radius has no edge left in the image: it is
+            # taken as a Gaussian blob (R its e^-2 radius), which then fits as well (a sphere under
+            # a blur of 1.6 px for R = 2.4 px, where the blob is 4 px; a sphere of 4 px under the
+            # PSF of 1 px: 0.25); so is the blob wherever it fits about as well as the best
+            allowed = fit.cost + max(_SHAPE_COST, _SHAPE_COST_FRACTION * fit.cost)
+            if fit.x[5] > _BLOB_BLUR * fit.x[3]:  # the blob, whatever it costs
+                if _GAUSSIAN not in fits:
+                    fits[_GAUSSIAN] = solve(fit.x, _GAUSSIAN, max_nfev=_MAX_NFEV_MORE)
+                elif getattr(fits[_GAUSSIAN], "centres_held", False):
+                    fits[_GAUSSIAN] = solve(fits[_GAUSSIAN].x, _GAUSSIAN, max_nfev=_MAX_NFEV_MORE)
+                fit = fits[_GAUSSIAN]
+            elif _GAUSSIAN in fits and fits[_GAUSSIAN].cost <= allowed:
+                fit = fits[_GAUSSIAN]
+        # every profile fitted, for a sequence to choose among (pool_bead_models)
+        profile_fits = tuple((float(s), float(h.cost), float(h.x[3]), float(h.x[5]),
+                              h.radius_se) for s, h in fits.items())
         # On a bright chain the tracers beside the beads show above the beads' tails (the
         # chain hides only those behind it), on the tails' slope, where most form no regional
         # maximum to be left out above: benchmarks/bead_profiles.py's bright Gaussian chains
@@ -535,7 +601,13 @@ def _fit(img, sign, core, d, noise, centres=None):
         if more.any():
             weight[more] = 0.0
         if more.any() or getattr(fit, "centres_held", False):  # a screened fit: centres too
-            fit = solve(fit.x, float(np.expm1(fit.x[4])), max_nfev=_MAX_NFEV_MORE)
+            chosen = next(s for s, h in fits.items() if h is fit)
+            fit = solve(fit.x, chosen, max_nfev=_MAX_NFEV_MORE, profile_free=held_profile is None)
+            # the chosen profile's R and blur are the refit's (its cost, for a sequence's
+            # choice, the one its rivals were fitted with: the refit sees fewer pixels)
+            profile_fits = tuple((s, c, float(fit.x[3]), float(fit.x[5]), fit.radius_se)
+                                 if s == chosen else (s, c, r, b, e)
+                                 for s, c, r, b, e in profile_fits)
     except (ValueError, np.linalg.LinAlgError):
         return None
     _, radius, theta, blur, beads = unpack(fit.x)
@@ -544,8 +616,9 @@ def _fit(img, sign, core, d, noise, centres=None):
     return BeadChain(beads[:, :2].copy(), float(radius), float(blur), beads[:, 2].copy(),
                      _disks(core.shape, beads[:, :2], radius), rms, float(np.expm1(theta)),
                      half_maximum_radius(radius, float(np.expm1(theta)), _seen(blur)),
-                     bool(np.isclose(radius, lower[3], rtol=1e-3)
-                          or np.isclose(radius, upper[3], rtol=1e-3)))
+                     held_profile is None and bool(np.isclose(radius, lower[3], rtol=1e-3)
+                                                   or np.isclose(radius, upper[3], rtol=1e-3)),
+                     fit.radius_se, profile_fits)
 
 
 def _touching(radius, beads):
@@ -666,3 +739,71 @@ def chain_order(centres) -> np.ndarray:
         order.append(step)
         left.remove(step)
     return centres[order]
+
+
+_POOL_OUTLIER_SE = 5.0  # a frame's free R this many standard errors off the pooled R: flagged
+
+
+def pool_bead_models(chains, method="inverse_variance"):
+    """A sequence's bead profile from its frames' free fits, and the frames that disagree.
+
+    The beads are the chain's, the same in every frame: the profile is the one of least cost
+    summed over the frames (the sphere's margin over the disk and the blob's allowance of one
+    frame times sqrt(n): the frames' noise adds in quadrature; the blob where the pooled blur
+    exceeds 0.4 of R, as in a frame), its radius pooled over the frames (``method``:
+    ``"inverse_variance"``, the mean weighted by each frame's standard error squared, or
+    ``"median"``), its blur the frames' median. A frame whose own R lies more than 5 standard
+    errors (its own and the pool's, added in quadrature) from the pooled R is flagged, with a
+    reason, and left out of the pool.
+
+    **Arguments:** ``chains``: per frame the :class:`BeadChain` of its free fit, or None.
+
+    **Returns:** ``(model, flagged, reasons)``: a :class:`BeadModel` (None where no frame has a
+    free fit), (n,) bool, n strings ("" where not flagged).
+    """
+    if method not in ("inverse_variance", "median"):
+        raise ValueError(f"method must be 'inverse_variance' or 'median', got {method!r}")
+    n = len(chains)
+    flagged, reasons = np.zeros(n, dtype=bool), [""] * n
+    fitted = [k for k, c in enumerate(chains) if c is not None and c.profile_fits]
+    if not fitted:
+        return None, flagged, reasons
+    tables = {k: {s: (cost, r, b, se) for s, cost, r, b, se in chains[k].profile_fits}
+              for k in fitted}
+    shapes = set.intersection(*(set(t) for t in tables.values()))
+    total = {s: sum(tables[k][s][0] for k in fitted) for s in shapes}
+    root_n = np.sqrt(len(fitted))
+    best = min(total, key=lambda s: total[s] - (_SPHERE_MARGIN * root_n if s == 0.0 else 0.0))
+    if _GAUSSIAN in total and total[_GAUSSIAN] <= total[best] + _SHAPE_COST * root_n:
+        best = _GAUSSIAN
+    radii = np.array([tables[k][best][1] for k in fitted])
+    blurs = np.array([tables[k][best][2] for k in fitted])
+    se = np.array([tables[k][best][3] for k in fitted])
+    se = np.where(np.isfinite(se) & (se > 0), se, np.nanmedian(se) if np.isfinite(se).any()
+                  else 0.01 * radii)
+    if best != _GAUSSIAN and _GAUSSIAN in total and np.median(blurs) > _BLOB_BLUR * np.median(
+            radii):
+        return pool_bead_models(
+            [None if c is None else dataclasses.replace(c, profile_fits=tuple(
+                f for f in c.profile_fits if f[0] == _GAUSSIAN)) for c in chains], method)
+    keep = np.ones(len(fitted), dtype=bool)
+    for _ in range(3):  # from the median, then the chosen pool over the frames that agree
+        weights = 1.0 / se[keep] ** 2
+        if method == "median" or _ == 0:
+            radius = float(np.median(radii[keep]))
+            radius_se = float(np.sqrt(np.pi / 2.0 / weights.sum()))
+        else:
+            radius = float(np.sum(weights * radii[keep]) / weights.sum())
+            radius_se = float(1.0 / np.sqrt(weights.sum()))
+        off = np.abs(radii - radius) / np.hypot(se, radius_se)
+        new_keep = off <= _POOL_OUTLIER_SE
+        if not new_keep.any() or np.array_equal(new_keep, keep) and _ > 0:
+            break
+        keep = new_keep
+    for j, k in enumerate(fitted):
+        if not keep[j]:
+            flagged[k] = True
+            reasons[k] = (f"bead radius {radii[j]:.3f} +- {se[j]:.3f} px, {off[j]:.0f} standard "
+                          f"errors from the sequence's {radius:.3f} px")
+    return (BeadModel(radius, float(best), float(np.median(blurs[keep])), radius_se), flagged,
+            reasons)

@@ -31,7 +31,8 @@ from skimage.measure import label
 from skimage.morphology import dilation, disk, h_maxima, opening, reconstruction, white_tophat
 from skimage.restoration import inpaint_biharmonic
 
-from ._beads import BeadChain, _disks, beads_of_diameter, disk_match_peaks, fit_bead_chain
+from ._beads import (BeadChain, BeadModel, _disks, beads_of_diameter, disk_match_peaks,
+                     fit_bead_chain, pool_bead_models)
 
 __all__ = ["FilamentSegmentation", "filament_mask", "segment_filament"]
 
@@ -126,6 +127,8 @@ def _check_priors(polarity, n_beads, bead_diameter, length, length_tol, max_gap)
         raise ValueError(f"polarity must be one of {_POLARITIES}, got {polarity!r}")
     if n_beads is not None and (int(n_beads) != n_beads or n_beads < 1):
         raise ValueError(f"n_beads must be a positive integer, got {n_beads!r}")
+    if isinstance(bead_diameter, BeadModel):  # a sequence's pooled beads: their diameter
+        bead_diameter = bead_diameter.diameter
     for name, val in dict(bead_diameter=bead_diameter, length=length, max_gap=max_gap).items():
         if val is not None and not (np.isfinite(val) and val > 0):
             raise ValueError(f"{name} must be a positive number of px (or None), got {val!r}")
@@ -321,12 +324,22 @@ def _rims(signal, level, core, d, small_radius):
     return (signal - offset > 0.5 * (level - offset)) & ndimage.binary_dilation(core, disk(1))
 
 
+def _diameter(bead_diameter):
+    """The diameter (px) of a ``bead_diameter=`` prior: a number or a :class:`BeadModel`."""
+    if isinstance(bead_diameter, BeadModel):
+        return bead_diameter.diameter
+    return None if bead_diameter is None else float(bead_diameter)
+
+
 def _segment_uncached(img, polarity, bead_diameter, threshold, min_size, opening_radius,
                       max_gap, _inpainted=False, _prior=False):
     high = _high_pass(img) if polarity == "auto" or bead_diameter is None else None
     pol = _choose_polarity(img, polarity, high)
     sign = 1.0 if pol == "bright" else -1.0
-    d = float(bead_diameter) if bead_diameter is not None else _estimate_diameter(img, sign, high)
+    # a sequence's pooled beads (pooled_bead_model): their profile is held in the frame's fit
+    held = bead_diameter if isinstance(bead_diameter, BeadModel) else None
+    d = (_diameter(bead_diameter) if bead_diameter is not None
+         else _estimate_diameter(img, sign, high))
     small_radius = max(1, int(round(0.3 * d)))
     small = disk(small_radius)  # removes tracers, keeps beads
     # A dark filament among bright tracers: the tracers go first, or the background estimate
@@ -379,13 +392,14 @@ def _segment_uncached(img, polarity, bead_diameter, threshold, min_size, opening
             stuck = _tracer_peaks(img, lift, small.sum()) & _grow(core, _STUCK_REACH)
             if stuck.any():
                 spots = _grow(stuck, _SPOT_RADIUS)
-                return _segment_uncached(inpaint_biharmonic(img, spots), pol, d, threshold,
+                return _segment_uncached(inpaint_biharmonic(img, spots), pol,
+                                         d if held is None else held, threshold,
                                          min_size, opening_radius, max_gap, _inpainted=True,
                                          _prior=_prior)
         # A smooth tube (no sharp rims, no necks) is no bead chain: the model's fit would fail
         # on it after 1-2 s a frame (tubes of tests/test_piv_geometry.py)
         tube = not _has_sharp_rims(signal, core) and _neck_depth(signal, core, d) < _MIN_NECK
-        beads, fitted = (None, None) if tube else _bead_model(img, sign, core, d)
+        beads, fitted = (None, None) if tube else _bead_model(img, sign, core, d, held)
         # Soft beads (a sphere, a Gaussian blob): their half-maximum pieces are smaller than the
         # beads by the fitted profile's spread (R less its half-maximum radius) at each end, so
         # the gaps between the pieces are wider by twice that; the pieces are grouped again at
@@ -412,7 +426,7 @@ def _segment_uncached(img, polarity, bead_diameter, threshold, min_size, opening
             core = _rims(signal, level, wider, d, small_radius)
             runner_up = wider_runner_up
             gap = wider_gap
-            beads, fitted = _bead_model(img, sign, core, d)
+            beads, fitted = _bead_model(img, sign, core, d, held)
         if beads is not None:
             core = beads.mask
         if _prior:
@@ -440,7 +454,31 @@ def _segment_uncached(img, polarity, bead_diameter, threshold, min_size, opening
                                 beads)
 
 
-def _bead_model(img, sign, core, d):
+def pooled_bead_model(frames, *, polarity="auto", max_gap=None, method="inverse_variance"):
+    """The bead profile of a sequence's frames (one chain), pooled over their free fits.
+
+    Each frame is segmented without a prior (its bead model fitted freely, as
+    :func:`segment_filament` does); :func:`piv._beads.pool_bead_models` chooses the profile by
+    the summed cost and pools the radius. Given as ``bead_diameter=`` to
+    :func:`segment_filament`, :func:`filament_mask`, :func:`piv.rotation_angles`,
+    :func:`piv.centreline` ..., the model is held in each frame's fit (only the centres,
+    amplitudes and background fitted) and the mask is the disks of its radius.
+
+    **Returns:** ``(model, flagged, reasons)``: a :class:`piv._beads.BeadModel` (None where no
+    frame has a bead model), (n,) bool: frames whose own radius disagrees with the pool, and
+    their reasons (n strings).
+    """
+    chains = []
+    for img in frames:
+        try:
+            chains.append(_segment(np.asarray(img, dtype=float), polarity, None, None, 20, 1,
+                                   max_gap).beads)
+        except ValueError:  # no filament in this frame: its own segmentation says so
+            chains.append(None)
+    return pool_bead_models(chains, method)
+
+
+def _bead_model(img, sign, core, d, held=None):
     """The bead chain's fitted model (piv/_beads.py) where it holds, else None; and the fit.
 
     It holds where the residuals on the beads are noise (robust scatter within 2 noise sigmas;
@@ -452,7 +490,7 @@ def _bead_model(img, sign, core, d):
     tracer). The threshold core is not compared with the disks themselves: where half the local
     level falls on a bead depends on its profile.
     """
-    fit = fit_bead_chain(img, sign, core, d, _noise_sigma(img))
+    fit = fit_bead_chain(img, sign, core, d, _noise_sigma(img), held)
     if (fit is None or not fit.rms <= 2.0 or fit.at_bound or len(fit.centres) < 2
             or fit.radius < _MIN_BEAD_RADIUS):
         return None, fit
@@ -474,6 +512,7 @@ def _length_reason(length_px, n_beads, bead_diameter, length, length_tol):
             return (f"segmented length {length_px:.1f} px differs from the expected {length:.1f} "
                     f"px by more than length_tol={length_tol:g}")
     elif n_beads is not None:
+        bead_diameter = _diameter(bead_diameter)
         shortest = n_beads * bead_diameter  # touching beads
         longest = shortest + (n_beads - 1) * 0.5 * bead_diameter  # gaps of half a diameter
         if not (1 - length_tol) * shortest <= length_px <= (1 + length_tol) * longest:

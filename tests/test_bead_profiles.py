@@ -14,7 +14,8 @@ import pytest
 from scipy import ndimage
 
 import piv
-from piv._beads import bead_profile, half_maximum_radius
+from piv._beads import _GAUSSIAN, BeadChain, bead_profile, half_maximum_radius, pool_bead_models
+from piv._mask import pooled_bead_model
 from piv._synthetic import _render_particles
 
 RADIUS, N_BEADS, GAP = 4.0, 10, 4.0  # px: gaps of half a diameter
@@ -22,9 +23,10 @@ SHAPE = (130, 150)
 SUPER = 6
 
 
-def _bead_centres(angle_deg, gap=GAP):
+def _bead_centres(angle_deg, gap=GAP, radius=RADIUS):
     """Centres of the beads spaced 2 R + ``gap`` in arc length along an S, rotated by the
     angle."""
+    RADIUS = radius  # noqa: N806 (the module's radius unless another is asked for)
     length = N_BEADS * 2 * RADIUS + (N_BEADS - 1) * gap
     s = np.linspace(-1.0, 1.0, 4001)
     line = np.column_stack([s * length / 2, 0.1 * length * s**3])
@@ -37,10 +39,11 @@ def _bead_centres(angle_deg, gap=GAP):
     return pts @ rot.T + [(SHAPE[1] - 1) / 2, (SHAPE[0] - 1) / 2]
 
 
-def _chain_image(kind, polarity, angle_deg, seed, gap=GAP):
-    """Image of the chain (beads ``gap`` px apart) and its bead centres."""
+def _chain_image(kind, polarity, angle_deg, seed, gap=GAP, radius=RADIUS):
+    """Image of the chain (beads of ``radius`` px, ``gap`` px apart) and its bead centres."""
+    RADIUS = radius  # noqa: N806
     rng = np.random.default_rng(seed)
-    centres = _bead_centres(angle_deg, gap)
+    centres = _bead_centres(angle_deg, gap, radius)
     ys, xs = np.mgrid[0:SHAPE[0] * SUPER, 0:SHAPE[1] * SUPER]
     xs, ys = (xs + 0.5) / SUPER - 0.5, (ys + 0.5) / SUPER - 0.5
     beads = np.zeros(xs.shape)
@@ -273,3 +276,126 @@ def test_a_smooth_tube_is_not_taken_for_beads():
     seg = piv.segment_filament(img)
     assert seg.beads is None
     assert seg.ok and seg.core.sum() > 0.5 * (tube > 0.5).sum()
+
+
+# A sequence of one chain: frames at angles 23 + 29 k deg, each its own noise and tracers (the
+# seed), the beads the same
+_SEQUENCE_ANGLES = (23.0, 52.0, 81.0, 110.0)
+
+
+def _dark_sequence(kind, gap, seeds):
+    return [_chain_image(kind, "dark", a, s, gap) for a, s in zip(_SEQUENCE_ANGLES, seeds)]
+
+
+@pytest.fixture(scope="module")
+def touching_sphere_sequence():
+    return _dark_sequence("sphere", 0.0, SPHERE_SEEDS)
+
+
+SPHERE_SEEDS = (0, 1, 2, 3)
+BLOB_SEEDS = (7, 8, 9, 10)
+
+
+def _pooled_covers_every_frame(frames, shape):
+    model, flagged, reasons = pooled_bead_model([img for img, _ in frames])
+    assert not flagged.any(), reasons
+    assert model.shape == shape
+    rows = []
+    for img, centres in frames:
+        free = piv.filament_mask(img, dilation_radius=0)
+        mask = piv.filament_mask(img, dilation_radius=0, bead_diameter=model)
+        truth = _truth(centres)
+        rows.append(((free & truth).sum() / truth.sum(), (mask & truth).sum() / truth.sum(),
+                     (mask & ~truth).sum() / truth.sum()))
+    rows = np.array(rows)
+    print(f"\n[pooled] R {model.radius:.3f} +- {model.radius_se:.3f} px, p {model.shape:g}, "
+          f"blur {model.blur:.3f} px; covered free {np.round(rows[:, 0], 3)} -> pooled "
+          f"{np.round(rows[:, 1], 3)}, false {np.round(rows[:, 2], 3)}")
+    return model, rows
+
+
+def test_dark_touching_spheres_pooled_over_a_sequence(touching_sphere_sequence):
+    """The sequence's pooled sphere (R inverse-variance weighted over 4 frames, its SE half a
+    frame's) held in every frame's fit. Pooling takes the frames' R noise out of the worst
+    frame: covered free 0.964-0.990 -> pooled 0.972-0.990 (false <= 0.012), R 3.986 +- 0.010 px.
+    Not 98 % on every frame: these 10-bead chains' tracers bias R low (8 frames pooled: 3.973
+    +- 0.007 px, covered 0.966-0.986; the true R with the same centres 0.982-0.990), which no
+    pooling removes (benchmarks/bead_profiles.py's 17-bead chains, --pool: >= 0.981 on every
+    dark frame). Asserted: the sphere, R within 0.03 px, covered >= 0.97 on every frame and the
+    worst frame no worse than free, false <= 5 %."""
+    model, rows = _pooled_covers_every_frame(touching_sphere_sequence, 0.5)
+    assert abs(model.radius - RADIUS) <= 0.03, model
+    assert rows[:, 1].min() >= max(0.97, rows[:, 0].min()) and rows[:, 2].max() <= 0.05, rows
+
+
+@pytest.mark.slow
+def test_dark_gapped_blobs_pooled_over_a_sequence():
+    """Dark Gaussian blobs with gaps (seeds 9 and 10 missed 98 % as single frames): the blob
+    chosen by the summed cost, covered free 0.966-0.990 -> pooled 0.976-0.992, R 3.976 +- 0.020
+    px. Asserted as for the spheres (covered >= 0.97, the worst frame no worse than free)."""
+    model, rows = _pooled_covers_every_frame(_dark_sequence("gauss", GAP, BLOB_SEEDS), _GAUSSIAN)
+    assert abs(model.radius - RADIUS) <= 0.05, model
+    assert rows[:, 1].min() >= max(0.97, rows[:, 0].min()) and rows[:, 2].max() <= 0.05, rows
+
+
+def test_pooled_beads_flag_a_frame_of_other_beads(touching_sphere_sequence):
+    """A frame of beads 10 % larger among the sequence's: flagged with its reason (its own R
+    many SEs off the pool's), left out of the pool, the pooled R the others'."""
+    frames = [img for img, _ in touching_sphere_sequence]
+    other, _ = _chain_image("sphere", "dark", 37.0, 11, gap=0.0, radius=1.1 * RADIUS)
+    model, flagged, reasons = pooled_bead_model(frames[:2] + [other] + frames[2:])
+    print(f"\n[flag] {reasons[2]}; pooled R {model.radius:.3f} px")
+    np.testing.assert_array_equal(flagged, [False, False, True, False, False])
+    assert "bead radius" in reasons[2] and "standard errors" in reasons[2]
+    assert abs(model.radius - RADIUS) <= 0.05, model
+
+
+def _chain_of(fits):
+    """A BeadChain carrying only its profile fits (shape, cost, R, blur, R's SE)."""
+    return BeadChain(np.zeros((2, 2)), fits[0][2], fits[0][3], np.ones(2),
+                     np.zeros((1, 1), bool), 1.0, profile_fits=tuple(fits))
+
+
+def test_pool_chooses_by_the_summed_cost_and_weights_by_the_se():
+    """By hand: the disk wins two frames by 0.5 (within no margin), the sphere the other two by
+    3: summed, the sphere (5 less, beyond the margin sqrt(4)); its R the inverse-variance mean;
+    a fifth frame 10 SE off is flagged and left out; the median method is the median."""
+    r, se = [4.00, 4.02, 3.98, 4.01], [0.01, 0.02, 0.01, 0.02]
+    costs = [(10.0, 10.5), (20.0, 20.5), (30.0, 27.0), (40.0, 37.0)]
+    chains = [_chain_of([(0.0, cd, 3.4, 1.2, 0.02), (0.5, cs, ri, 1.0, si)])
+              for (cd, cs), ri, si in zip(costs, r, se)]
+    chains.append(_chain_of([(0.0, 9.0, 3.4, 1.2, 0.02), (0.5, 9.0, 4.2, 1.0, 0.01)]))
+    chains.append(None)
+    model, flagged, reasons = pool_bead_models(chains)
+    w = 1.0 / np.square(se)
+    assert model.shape == 0.5
+    np.testing.assert_allclose(model.radius, np.sum(w * r) / w.sum(), rtol=1e-12)
+    np.testing.assert_allclose(model.radius_se, 1.0 / np.sqrt(w.sum()), rtol=1e-12)
+    np.testing.assert_array_equal(flagged, [False] * 4 + [True, False])
+    assert reasons[4] and not reasons[5]
+    assert pool_bead_models(chains, method="median")[0].radius == np.median(r)
+    with pytest.raises(ValueError, match="method"):
+        pool_bead_models(chains, method="mean")
+
+
+def test_piv_stage_pools_the_beads_and_reports_the_odd_frame(touching_sphere_sequence):
+    """The app's PIV stage with ``pool_beads``: the sequence's model held in every frame (the
+    angles those of ``rotation_angles`` given the model), the frame of other beads flagged with
+    its reason and dropped (the vectors are given: only the geometry is measured)."""
+    from jaxfil.app import PivSettings, piv_stage
+
+    frames = [img for img, _ in touching_sphere_sequence]
+    other, _ = _chain_image("sphere", "dark", 37.0, 11, gap=0.0, radius=1.1 * RADIUS)
+    frames = frames[:2] + [other] + frames[2:]
+    doubles = np.stack([np.stack([f, f]) for f in frames])
+    res = piv_stage(doubles, settings=PivSettings(pool_beads=True), fields=[None] * 5,
+                    progress=False)
+    model = res["bead_model"]
+    assert model is not None and model.shape == 0.5
+    np.testing.assert_array_equal(res["flagged"], [False, False, True, False, False])
+    assert "bead radius" in res["reasons"][2]
+    np.testing.assert_array_equal(res["frame_index"], [0, 1, 3, 4])
+    found = piv.rotation_angles(np.stack(frames), bead_diameter=model, full_output=True)
+    np.testing.assert_allclose(res["angles"], found.angles[[0, 1, 3, 4]], atol=1e-9)
+    err = (res["angles"] - np.array(_SEQUENCE_ANGLES) + 90.0) % 180.0 - 90.0
+    assert np.abs(err).max() <= 0.2, err

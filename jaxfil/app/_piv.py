@@ -12,6 +12,7 @@ import numpy as np
 
 import piv
 from jaxfil.io import write_hdf5
+from piv._mask import pooled_bead_model
 
 from ._shared import Group, PivSettings, group_content, progress_bar, read_hdf5, required
 
@@ -53,18 +54,27 @@ def piv_stage(frames, *, times=None, settings: PivSettings = PivSettings(), fiel
     if frames.ndim != 4 or frames.shape[1] != 2:
         raise ValueError(f"frames must be double frames of shape (n, 2, H, W), got {frames.shape}")
     bar = progress_bar(desc="geometry (angles, centre)", total=2, enabled=progress)
-    found = piv.rotation_angles(frames[:, 0], full_output=True, **settings.filament)
-    used = np.flatnonzero(~found.flags)
+    filament = dict(settings.filament)
+    model, off_pool, pool_reasons = None, np.zeros(len(frames), dtype=bool), [""] * len(frames)
+    if settings.pool_beads and filament["bead_diameter"] is None:
+        model, off_pool, pool_reasons = pooled_bead_model(frames[:, 0],
+                                                          polarity=filament["polarity"])
+        if model is not None:  # every frame's beads fitted with the sequence's profile
+            filament["bead_diameter"] = model
+    found = piv.rotation_angles(frames[:, 0], full_output=True, **filament)
+    flags = found.flags | off_pool
+    reasons = ["; ".join(r for r in pair if r) for pair in zip(found.reasons, pool_reasons)]
+    used = np.flatnonzero(~flags)
     if len(used) == 0:
         raise ValueError("every frame is flagged: " + "; ".join(
-            f"frame {k}: {r}" for k, r in enumerate(found.reasons)))
+            f"frame {k}: {r}" for k, r in enumerate(reasons)))
     frames, angles = frames[used], found.angles[used]
     times = None if times is None else np.asarray(times, dtype=float)[used]
     first = frames[:, 0]
     bar.update()
     common, centres = piv.rotation_centre(first, angles, times=times,
-                                          polarity=settings.filament["polarity"],
-                                          bead_diameter=settings.filament["bead_diameter"])
+                                          polarity=filament["polarity"],
+                                          bead_diameter=filament["bead_diameter"])
     bar.update()
     bar.close()
     given = fields is not None
@@ -73,8 +83,8 @@ def piv_stage(frames, *, times=None, settings: PivSettings = PivSettings(), fiel
     for k, (a, b) in enumerate(progress_bar(frames, desc="PIV" if not given else "masks",
                                          enabled=progress)):
         mask = piv.filament_mask(a, dilation_radius=settings.dilation_radius, strict=False,
-                                 polarity=settings.filament["polarity"],
-                                 bead_diameter=settings.filament["bead_diameter"])
+                                 polarity=filament["polarity"],
+                                 bead_diameter=filament["bead_diameter"])
         if not given:
             fields.append(piv.correlate(a, b, window=settings.window, step=settings.step,
                                         mask=mask))
@@ -86,8 +96,8 @@ def piv_stage(frames, *, times=None, settings: PivSettings = PivSettings(), fiel
     lines = [found.centrelines[k] for k in used]
     return {"fields": fields, "angles": np.asarray(angles), "centres": np.asarray(centres),
             "common_centre": np.asarray(common), "masked_fraction": np.asarray(masked),
-            "footprint": footprint, "frame_index": used, "flagged": found.flags,
-            "reasons": list(found.reasons),
+            "footprint": footprint, "frame_index": used, "flagged": flags,
+            "reasons": reasons, "bead_model": model,
             "centrelines": np.stack([cl.points for cl in lines]),
             "centreline_lengths": np.array([cl.length for cl in lines])}
 

@@ -49,6 +49,12 @@ class PivSettings:
     - `grid`, `radius`: co-rotating averaging grid spacing and averaging radius (px).
     - `polarity`, `n_beads`, `bead_diameter` (px): what is known of the filament's image
       (:func:`piv.segment_filament`).
+    - `pool_beads`: without a `bead_diameter`, fit the bead chain's profile (sphere, disk,
+      Gaussian blob; radius, blur) once for the whole sequence: each frame is fitted freely,
+      the profile of least summed cost taken and its radius pooled (inverse-variance), then
+      every frame's beads fitted with that profile held; frames whose own radius disagrees
+      with the pool's by more than 5 standard errors are flagged (the chain's beads are the
+      same in every frame). Costs a held refit of every frame (~0.5 s each).
     """
 
     window: int | tuple = 32
@@ -59,6 +65,7 @@ class PivSettings:
     polarity: str = "auto"
     n_beads: int | None = None
     bead_diameter: float | None = None
+    pool_beads: bool = False
 
     @property
     def filament(self) -> dict:
