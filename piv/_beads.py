@@ -112,6 +112,7 @@ class BeadChain:
     at_bound: bool = False
     radius_se: float = float("nan")
     profile_fits: tuple = ()
+    sphere_margin: float = float("nan")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -523,6 +524,7 @@ def _fit(img, sign, core, d, noise, centres=None, held_profile=None):
         # covered 0.78-0.80 of benchmarks/bead_profiles.py's ring beads, against 1.0 as disks.)
         # The best fit wins; the blob also where it fits about as well (a blob under a blur is
         # a sphere or a disk under a wider one).
+        margin = float("nan")
         if held_profile is not None:
             # the sequence's profile: only the centres, amplitudes and background are fitted
             shape = float(held_profile.shape)
@@ -618,7 +620,7 @@ def _fit(img, sign, core, d, noise, centres=None, held_profile=None):
                      half_maximum_radius(radius, float(np.expm1(theta)), _seen(blur)),
                      held_profile is None and bool(np.isclose(radius, lower[3], rtol=1e-3)
                                                    or np.isclose(radius, upper[3], rtol=1e-3)),
-                     fit.radius_se, profile_fits)
+                     fit.radius_se, profile_fits, margin)
 
 
 def _touching(radius, beads):
@@ -748,9 +750,9 @@ def pool_bead_models(chains, method="inverse_variance"):
     """A sequence's bead profile from its frames' free fits, and the frames that disagree.
 
     The beads are the chain's, the same in every frame: the profile is the one of least cost
-    summed over the frames (the sphere's margin over the disk and the blob's allowance of one
-    frame times sqrt(n): the frames' noise adds in quadrature; the blob where the pooled blur
-    exceeds 0.4 of R, as in a frame), its radius pooled over the frames (``method``:
+    summed over the frames (the sphere's margin over the disk, the frames' own added in
+    quadrature, as their noise adds, and the blob's allowance of one frame times sqrt(n); the
+    blob where the pooled blur exceeds 0.4 of R, as in a frame), its radius pooled over the frames (``method``:
     ``"inverse_variance"``, the mean weighted by each frame's standard error squared, or
     ``"median"``), its blur the frames' median. A frame whose own R lies more than 5 standard
     errors (its own and the pool's, added in quadrature) from the pooled R is flagged, with a
@@ -773,7 +775,10 @@ def pool_bead_models(chains, method="inverse_variance"):
     shapes = set.intersection(*(set(t) for t in tables.values()))
     total = {s: sum(tables[k][s][0] for k in fitted) for s in shapes}
     root_n = np.sqrt(len(fitted))
-    best = min(total, key=lambda s: total[s] - (_SPHERE_MARGIN * root_n if s == 0.0 else 0.0))
+    # the frames' sphere margins (in their residuals' scatter) add in quadrature
+    margins = np.array([chains[k].sphere_margin for k in fitted])
+    margin = float(np.sqrt(np.sum(np.where(np.isfinite(margins), margins, _SPHERE_MARGIN)**2)))
+    best = min(total, key=lambda s: total[s] - (margin if s == 0.0 else 0.0))
     if _GAUSSIAN in total and total[_GAUSSIAN] <= total[best] + _SHAPE_COST * root_n:
         best = _GAUSSIAN
     radii = np.array([tables[k][best][1] for k in fitted])
