@@ -54,7 +54,8 @@ class PivSettings:
       the profile of least summed cost taken and its radius pooled (inverse-variance), then
       every frame's beads fitted with that profile held; frames whose own radius disagrees
       with the pool's by more than 5 standard errors are flagged (the chain's beads are the
-      same in every frame). Costs a held refit of every frame (~0.5 s each).
+      same in every frame). Costs a held refit of every frame (~0.2 s CPU each, a free fit
+      ~0.45 s).
     """
 
     window: int | tuple = 32
