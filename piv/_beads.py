@@ -558,8 +558,9 @@ def _fit(img, sign, core, d, noise, centres=None, held_profile=None):
             # (covered 0.51-0.70): their costs are that close too
             # in units of the noise the residuals show: the noise estimated from the image's
             # neighbour differences was 1.1-1.4x the residuals' scatter on
-            # tests/test_bead_profiles.py's dark spheres (seeds 5-10), so a cost margin of 1 in its units was one of 1.2-1.9 in
-            # the noise's, and the sphere lost where it lowered chi^2 by ~2
+            # tests/test_bead_profiles.py's dark spheres (seeds 5-10), so a cost margin of 1 in
+            # its units was one of 1.2-1.9 in the noise's, and the sphere lost where it lowered
+            # chi^2 by ~2
             margin = _SPHERE_MARGIN * _robust_scale(raw(fits[0.0].x)[weight > 0]) ** 2
             fit = min(fits.values(), key=lambda h: h.cost - (margin if h is fits[0.0] else 0.0))
             # Within that margin the frame does not tell a sphere from a disk 15 % smaller under a
@@ -754,9 +755,9 @@ def pool_bead_models(chains, method="inverse_variance"):
     quadrature, as their noise adds, and the blob's allowance of one frame times sqrt(n); the
     blob where the pooled blur exceeds 0.4 of R, as in a frame), its radius pooled over the
     frames (``method``: ``"inverse_variance"``, the mean weighted by each frame's standard error
-    squared, or ``"median"``), its blur the frames' median. A frame whose own R lies more than 5 standard
-    errors (its own and the pool's, added in quadrature) from the pooled R is flagged, with a
-    reason, and left out of the pool.
+    squared, or ``"median"``), its blur the frames' median. A frame whose own R lies more than
+    5 standard errors (its own and the pool's, added in quadrature) from the pooled R is
+    flagged, with a reason, and left out of the pool.
 
     **Arguments:** ``chains``: per frame the :class:`BeadChain` of its free fit, or None.
 
