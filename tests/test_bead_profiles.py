@@ -399,3 +399,48 @@ def test_piv_stage_pools_the_beads_and_reports_the_odd_frame(touching_sphere_seq
     np.testing.assert_allclose(res["angles"], found.angles[[0, 1, 3, 4]], atol=1e-9)
     err = (res["angles"] - np.array(_SEQUENCE_ANGLES) + 90.0) % 180.0 - 90.0
     assert np.abs(err).max() <= 0.2, err
+
+
+def test_cli_piv_pool_beads_writes_the_model_and_the_odd_frame(touching_sphere_sequence,
+                                                              tmp_path, capsys, monkeypatch):
+    """``jaxfil piv --pool-beads`` on the dark touching-sphere sequence with a frame of 10 %
+    larger beads: the file's /geometry holds the pooled model (that of ``pooled_bead_model`` on
+    the same frames) and the odd frame flagged with its reason; with --bead-diameter it is a
+    user error."""
+    import json
+
+    import tifffile
+
+    from jaxfil.app.cli import main
+    from jaxfil.io import read_hdf5
+
+    monkeypatch.setenv("JAXFIL_NO_CACHE", "1")  # main() would turn on the user's cache
+    frames = [img for img, _ in touching_sphere_sequence]
+    other, _ = _chain_image("sphere", "dark", 37.0, 11, gap=0.0, radius=1.1 * RADIUS)
+    frames = frames[:2] + [other] + frames[2:]
+    tif, out = tmp_path / "chain.tif", tmp_path / "piv.h5"
+    pairs = np.repeat(np.stack(frames), 2, axis=0)  # frames a, b, a, b, ...: no motion
+    tifffile.imwrite(tif, np.rint(np.clip(pairs, 0, 1) * 4095).astype(np.uint16))
+    common = ["piv", str(tif), "--pixel-size", "0.65e-6", "--dt", "0.01", "--out", str(out)]
+    assert main(common + ["--pool-beads"]) == 0
+    printed = capsys.readouterr().out
+    assert "pooled beads: radius" in printed and "frame 2 dropped: bead radius" in printed
+    groups, params = read_hdf5(out, required={"geometry": ["angles", "flagged"]})
+    geometry = groups["geometry"]
+    assert params["pool_beads"] is True
+    np.testing.assert_array_equal(geometry["flagged"], [False, False, True, False, False])
+    np.testing.assert_array_equal(geometry["frame_index"], [0, 1, 3, 4])
+    reasons = json.loads(geometry["attrs"]["reasons"])
+    assert "bead radius" in reasons[2] and not reasons[0]
+    written = json.loads(geometry["attrs"]["bead_model"])
+    # the 16-bit file's frames, as the CLI read them, pooled here again
+    expected, _, _ = pooled_bead_model(tifffile.imread(tif)[::2] / 4095.0)
+    assert set(written) == {"radius", "radius_se", "shape", "blur"}
+    assert written["shape"] == expected.shape == 0.5
+    np.testing.assert_allclose([written["radius"], written["radius_se"], written["blur"]],
+                               [expected.radius, expected.radius_se, expected.blur], rtol=1e-6)
+    assert abs(written["radius"] - RADIUS) < 0.1 * RADIUS  # the drawn beads' radius, px
+
+    assert main(common + ["--pool-beads", "--bead-diameter", "8"]) == 2
+    err = capsys.readouterr().err
+    assert "--pool-beads" in err and "--bead-diameter" in err

@@ -6,6 +6,7 @@ Its file: ``/piv`` (the fields, :func:`piv.save`'s layout) and ``/geometry`` (:d
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -28,7 +29,10 @@ SCHEMA = {
                       required=("angles", "centres"),
                       meaning="filament angle, centre of rotation and centre line per used "
                               "double frame (frame_index: which; flagged: every frame's flag, "
-                              "reasons in the attribute 'reasons')"),
+                              "reasons in the attribute 'reasons'; with pool_beads the "
+                              "sequence's bead profile in the attribute 'bead_model', JSON "
+                              "{radius, radius_se, blur: px; shape: profile exponent p}, absent "
+                              "where no frame's beads were fitted)"),
 }
 
 
@@ -123,6 +127,9 @@ def write_piv(path, result, params):
              "footprint": "masked pixels of all frames, co-rotating image frame",
              "window": json.dumps(np.atleast_1d(result.get("window", 0)).tolist()),
              "reasons": json.dumps(list(result.get("reasons", [])))}
+    model = result.get("bead_model")
+    if model is not None:
+        attrs["bead_model"] = json.dumps(dataclasses.asdict(model))
     geometry = group_content(SCHEMA, "geometry", values, attrs=attrs)
     return write_hdf5(path, {"geometry": geometry}, mode="update")
 

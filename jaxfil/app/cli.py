@@ -254,6 +254,11 @@ OPTIONS: dict[str, tuple[Option, ...]] = {
                default_text="not checked"),
         Option("bead-diameter", unit="px", help="bead diameter (filament width)",
                default_text="estimated per frame"),
+        Option("pool-beads", FLAG,
+               help="fit the bead chain's profile (radius, shape, blur) once for the whole "
+                    "sequence and hold it in every frame; frames whose beads disagree are "
+                    "flagged and dropped; the model is written to /geometry's attribute "
+                    "'bead_model' (not with --bead-diameter, which fixes the beads)"),
         Option("vectors", str, nargs="*", metavar="FILE",
                help="take the vectors from PIVlab or OpenPIV exports (in px, one file per double "
                     "frame, or one PIVlab MAT file) instead of correlating; the images still give "
@@ -589,9 +594,13 @@ def _cmd_piv(args):
         raise UserError("--beads needs a positive count and --bead-diameter (px)")
     if args.bead_diameter is not None:
         _positive(args, "bead_diameter")
+        if args.pool_beads:  # the given diameter would silently replace the pooled fit
+            raise UserError("--pool-beads fits the beads from the sequence and --bead-diameter "
+                            "fixes them: give one of the two")
     settings = PivSettings(window=args.window, step=args.step,
                            dilation_radius=args.dilation_radius, polarity=args.polarity,
-                           n_beads=args.beads, bead_diameter=args.bead_diameter)
+                           n_beads=args.beads, bead_diameter=args.bead_diameter,
+                           pool_beads=args.pool_beads)
     vectors = None
     if args.vectors:
         vectors = _read_vectors(args.vectors, args.vectors_format)
@@ -602,10 +611,17 @@ def _cmd_piv(args):
     res["times"] = None if times is None else times[res["frame_index"]]
     params = {"pixel_size": args.pixel_size, "dt": args.dt, "view": args.view,
               "frame_rate": args.frame_rate, "frequency": args.frequency,
-              "window": args.window, "step": args.step, "images": list(args.images)}
+              "window": args.window, "step": args.step, "images": list(args.images),
+              "pool_beads": args.pool_beads}
     path = write_piv(args.out, res, params)
     print(f"{len(frames)} double frames, {len(np.unique(np.round(res['angles'])))} distinct "
           f"angles, centre {res['common_centre'].round(1).tolist()} px -> {path}")
+    model = res["bead_model"]
+    if model is not None:
+        print(f"  pooled beads: radius {model.radius:.3f} +- {model.radius_se:.3f} px, shape "
+              f"{model.shape:g}, blur {model.blur:.2f} px")
+    elif args.pool_beads:
+        print("  --pool-beads: no frame's beads could be fitted; each frame estimated alone")
     for k in np.flatnonzero(res["flagged"]):
         print(f"  frame {k} dropped: {res['reasons'][k]}")
     return 0
