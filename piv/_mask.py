@@ -127,8 +127,7 @@ def _check_priors(polarity, n_beads, bead_diameter, length, length_tol, max_gap)
         raise ValueError(f"polarity must be one of {_POLARITIES}, got {polarity!r}")
     if n_beads is not None and (int(n_beads) != n_beads or n_beads < 1):
         raise ValueError(f"n_beads must be a positive integer, got {n_beads!r}")
-    if isinstance(bead_diameter, BeadModel):  # a sequence's pooled beads: their diameter
-        bead_diameter = bead_diameter.diameter
+    bead_diameter = _diameter(bead_diameter)  # a sequence's pooled beads: their diameter
     for name, val in dict(bead_diameter=bead_diameter, length=length, max_gap=max_gap).items():
         if val is not None and not (np.isfinite(val) and val > 0):
             raise ValueError(f"{name} must be a positive number of px (or None), got {val!r}")
@@ -326,9 +325,7 @@ def _rims(signal, level, core, d, small_radius):
 
 def _diameter(bead_diameter):
     """The diameter (px) of a ``bead_diameter=`` prior: a number or a :class:`BeadModel`."""
-    if isinstance(bead_diameter, BeadModel):
-        return bead_diameter.diameter
-    return None if bead_diameter is None else float(bead_diameter)
+    return bead_diameter.diameter if isinstance(bead_diameter, BeadModel) else bead_diameter
 
 
 def _segment_uncached(img, polarity, bead_diameter, threshold, min_size, opening_radius,
@@ -338,7 +335,7 @@ def _segment_uncached(img, polarity, bead_diameter, threshold, min_size, opening
     sign = 1.0 if pol == "bright" else -1.0
     # a sequence's pooled beads (pooled_bead_model): their profile is held in the frame's fit
     held = bead_diameter if isinstance(bead_diameter, BeadModel) else None
-    d = (_diameter(bead_diameter) if bead_diameter is not None
+    d = (float(_diameter(bead_diameter)) if bead_diameter is not None
          else _estimate_diameter(img, sign, high))
     small_radius = max(1, int(round(0.3 * d)))
     small = disk(small_radius)  # removes tracers, keeps beads

@@ -13,7 +13,6 @@ import numpy as np
 
 import piv
 from jaxfil.io import write_hdf5
-from piv._mask import pooled_bead_model
 
 from ._shared import Group, PivSettings, group_content, progress_bar, read_hdf5, required
 
@@ -61,8 +60,8 @@ def piv_stage(frames, *, times=None, settings: PivSettings = PivSettings(), fiel
     filament = dict(settings.filament)
     model, off_pool, pool_reasons = None, np.zeros(len(frames), dtype=bool), [""] * len(frames)
     if settings.pool_beads and filament["bead_diameter"] is None:
-        model, off_pool, pool_reasons = pooled_bead_model(frames[:, 0],
-                                                          polarity=filament["polarity"])
+        model, off_pool, pool_reasons = piv.pooled_bead_model(frames[:, 0],
+                                                              polarity=filament["polarity"])
         if model is not None:  # every frame's beads fitted with the sequence's profile
             filament["bead_diameter"] = model
     found = piv.rotation_angles(frames[:, 0], full_output=True, **filament)
