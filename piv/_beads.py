@@ -793,9 +793,9 @@ def pool_bead_models(chains, method="inverse_variance"):
             [None if c is None else dataclasses.replace(c, profile_fits=tuple(
                 f for f in c.profile_fits if f[0] == _GAUSSIAN)) for c in chains], method)
     keep = np.ones(len(fitted), dtype=bool)
-    for _ in range(3):  # from the median, then the chosen pool over the frames that agree
+    for step in range(3):  # from the median, then the chosen pool over the frames that agree
         weights = 1.0 / se[keep] ** 2
-        if method == "median" or _ == 0:
+        if method == "median" or step == 0:
             radius = float(np.median(radii[keep]))
             radius_se = float(np.sqrt(np.pi / 2.0 / weights.sum()))
         else:
@@ -803,7 +803,7 @@ def pool_bead_models(chains, method="inverse_variance"):
             radius_se = float(1.0 / np.sqrt(weights.sum()))
         off = np.abs(radii - radius) / np.hypot(se, radius_se)
         new_keep = off <= _POOL_OUTLIER_SE
-        if not new_keep.any() or np.array_equal(new_keep, keep) and _ > 0:
+        if not new_keep.any() or np.array_equal(new_keep, keep) and step > 0:
             break
         keep = new_keep
     for j, k in enumerate(fitted):

@@ -468,8 +468,8 @@ def pooled_bead_model(frames, *, polarity="auto", max_gap=None, method="inverse_
     chains = []
     for img in frames:
         try:
-            chains.append(_segment(np.asarray(img, dtype=float), polarity, None, None, 20, 1,
-                                   max_gap).beads)
+            chains.append(_segment(np.asarray(img, dtype=float), polarity,
+                                   max_gap=max_gap).beads)
         except ValueError:  # no filament in this frame: its own segmentation says so
             chains.append(None)
     return pool_bead_models(chains, method)
