@@ -182,8 +182,11 @@ def rotation_angles(images, *, reference=0, theta_step=0.5, upsample=16, absolut
     axis (over 360 degrees with the projection axis flipped past 180), so the rotation relative to
     the reference frame is the peak of the circular cross-correlation along the angle axis,
     computed by FFT, Fourier-upsampled by ``upsample`` and refined by a parabola through the peak.
-    With ``absolute=True`` the relative angles are offset so that they match
-    :func:`filament_angle` (mid-part along +x is 0) in the circular mean over all frames.
+    With ``absolute=True`` the relative angles are offset by the reference frame's absolute
+    direction (mid-part along +x is 0): on bead chains the robust mean over the frames of each
+    frame's mid-part direction through its fitted bead centres less its relative angle (one
+    frame's outlier left out); otherwise :func:`filament_angle`'s fit on the per-pixel median of
+    the frames turned back to the reference (tracers and a piece of one frame's mask left out).
 
     Parameters
     ----------
@@ -286,10 +289,8 @@ def rotation_angles(images, *, reference=0, theta_step=0.5, upsample=16, absolut
         if all(b is not None and len(b.centres) >= _MIN_BEADS for b in beads):
             angles = _mod180(rel + _bead_offset(beads, rel[usable], mid_fraction))
         else:
-            # the beads' plateaus for the absolute direction: tracers stuck to the filament
-            # turn with it, so they never average out of the composite; they sit on the rims
-            clean = [_plateau_weights(segs[k]) for k in usable]
-            angles = _mod180(rel + _absolute_offset(clean, rel[usable], mid_fraction))
+            angles = _mod180(rel + _absolute_offset([weights[k] for k in usable], rel[usable],
+                                                    mid_fraction))
     else:
         angles = rel
     return _angle_result(angles, reasons, lines, absolute, angle_tol, full_output)
@@ -304,43 +305,57 @@ def _bead_offset(beads, rel, mid_fraction):
     Each frame's mid-part direction is :func:`piv.centreline`'s odd-polynomial fit through its
     bead centres in chain order (points on the centre line: no pixel spreads across it, so no
     regression dilution towards the chord; stuck tracers are outliers of the bead fit, not
-    part of it); the offset is the circular mean of those directions less the relative angles.
+    part of it); the offset is the robust mean (:func:`_robust_mean180`) of those directions
+    less the relative angles, so that one frame's misfitted chain does not turn every frame.
     """
     from ._centreline import _mid_angle
 
     own = [_mid_angle(chain_order(b.centres), mid_fraction) for b in beads]
-    return _circmean180(np.asarray(own) - np.asarray(rel))
+    return _robust_mean180(np.asarray(own) - np.asarray(rel))
 
 
-def _plateau_weights(seg, low=0.75, high=0.95):
-    """Weights in [0, 1] of the filament's plateau: 0 below ``low``, 1 above ``high`` times the
-    local filament level, linear between, on the core.
+_OUTLIER_SIGMAS = 3.5  # a frame's offset this many robust sigmas from the median is left out
+_OUTLIER_FLOOR = 0.1  # deg: ... and at least this far (bead chains' frames scatter 0.03-0.08)
 
-    Tracers stuck to the filament sit on its rim, where the signal falls from the level to the
-    background; these weights leave the rim out. Measured on S-shaped bead chains with 8 stuck
-    tracers (seeds 0-4, 10, 13, 16, 21, 22): absolute angle error rms 0.13 deg, max 0.21, against
-    0.23 / 0.33 with the cleaned signal on the grown core (thresholds 0.5-0.9: 0.17 / 0.27).
-    """
-    level = np.maximum(seg.level, 1e-300)
-    return np.where(seg.core, np.clip((seg.signal - low * level) / ((high - low) * level),
-                                      0.0, 1.0), 0.0)
+
+def _robust_mean180(a):
+    """Mean of angles (deg, modulo 180) without the outliers: the values farther from their
+    median than ``_OUTLIER_SIGMAS`` robust sigmas (1.4826 MAD) and ``_OUTLIER_FLOOR`` are left
+    out. With fewer than 3 values, the plain mean."""
+    a = np.asarray(a, float)
+    centre = _circmean180(a)
+    d = _angdiff180(a, centre)
+    if len(d) >= 3:
+        med = np.median(d)
+        sigma = 1.4826 * np.median(np.abs(d - med))
+        d = d[np.abs(d - med) <= max(_OUTLIER_SIGMAS * sigma, _OUTLIER_FLOOR)]
+    return _mod180(centre + d.mean())
 
 
 def _absolute_offset(weights, rel, mid_fraction):
-    # Absolute orientation: turn every frame's filament back to the reference orientation about
-    # its centroid, average (noise, tracers and pixelisation average out), and measure the
-    # mid-part of the composite with filament_angle's centre-line fit.
+    """Absolute angle of the reference frame from the median of the frames turned back to it.
+
+    Every frame's filament weights (the sinograms' own) are turned back to the reference
+    orientation about their centroid; the per-pixel **median** over the frames is the composite,
+    whose mid-part is measured with :func:`filament_angle`'s centre-line fit. Free tracers lie
+    elsewhere in every frame and a piece of one frame's mask (a tracer cluster grouped with the
+    filament) is in that frame only: the median leaves both out, where the mean of the frames
+    (before session 12) carried each frame's tracers into the offset shared by every frame
+    (tests/test_piv_geometry.py's tube over seeds 0-15, both views, two noise draws: offset
+    error max 0.49 -> 0.13 deg; README "Filament images"). With one or two frames the median
+    is their mean.
+    """
     size = 2 * int(np.ceil(max(np.hypot(*(np.nonzero(w)[::-1] - _centroid(w)[:, None])).max()
                                for w in weights))) + 7
     o = np.array([(size - 1) / 2.0] * 2)
-    composite = np.zeros((size, size))
+    turned = []
     for w, a in zip(weights, rel):
         t = np.deg2rad(a)
         mat = np.array([[np.cos(t), np.sin(t)], [-np.sin(t), np.cos(t)]])  # (row, col) order
         c_rc = _centroid(w)[::-1]
-        composite += ndimage.affine_transform(w, mat, offset=c_rc - mat @ o, output_shape=(
-            size, size), order=1, mode="constant", cval=0.0)
-    return _angle_from_weights(composite / len(weights), mid_fraction)
+        turned.append(ndimage.affine_transform(w, mat, offset=c_rc - mat @ o, output_shape=(
+            size, size), order=1, mode="constant", cval=0.0))
+    return _angle_from_weights(np.median(turned, axis=0), mid_fraction)
 
 
 @dataclasses.dataclass(frozen=True)

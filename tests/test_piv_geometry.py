@@ -24,6 +24,12 @@ def sequence(request):
                                  view=request.param, density=0.02, seed=4)
 
 
+@pytest.fixture(scope="module")
+def angles(sequence):
+    """rotation_angles of the sequence's frames a (computed once per view)."""
+    return piv.rotation_angles(sequence.frames[:, 0])
+
+
 def _angle_error(a, b):
     return np.mod(np.asarray(a) - b + 90.0, 180.0) - 90.0
 
@@ -78,13 +84,75 @@ def test_mask_no_component():
 
 
 # ---------------------------------------------------------------------------------- angles
-def test_rotation_angles_within_0p2_deg(sequence):
-    angles = piv.rotation_angles(sequence.frames[:, 0])
+def test_rotation_angles_within_0p2_deg(sequence, angles):
     err = _angle_error(angles, sequence.angles)
     print(f"\n[{sequence.view}] angle error: max {np.abs(err).max():.3f} deg, "
           f"rms {np.sqrt(np.mean(err**2)):.3f} deg")
     assert np.abs(err).max() < 0.2
     assert np.all((angles >= 0) & (angles < 180))
+
+
+def _with_blob(image, xy, amplitude=0.8, sigma=2.0):
+    """The image with a bright Gaussian blob at ``xy`` (px), clipped at full scale."""
+    rows, cols = np.indices(image.shape)
+    blob = amplitude * np.exp(-((cols - xy[0]) ** 2 + (rows - xy[1]) ** 2) / (2 * sigma**2))
+    return np.clip(image + blob, 0.0, 1.0)
+
+
+@pytest.mark.parametrize("sequence", ["below"], indirect=True)
+def test_one_frames_outlier_does_not_turn_the_others(sequence, angles):
+    """A tracer cluster beside the tube in one frame, grouped with the filament, turns that
+    frame's own direction by ~5 deg (as frame 3 of seed 4 of the per-image noise streams did);
+    the absolute offset shared by all frames must not follow it. The mean of the frames turned
+    back (the composite before session 12) moved every frame by 0.24 deg (max error 0.26)."""
+    k = 3
+    t = np.deg2rad(sequence.angles[k])
+    along, across = np.array([np.cos(t), np.sin(t)]), np.array([-np.sin(t), np.cos(t)])
+    frames = sequence.frames[:, 0].copy()
+    frames[k] = _with_blob(frames[k], sequence.centres[k] + 15.0 * along + 6.0 * across)
+    own = _angle_error(piv.filament_angle(frames[k]), sequence.angles[k])
+    assert abs(own) > 3.0  # the outlier is there (clean frame: -0.6 deg)
+    hit = piv.rotation_angles(frames, check_centreline=False)
+    others = np.arange(len(frames)) != k
+    moved = np.abs(_angle_error(hit, angles))[others].max()
+    err = np.abs(_angle_error(hit, sequence.angles))[others].max()
+    print(f"\nblob on frame {k}: its own direction {own:+.2f} deg; the others moved by "
+          f"{moved:.3f} deg, max error {err:.3f} deg")
+    assert moved < 0.1
+    assert err < 0.2
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("view", ["below", "above"])
+def test_tube_angles_over_seeds(view):
+    """The fixture's tube over seeds 0-15: every frame within 0.2 deg. Measured (session 12):
+    max 0.17 / 0.19 deg, offset rms 0.05 / 0.06 deg ("below" / "above"; the mean composite
+    before: 0.29 / 0.32 deg, 2 and 1 of 16 sequences beyond 0.2 deg, offset rms 0.08 / 0.10)."""
+    worst, offsets = [], []
+    for seed in range(16):
+        seq = piv.rotating_sequence(_swirl, NODES, 1.0, 6.1, 12, shape=(160, 160),
+                                    centre=(76.3, 82.7), drift=(0.25, -0.15),
+                                    initial_angle=17.0, view=view, density=0.02, seed=seed)
+        err = _angle_error(piv.rotation_angles(seq.frames[:, 0], check_centreline=False),
+                           seq.angles)
+        worst.append(np.abs(err).max())
+        offsets.append(err.mean())
+    print(f"\n[{view}] max per seed {np.round(worst, 3).tolist()}, offset rms "
+          f"{np.sqrt(np.mean(np.square(offsets))):.3f} deg")
+    assert max(worst) < 0.2
+    assert np.sqrt(np.mean(np.square(offsets))) < 0.08
+
+
+def test_robust_mean_leaves_one_outlier_out():
+    """The bead chains' offset: one frame's misfit left out, modulo 180, plain mean otherwise."""
+    from piv._angles import _robust_mean180
+
+    assert _robust_mean180([10.0, 10.04, 9.96, 10.02, 9.98, 14.0]) == pytest.approx(10.0)
+    assert _angle_error(_robust_mean180([179.9, 0.1, 0.0, 179.96, 0.04, 4.0]), 0.0) == (
+        pytest.approx(0.0, abs=1e-9))
+    # no outlier: the circular mean; two values: their mean, whatever their spread
+    assert _robust_mean180([10.0, 10.1, 9.8, 10.3]) == pytest.approx(10.05)
+    assert _robust_mean180([10.0, 14.0]) == pytest.approx(12.0)
 
 
 def test_relative_angles(sequence):
@@ -116,8 +184,7 @@ def test_filament_angle_of_a_straight_bar():
 
 
 # ------------------------------------------------------------------------ shifts and centre
-def test_frame_shifts_measure_drift(sequence):
-    angles = piv.rotation_angles(sequence.frames[:, 0])
+def test_frame_shifts_measure_drift(sequence, angles):
     _, groups = piv.frame_shifts(sequence.frames[:, 0], angles, tol=1.0)
     assert len(np.unique(groups)) == 12  # 1 Hz at 6.1 Hz: no repeats within 1 deg in 12 frames
     # 1 Hz at 6 Hz: three angles, each repeated; same-angle frames are shifted by the drift
@@ -130,8 +197,7 @@ def test_frame_shifts_measure_drift(sequence):
 
 
 @pytest.mark.parametrize("drift", ["linear", "free"])
-def test_rotation_centre_within_half_pixel(sequence, drift):
-    angles = piv.rotation_angles(sequence.frames[:, 0])
+def test_rotation_centre_within_half_pixel(sequence, angles, drift):
     common, centres = piv.rotation_centre(sequence.frames[:, 0], angles, drift=drift)
     err = np.abs(centres - sequence.centres).max()
     print(f"\n[{sequence.view}, {drift}] centre error: max {err:.3f} px")
