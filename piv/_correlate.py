@@ -242,6 +242,12 @@ def _planes_unmasked(wa, wb, *, window):
 
     - Only ``a`` loses its mean: the correlation of a zero-mean ``a'`` with a constant is zero,
       so ``corr(a', b) = corr(a', b - mean(b))``, and ``b`` enters the FFT as it is.
+    - Without a search area (``window`` = the windows' size) ``a`` enters the FFT as it is too:
+      its mean is its spectrum's zero-frequency bin, which is set to zero, and both windows'
+      energies about their means come from their spectra (Parseval: the sum of ``|F_k|^2`` over
+      the other bins, over the window's pixel count), so the windows are read once, by the FFTs
+      (1024x1024, 48/16: the correlation kernel ~25 % less CPU time). With a search area the
+      window of ``a`` is its central part, zero-padded, and loses its mean before the FFT.
     - The normalisation ``1/sqrt(E_a E_b)`` (a scalar per window) and, for even sizes, the shift
       of zero displacement to the plane's centre (``(-1)^(k_y + k_x)``: a shift by half the
       period) are applied to the spectrum product, so the inverse FFT returns the final plane.
@@ -252,25 +258,41 @@ def _planes_unmasked(wa, wb, *, window):
     size = wa.shape[-1]
     n_b = size * size
     pad = (size - window) // 2
-    inner = wa[..., pad:size - pad, pad:size - pad]
-    mean_a = jnp.mean(inner, axis=(-2, -1), keepdims=True)
-    dev_a = inner - mean_a
-    energy_a = jnp.sum(dev_a * dev_a, axis=(-2, -1))
+    ky = jnp.arange(size)[:, None]
+    kx = jnp.arange(size // 2 + 1)[None, :]
+    zero_frequency = (ky == 0) & (kx == 0)
     if pad:
-        dev_a = jnp.pad(dev_a, ((0, 0), (pad, pad), (pad, pad)))
-    mean_b = jnp.mean(wb, axis=(-2, -1))
-    energy_b = jnp.sum(jnp.square(wb - mean_b[..., None, None]), axis=(-2, -1))
-    blank_a = energy_a / (window * window) <= 1e-20 * mean_a[..., 0, 0] ** 2 + 1e-300
+        inner = wa[..., pad:size - pad, pad:size - pad]
+        mean_a = jnp.mean(inner, axis=(-2, -1))
+        dev_a = inner - mean_a[..., None, None]
+        energy_a = jnp.sum(dev_a * dev_a, axis=(-2, -1))
+        spectrum_a = jnp.fft.rfft2(jnp.pad(dev_a, ((0, 0), (pad, pad), (pad, pad))))
+    else:
+        spectrum_a = jnp.fft.rfft2(wa)
+        mean_a = spectrum_a[..., 0, 0].real / n_b
+    spectrum_b = jnp.fft.rfft2(wb)
+    mean_b = spectrum_b[..., 0, 0].real / n_b
+    # Parseval over the half spectrum of rfft2: the columns 0 < k_x < size/2 stand for two
+    # (k_x and its mirror image), the zero-frequency bin (the mean) is left out
+    paired = (kx > 0) & (2 * kx != size)
+    parseval = jnp.where(zero_frequency, 0.0, jnp.where(paired, 2.0, 1.0)) / n_b
+
+    def energy(spectrum):
+        return jnp.sum(parseval * (spectrum.real ** 2 + spectrum.imag ** 2), axis=(-2, -1))
+
+    if not pad:
+        energy_a = energy(spectrum_a)
+    energy_b = energy(spectrum_b)
+    blank_a = energy_a / (window * window) <= 1e-20 * mean_a ** 2 + 1e-300
     blank_b = energy_b / n_b <= 1e-20 * mean_b ** 2 + 1e-300
     blank = blank_a | blank_b
     # a blank window's plane is zero (not its rounding noise over a tiny norm), so that it adds
     # nothing to an ensemble sum of planes
     denom = jnp.sqrt(energy_a * energy_b)
     scale = jnp.where(blank | (denom <= 0), 0.0, 1.0 / jnp.where(denom > 0, denom, 1.0))
-    spectrum = jnp.conj(jnp.fft.rfft2(dev_a)) * jnp.fft.rfft2(wb)
+    # a's mean removed: its zero-frequency bin (zero already when a was centred beforehand)
+    spectrum = jnp.where(zero_frequency, 0.0, jnp.conj(spectrum_a) * spectrum_b)
     if size % 2 == 0:
-        ky = jnp.arange(size)[:, None]
-        kx = jnp.arange(size // 2 + 1)[None, :]
         scale = scale[..., None, None] * (1 - 2 * ((ky + kx) % 2))
         corr = jnp.fft.irfft2(spectrum * scale, s=(size, size))
     else:
@@ -541,8 +563,10 @@ def _interpolate_predictor(predictor: VectorField, xq, yq) -> tuple[np.ndarray, 
     return out[0], out[1]
 
 
-def _pixel_displacement(shape, predictor: VectorField) -> tuple[np.ndarray, np.ndarray]:
-    """The predictor at every pixel.
+def _pixel_factors(shape, predictor: VectorField):
+    """The predictor at every pixel as ``(W_rows @ u @ W_cols^T, W_rows @ v @ W_cols^T)``: the
+    factors ``(W_rows, u, v, W_cols)`` (NaNs of u, v filled), or None for a grid smaller than
+    4 x 4 (not a cubic spline, see :func:`_interpolate_predictor`).
 
     The same cubic spline as :func:`_interpolate_predictor`, evaluated separably: the tensor-product
     spline on a tensor-product set of points is ``W_rows @ field @ W_cols^T``, with the 1-D
@@ -550,8 +574,7 @@ def _pixel_displacement(shape, predictor: VectorField) -> tuple[np.ndarray, np.n
     """
     if not isinstance(predictor, VectorField) or np.ndim(predictor.u) != 2 or min(
             np.shape(predictor.u)) < 4:
-        rows, cols = np.indices(shape, dtype=float)
-        return _interpolate_predictor(predictor, cols, rows)
+        return None
     _interpolate_predictor(predictor, np.zeros(1), np.zeros(1))  # validates the predictor
     x = np.asarray(predictor.x, dtype=float)[0]
     y = np.asarray(predictor.y, dtype=float)[:, 0]
@@ -564,12 +587,33 @@ def _pixel_displacement(shape, predictor: VectorField) -> tuple[np.ndarray, np.n
         # Odd reflection of the padding is linear in the data: build it as a matrix too.
         padding = np.pad(np.eye(grid.size), ((pad, pad), (0, 0)), mode="reflect",
                          reflect_type="odd")
-        basis = np.stack([ndimage.map_coordinates(np.eye(n)[j], coords[None], order=3,
-                                                  mode="nearest") for j in range(n)], axis=1)
+        # Row j of the identity interpolated at every coordinate, all rows in one call: at the
+        # integer row j the spline along the rows reproduces row j (an interpolating spline).
+        unit, at = np.meshgrid(np.arange(n, dtype=float), coords, indexing="ij")
+        basis = ndimage.map_coordinates(np.eye(n), [unit, at], order=3, mode="nearest").T
         return basis @ padding  # (n_out, grid.size)
 
-    w_rows, w_cols = weights(y, shape[0]), weights(x, shape[1])
+    return weights(y, shape[0]), u, v, weights(x, shape[1])
+
+
+def _pixel_displacement(shape, predictor: VectorField) -> tuple[np.ndarray, np.ndarray]:
+    """The predictor at every pixel (numpy arrays of ``shape``; see :func:`_pixel_factors`)."""
+    factors = _pixel_factors(shape, predictor)
+    if factors is None:
+        rows, cols = np.indices(shape, dtype=float)
+        return _interpolate_predictor(predictor, cols, rows)
+    w_rows, u, v, w_cols = factors
     return w_rows @ u @ w_cols.T, w_rows @ v @ w_cols.T
+
+
+@jax.jit
+def _half_shifts(w_rows, u, v, w_cols):
+    """The shifts of the two frames' samples, minus and plus half the predictor at every pixel
+    (rows and columns of frame a, rows and columns of frame b), from :func:`_pixel_factors`:
+    computed where the deformation runs, so no image-sized array crosses from the host."""
+    du = w_rows @ u @ w_cols.T
+    dv = w_rows @ v @ w_cols.T
+    return -0.5 * dv, -0.5 * du, 0.5 * dv, 0.5 * du
 
 
 def _fill_nan(u, v):
@@ -593,41 +637,62 @@ class _Pair:
         self._coef = None
 
     def prefilter(self):
-        """Compute the B-spline coefficients of both frames (once)."""
+        """Compute the B-spline coefficients of both frames (once; on the device for the orders
+        :mod:`piv._deform` resamples, so that every pass uses them without a copy)."""
         if self._coef is None:
             order = self.order
             if order in _deform.ORDERS:
-                self._coef = [_deform.spline_coefficients(f, order) for f in (self.a, self.b)]
+                self._coef = [jax.device_put(_deform.spline_coefficients(f, order))
+                              for f in (self.a, self.b)]
             else:
                 self._coef = [ndimage.spline_filter(f, order=order, mode="mirror")
                               for f in (self.a, self.b)]
 
-    def deformed(self, du, dv):
-        """Frames sampled at p -+ d/2 (a at p - d/2, b at p + d/2), and the deformed masks."""
+    def deformed(self, predictor):
+        """Frames sampled at p -+ d/2 (a at p - d/2, b at p + d/2) with d the predictor at every
+        pixel, and the deformed masks."""
         order = self.order
         self.prefilter()
-        rows, cols = np.indices(self.a.shape, dtype=float)
         signs = (-0.5, 0.5)
         masks = [None, None]
+        factors = _pixel_factors(self.a.shape, predictor)
+        host = None  # the predictor at every pixel on the host, (du, dv), where needed
+
+        def on_host():
+            nonlocal host
+            if host is None:
+                host = _pixel_displacement(self.a.shape, predictor)
+            return host
+
+        def shifted(sign):
+            du, dv = on_host()
+            rows, cols = np.indices(self.a.shape, dtype=float)
+            return np.stack([rows + sign * dv, cols + sign * du])
 
         def deform_masks():
             if self.mask is not None:
-                masks[:] = [ndimage.map_coordinates(
-                    self.mask.astype(float), np.stack([rows + sign * dv, cols + sign * du]),
-                    order=1, mode="nearest") > 0.5 for sign in signs]
+                masks[:] = [ndimage.map_coordinates(self.mask.astype(float), shifted(sign),
+                                                    order=1, mode="nearest") > 0.5
+                            for sign in signs]
 
         if order not in _deform.ORDERS:
-            frames = [ndimage.map_coordinates(coef, np.stack([rows + sign * dv, cols + sign * du]),
-                                              order=order, mode="mirror", prefilter=False)
+            frames = [ndimage.map_coordinates(coef, shifted(sign), order=order, mode="mirror",
+                                              prefilter=False)
                       for coef, sign in zip(self._coef, signs)]
             deform_masks()
-        elif _in_parallel():  # both frames at once, one core each; the masks meanwhile
-            frames = _run_concurrently(
-                [functools.partial(_deform.resample, coef, sign * dv, sign * du, order=order)
-                 for coef, sign in zip(self._coef, signs)], while_waiting=deform_masks)
+            return frames[0], masks[0], frames[1], masks[1]
+        if factors is not None:
+            shifts = _half_shifts(*factors)
+            shifts = [shifts[:2], shifts[2:]]
+        else:
+            du, dv = on_host()
+            shifts = [(sign * dv, sign * du) for sign in signs]
+        calls = [functools.partial(_deform.resample, coef, shift_y, shift_x, order=order)
+                 for coef, (shift_y, shift_x) in zip(self._coef, shifts)]
+        if _in_parallel():  # both frames at once, one core each; the masks meanwhile
+            frames = _run_concurrently(calls, while_waiting=deform_masks)
         else:  # dispatched asynchronously; the masks meanwhile
-            frames = [_deform.resample(coef, sign * dv, sign * du, order=order)
-                      for coef, sign in zip(self._coef, signs)]
+            frames = [call() for call in calls]
             deform_masks()
         return frames[0], masks[0], frames[1], masks[1]
 
@@ -638,8 +703,7 @@ def _pass_inputs(pair: _Pair, window, step, search, predictor):
     a, b, mask = pair.a, pair.b, pair.mask
     mask_a = mask_b = mask
     if predictor is not None:
-        du, dv = _pixel_displacement(a.shape, predictor)
-        a, mask_a, b, mask_b = pair.deformed(du, dv)
+        a, mask_a, b, mask_b = pair.deformed(predictor)
     ny, _ = _grid_1d(a.shape[0], search, step)
     nx, _ = _grid_1d(a.shape[1], search, step)
     pad = (search - window) // 2
