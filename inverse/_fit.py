@@ -277,18 +277,104 @@ def model_outputs(values, problem: JointProblem, model: JointModel):
     return _model_evaluate(values, problem, model)[:3]
 
 
+# The inputs of one field's model that the fit's coordinates can move, in the order of the
+# per-field input vector of :func:`_model_evaluate`: height, angle offset, centre offset (x, y),
+# A, M, field amplitude, viscosity.
+_LOCAL_INPUTS = ("height", "angle_offset", "centre_offset", "centre_offset", "bending_modulus",
+                 "magnetization", "field", "viscosity")
+
+
+def _local_free(model: JointModel) -> tuple:
+    """Which of a field's :data:`_LOCAL_INPUTS` are free for some field (static): the directions
+    in which one field's model must be differentiated. The coordinates map to the values element
+    by element (:class:`inverse._params.Transform`), so a fixed value has no tangent."""
+    k = model.n_fields
+    shapes = model.shapes or _layout(k)[1]
+    offsets = np.concatenate([[0], np.cumsum([int(np.prod(sh, dtype=int)) for sh in shapes])])
+    free = set(int(i) for i in model.free_index)
+    return tuple(j for j, name in enumerate(_LOCAL_INPUTS)
+                 if free & set(range(offsets[PARAMETERS.index(name)],
+                                     offsets[PARAMETERS.index(name) + 1])))
+
+
+def _with_local_tangents(fn, active):
+    """``fn(local, data)`` (one field's model of its (8,) :data:`_LOCAL_INPUTS` and its data)
+    with a JVP that differentiates it in the ``active`` local directions only and maps the
+    incoming tangent onto them: ``J_local @ d local[active]``.
+
+    A forward-mode Jacobian in the fit's p coordinates otherwise pushes p tangents through every
+    field, although each field sees only its own height and offsets and the shared A and M
+    (three fields, heights, A and M free: 5 tangents where 3 carry anything). Here the field's
+    Jacobian is computed once in its own directions (its primal inputs are the same for every
+    tangent), and the p tangents are only its product with a (len(active), p) matrix. The data
+    are constants of the fit: their tangents are not propagated."""
+    active = np.asarray(active)
+
+    @jax.custom_jvp
+    def local_model(local, data):
+        return fn(local, data)
+
+    @local_model.defjvp
+    def _(primals, tangents):
+        local, data = primals
+        d_active = tangents[0][active]
+
+        def in_active(x):
+            out = fn(local.at[active].set(x), data)
+            floats = [o for o in jax.tree_util.tree_leaves(out)
+                      if jnp.issubdtype(jnp.result_type(o), jnp.inexact)]
+            return floats, out
+
+        jac, out = jax.jacfwd(in_active, has_aux=True)(local[active])
+        leaves, treedef = jax.tree_util.tree_flatten(out)
+        columns = iter(jac)
+        tangent_leaves = [next(columns) @ d_active if jnp.issubdtype(jnp.result_type(o),
+                                                                      jnp.inexact)
+                          else np.zeros(jnp.shape(o), jax.dtypes.float0) for o in leaves]
+        return out, jax.tree_util.tree_unflatten(treedef, tangent_leaves)
+
+    return local_model
+
+
 def _model_evaluate(values, problem: JointProblem, model: JointModel):
     """:func:`model_outputs` and the (K, M) normalised shape residuals and signed distances
-    (m) of the measured centre-line points (0 where none)."""
+    (m) of the measured centre-line points (0 where none).
+
+    With more fit coordinates than one field's model has free inputs (several fields), each
+    field is differentiated in its own directions only (:func:`_with_local_tangents`)."""
     h, a_mod, m_mag, field, eta, angle, centre = _unpack(values, model)
-    per_field = (h, angle, centre, problem.frequencies, problem.points, problem.focal_plane,
-                 problem.window, problem.length, problem.radius, a_mod, m_mag, field,
-                 problem.shape_points, problem.shape_sigma, problem.shape_mask)
+    active = _local_free(model)
+    local_tangents = len(model.free_index) > len(active)
+    if local_tangents:
+        local = jnp.stack([h, angle, centre[:, 0], centre[:, 1], a_mod, m_mag, field,
+                           jnp.broadcast_to(eta, h.shape)], axis=1)
+        data = (problem.frequencies, problem.points, problem.focal_plane, problem.window,
+                problem.length, problem.radius, problem.shape_points, problem.shape_sigma,
+                problem.shape_mask)
+        per_field = (local,) + data
+    else:
+        per_field = (h, angle, centre, problem.frequencies, problem.points, problem.focal_plane,
+                     problem.window, problem.length, problem.radius, a_mod, m_mag, field,
+                     problem.shape_points, problem.shape_sigma, problem.shape_mask)
     outs, order = [], []
     for n_seg, idx in _segment_groups(model):
-        def one(hk, ak, ck, fk, pk, zk, wk, lk, rk, amk, mmk, bk, spk, ssk, smk, n_seg=n_seg):
-            return _field_velocity(hk, ak, ck, fk, pk, zk, wk, lk, rk, amk, mmk, bk, eta,
-                                   problem, model, n_seg, shape=(spk, ssk, smk))
+        if local_tangents:
+            def of_local(xk, dk, n_seg=n_seg):
+                hk, ak, cxk, cyk, amk, mmk, bk, etak = (xk[j] for j in range(8))
+                fk, pk, zk, wk, lk, rk, spk, ssk, smk = dk
+                return _field_velocity(hk, ak, jnp.stack([cxk, cyk]), fk, pk, zk, wk, lk, rk,
+                                       amk, mmk, bk, etak, problem, model, n_seg,
+                                       shape=(spk, ssk, smk))
+
+            local_model = _with_local_tangents(of_local, active)
+
+            def one(xk, *dk, local_model=local_model):
+                return local_model(xk, dk)
+        else:
+            def one(hk, ak, ck, fk, pk, zk, wk, lk, rk, amk, mmk, bk, spk, ssk, smk,
+                    n_seg=n_seg):
+                return _field_velocity(hk, ak, ck, fk, pk, zk, wk, lk, rk, amk, mmk, bk, eta,
+                                       problem, model, n_seg, shape=(spk, ssk, smk))
 
         sel = np.asarray(idx)
         group = tuple(x[sel] for x in per_field)

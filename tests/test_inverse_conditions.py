@@ -9,6 +9,7 @@ of many frames), ``stderr`` that sd.
 """
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -171,6 +172,36 @@ def test_multi_condition_jacobian_and_gradient_equal_finite_differences():
     rel_g = np.abs(grad - fd_grad) / np.abs(fd_grad)
     print(f"gradient {grad}, relative error vs central differences {rel_g}")
     assert np.all(rel_g < 1e-6)
+
+
+@pytest.mark.slow  # ~2 min each (four programs compiled); the default suite checks the per-field
+# Jacobian against central differences (test_multi_condition_jacobian_and_gradient_equal_...)
+@pytest.mark.parametrize("free", [FREE, fitmod.DEFAULT_FREE], ids=["h-A-M", "with-offsets"])
+def test_per_field_jacobian_equals_plain_forward_mode(monkeypatch, free):
+    """Each field differentiated in its own directions (``_with_local_tangents``: 3 or 6 local
+    tangents where the fit has 4 or 10 coordinates) against forward mode pushed through every
+    field in all coordinates, and the reverse-mode gradient through it against J^T r."""
+    conditions = TWO_AMPLITUDES
+    avgs = [_average(f, b, fr, h, 50 + i)[0] for i, (f, b, fr, h) in enumerate(conditions)]
+    prep = inverse.prepare(avgs, [_start(c[0]) for c in conditions],
+                           field=[c[1] for c in conditions],
+                           frequencies=[c[2] for c in conditions], viscosity=ETA, free=free,
+                           initial={"height": [1.1 * c[3] for c in conditions]})
+    problem, model = prep.problem, prep.model
+    assert len(model.free_index) > len(fitmod._local_free(model))  # the per-field path is used
+    theta = jnp.asarray(prep.theta0) + 0.02
+
+    def residuals(t):
+        return fitmod.joint_residuals(t, (problem, model))[0]
+
+    jac = np.asarray(jax.jit(jax.jacfwd(residuals))(theta))
+    r = np.asarray(jax.jit(residuals)(theta))
+    grad = np.asarray(jax.jit(jax.grad(lambda t: 0.5 * jnp.sum(residuals(t) ** 2)))(theta))
+    monkeypatch.setattr(fitmod, "_with_local_tangents", lambda fn, active: fn)
+    plain = np.asarray(jax.jit(jax.jacfwd(residuals))(theta))
+    assert np.abs(plain).max() > 0
+    np.testing.assert_allclose(jac, plain, rtol=0, atol=1e-10 * np.abs(plain).max())
+    np.testing.assert_allclose(grad, plain.T @ r, rtol=0, atol=1e-10 * np.abs(grad).max())
 
 
 def test_fields_of_different_n_segments_form_groups():
