@@ -367,16 +367,18 @@ def _own_load() -> float:
 
 def _in_parallel() -> bool:
     """Whether to run the strips (and the two frames of a deformation) concurrently on threads:
-    when the other processes' load (the 1-minute load average less this process's own busy
-    cores, :func:`_own_load`) leaves at least 1.5 cores idle.
+    unless the other processes' load (the 1-minute load average less this process's own busy
+    cores, :func:`_own_load`) is at least twice the cores.
 
     XLA's CPU FFT and the compiled row loop each run on one core, and two executables called
     from two threads do run at the same time (both XLA worker threads busy in 90 % of 10 ms
-    samples), where two independent loops in one program ran one after the other. On a
-    saturated machine the threads were a lottery, though (2 cores at load average 7, 1024x1024:
-    one run 1.42x faster than one strip, another 1.17x slower for a single pass and 1.34x for the
-    multi-pass: the strips wait for each other's time slices), so cores busy with other work run
-    them in turn. The load average counts this process's own threads too: a rule on the raw
+    samples), where two independent loops in one program ran one after the other. Two threads
+    also win a larger share of cores that other processes keep busy (2 cores, others' load
+    2.2-2.5: the multi-pass 1.37x faster by minima on threads than in turn, 3.2-4.3: 1.8x;
+    session 12). On a saturated machine the threads are a lottery (2 cores at load average 7,
+    1024x1024: one run 1.42x faster than one strip, another 1.17x slower for a single pass and
+    1.34x for the multi-pass: the strips wait for each other's time slices; 6.3-7.2: the same
+    within the noise), so there they run in turn. The load average counts this process's own threads too: a rule on the raw
     load average turned the threads off against the process's own earlier passes (a 2-core
     machine with nothing else running, load average 2.3 from the benchmark itself: the
     multi-pass 1.87x slower in turn than on threads, benchmarks/piv.py).
@@ -388,7 +390,7 @@ def _in_parallel() -> bool:
         others = max(0.0, os.getloadavg()[0] - own)
     except (AttributeError, OSError):  # no load average on this system
         return True
-    return _cores() - others >= 1.5
+    return others < 2 * _cores()
 
 
 def _run_concurrently(calls, while_waiting=None):

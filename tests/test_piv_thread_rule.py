@@ -39,8 +39,10 @@ def test_own_load_measures_this_process(monkeypatch):
 @pytest.mark.parametrize("load, own, threads", [
     (0.2, 0.0, True),    # idle machine, fresh process
     (2.3, 2.0, True),    # the load is this process's own: threads stay on
-    (2.3, 0.0, False),   # other processes keep both cores busy: in turn
-    (1.5, 0.5, False),   # one other busy core: in turn
+    (2.3, 0.0, True),    # others keep both cores busy: two threads still win a larger share
+    (3.5, 0.0, True),    # others' load under twice the cores: threads
+    (4.5, 0.5, False),   # others' load 4 = twice the cores: in turn
+    (7.0, 0.0, False),   # saturated: the threads would wait for each other's time slices
 ])
 def test_threads_when_other_processes_leave_cores_idle(two_cores, monkeypatch, load, own,
                                                        threads):
