@@ -248,12 +248,14 @@ def _filament_image(nodes_xy, n_beads, radius, intensity, shape, polarity,
                                      psf_sigma)
 
 
-def _finish(img, rng, noise, bit_depth):
-    """Shot + read noise, saturation at 1 and quantisation."""
+def _finish(img, rng, noise, bit_depth, read_rng=None):
+    """Shot + read noise, saturation at 1 and quantisation; the read noise from ``read_rng``
+    (default ``rng``, after the shot noise)."""
     if noise > 0:
         gain = noise**2 / 2.0  # half the variance at full scale from shot noise ...
         img = gain * rng.poisson(np.clip(img, 0.0, None) / gain)
-        img = img + rng.normal(0.0, noise / np.sqrt(2.0), img.shape)  # ... half from read noise
+        read_rng = rng if read_rng is None else read_rng
+        img = img + read_rng.normal(0.0, noise / np.sqrt(2.0), img.shape)  # ... half from read
     img = np.clip(img, 0.0, 1.0)
     if bit_depth is not None:
         levels = 2.0 ** int(bit_depth) - 1.0
@@ -656,7 +658,11 @@ illumination, psf_sigma
         Photobleaching rate per double frame: the filament's and the tracers' brightness (not the
         background) in double frame k is multiplied by ``exp(-bleaching k)``.
     seed : int
-        Seed; each double frame gets an independent child stream.
+        Seed; each double frame's tracers get an independent child stream, each image's shot
+        and read noise their own streams (``default_rng([seed, 2, k, j])`` and ``[seed, 3, k,
+        j]``, frame k, image j): two sequences of one seed that differ only in the filament
+        share the read noise, and the shot noise up to the first pixel (row-major) where the
+        images differ.
 
     Returns
     -------
@@ -750,8 +756,15 @@ illumination, psf_sigma
             stuck = (_render_particles(stuck_xy @ turn + centre_px(tj),
                                        np.full(len(stuck_xy), intensity * fade), shape, sigma)
                      if len(stuck_xy) else 0.0)
+            # shot and read noise from their own streams per image: numpy's Poisson sampler
+            # draws a number of variates that depends on the image, so a shared stream would
+            # make all later noise depend on the images drawn before (with or without the
+            # filament, say). Now two draws of one seed share the read noise, and the shot noise
+            # up to the first pixel (row-major) where their images differ
             frames[k, j] = _finish(_compose(img, fil, stuck, background, polarity,
-                                            filament_intensity, light), rng, noise, bit_depth)
+                                            filament_intensity, light),
+                                   np.random.default_rng([seed, 2, k, j]), noise, bit_depth,
+                                   read_rng=np.random.default_rng([seed, 3, k, j]))
 
     def corotating_displacement(x, y, frame=0):
         x, y = np.broadcast_arrays(np.asarray(x, float), np.asarray(y, float))

@@ -161,6 +161,29 @@ def test_corotating_truth_of_a_rigid_rotation():
     assert v[0] == pytest.approx(10 * np.sin(a), abs=10 * a**3)
 
 
+def test_rotating_sequence_noise_is_drawn_per_image():
+    # each image's noise has its own stream: drawn with and without the filament (the same
+    # tracers), an image's noise agrees exactly up to the first pixel (in numpy's order) where the
+    # noiseless images differ, for frame b as for frame a (with one stream per double frame,
+    # frame b's noise followed frame a's image, filament included)
+    nodes = np.column_stack([np.linspace(-20e-6, 20e-6, 41), np.zeros(41)])
+    kw = dict(frequency=1.0, frame_rate=6.0, n_frames=2, shape=(64, 64), centre=(32.0, 44.0),
+              density=0.05, noise=0.05, seed=4)
+    spin = _uniform(1e-3, 0.0)
+    drawn, bare = (piv.rotating_sequence(spin, nodes, filament_intensity=f, **kw).frames
+                   for f in (1.0, 0.0))
+    clean, clean_bare = (piv.rotating_sequence(spin, nodes, filament_intensity=f,
+                                               **dict(kw, noise=0.0, bit_depth=None)).frames
+                         for f in (1.0, 0.0))
+    for k in range(2):
+        for j in range(2):
+            first = np.flatnonzero(clean[k, j].ravel() != clean_bare[k, j].ravel())[0]
+            assert first > 1000  # the filament lies in the lower half
+            np.testing.assert_array_equal(drawn[k, j].ravel()[:first],
+                                          bare[k, j].ravel()[:first])
+            assert not np.array_equal(drawn[k, j], clean[k, j])  # noise was drawn
+
+
 def test_bad_inputs():
     with pytest.raises(ValueError, match="velocity_fn"):
         piv.synthetic_pair(lambda p: np.zeros((len(p), 2)), (32, 32))
