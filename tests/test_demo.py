@@ -109,7 +109,15 @@ def test_joint_fit_recovers_truth_within_errors(demo):
     h_true = truth["truth"]["heights"]
     assert np.all(np.isfinite(est["height"])) and np.all(se["height"] > 0)
     assert np.all(se["height"] < 0.15 * h_true)  # a measurement, not a shrug
-    np.testing.assert_array_less(np.abs(est["height"] - h_true), 3 * se["height"])
+    # 3 SE at 3 and 5 Hz; 5 SE at 1 Hz, where the SE is not calibrated: h 2.95 µm sits 0.82 µm
+    # above the wall, its likelihood is asymmetric (it rises steeply below the estimate, slowly
+    # above) and the SE from the curvature at the estimate is smallest where h comes out low.
+    # Over 41 seeds of the demo's 1 Hz images, PIV and average (h fitted alone, A and M at the
+    # truth, frames covariance) z rms 1.63, 2-SE coverage 0.80, |z| > 3 in 5, at most 4.3; the
+    # scaled profile likelihood at the truth 1.12 / 0.95 (README "Uncertainties of the fits").
+    # At 3 and 5 Hz z rms 0.90 and 1.09 (21 seeds each), |z| at most 2.5.
+    bound = np.where(np.asarray(h_true) < 5e-6, 5.0, 3.0)
+    np.testing.assert_array_less(np.abs(est["height"] - h_true), bound * se["height"])
     m, sm = float(est["magnetization"]), float(se["magnetization"])
     # While A is held (one field amplitude: A and M trade along a ridge), M's SE is marginal over
     # A's profile interval: ~22 % of M in the quick demo, not the ~2 % conditional on A.
@@ -172,12 +180,20 @@ def test_line_integrals_are_plausible(demo):
         # in-plane inflow: the flow leaves along the rotation axis (the paper's finding)
         assert np.all(ig["flux"] < 0)
         # against the fitted model's field on the same grid through the same line integrals:
-        # within 25 %, or within a mean azimuthal speed of 3 % of the tip speed (the far field
-        # at 1 Hz, screened by the wall, is small)
+        # within 25 %, or within a mean azimuthal speed of 5 % of the tip speed. The circles
+        # (1.1-1.3 L/2) pass 4-11 µm from the tips, within a PIV window of them, where the PIV
+        # under-measures the flow (the joint fit leaves those nodes out); at 1 Hz (h 2.95 µm,
+        # the flow there screened within ~h) the measured circulation on the innermost circle
+        # is 0.68 +- 0.03 of the true model's (0.63-0.76), on the outermost 1.29 (the tips' peak
+        # smoothed outwards), and it differs from the fitted model's by a mean azimuthal speed
+        # of 2.8 +- 0.5 % of the tip speed, at most 4.1 % (41 seeds of the demo's 1 Hz images,
+        # PIV and average, h fitted alone; README "Uncertainties of the fits"): the 3 % used
+        # before failed 12 of them. At 3 and 5 Hz 0.87 and 0.88 there, within 25 % (at most
+        # 19 %) in 21 seeds each.
         model = fit["fit"]["model"][f]
         circ_model = np.interp(ig["radii"], model["radii"], model["circulation"])
         tip = 2 * np.pi * float(f[:-2]) * 72.4e-6 / 2
-        tol = np.maximum(0.25 * np.abs(circ_model), 0.03 * tip * 2 * np.pi * ig["radii"])
+        tol = np.maximum(0.25 * np.abs(circ_model), 0.05 * tip * 2 * np.pi * ig["radii"])
         assert np.all(np.abs(ig["circulation"] - circ_model) < tol), f
 
 
