@@ -69,7 +69,10 @@ too-large one, not a calibration of either (README "Uncertainties of the fits").
 on the same code: h 1.000 / +0.02 / 1.03; over the 100 seeds h 0.930 / +0.29 / 1.14 (error
 +1.3 +- 0.4 %), M determined in 52: 1.000 / +0.21 / 0.65, pooled 0.954 / 1.00 (152), all 300
 statements 0.973. Not the filament drawing of 77b492c: the 100 seeds with the drawing before it
-give h +1.45 % against +1.30 % (difference -0.15 +- 0.37 %).
+give h +1.45 % against +1.30 % (difference -0.15 +- 0.37 %). With each image's noise from its
+own streams (session s12-e14, main db91a98 + 3263248, seeds 0-99, one run): h 0.920 / +0.14 /
+1.14 (error +0.8 +- 0.4 %), M determined in 61: 1.000 / +0.25 / 0.64, pooled 0.944 / 1.10
+(162), all 300 statements 0.970.
 """
 
 import numpy as np
@@ -83,22 +86,23 @@ FREQUENCY = 3.0
 FREE = ("height", "bending_modulus", "magnetization")
 
 
-def _pipeline(app, seed, state, height):
+def _pipeline(app, seed, state, height, frequency=FREQUENCY, with_average=False):
     """Images -> PIV -> co-rotating average of one seed, as ``run_demo`` runs them; the average
-    with the nodes next to the filament left out (as the demo's fit stage) and its frame stack."""
+    with the nodes next to the filament left out (as the demo's fit stage) and its frame stack
+    (with ``with_average``, also ``average_stage``'s whole dict: the line integrals)."""
     imaging, settings, _, _ = app.demo_settings(True)
-    seq = app.synthesize(state, FREQUENCY, imaging, seed, app.FILAMENT_0["length"])
+    seq = app.synthesize(state, frequency, imaging, seed, app.FILAMENT_0["length"])
     res = app.piv_stage(seq.frames, times=seq.times, settings=settings, progress=False)
     window = np.atleast_1d(settings.window)[-1]
     extent = settings.grid * np.floor((min(imaging.shape) / 2 - window / 2) / settings.grid)
     avg = app.average_stage(res["fields"], res["angles"], res["centres"],
                             pixel_size=imaging.pixel_size, dt=seq.dt, view=imaging.view,
-                            frequency=FREQUENCY, settings=settings, extent=extent,
+                            frequency=frequency, settings=settings, extent=extent,
                             length=app.FILAMENT_0["length"], footprint=res["footprint"],
                             centrelines=res["centrelines"])
     cut = app.near_cutoff(settings.window, imaging.pixel_size)
     data, _ = app.exclude_near_filament(avg["average"], avg["distance"], cut)
-    return data, avg["frames"]
+    return (data, avg["frames"], avg) if with_average else (data, avg["frames"])
 
 
 def _setup():

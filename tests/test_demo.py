@@ -241,3 +241,60 @@ def test_joint_fit_averages_the_model_over_the_piv_window(demo, capsys):
     code = main(["fit", str(out / "average_1Hz.h5"), "--window-order", "-1",
                  "--out", str(out / "unused.h5")])
     assert code == 2 and "--window-order" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_one_hertz_bounds_over_seeds():
+    """The measurement behind the 1 Hz bounds above: the demo's 1 Hz images, PIV and average
+    over seeds 0-39 and the demo's own 1 Hz stream, h fitted alone (A and M at the truth, the
+    frames covariance, the demo's cut-off and window model), the measured circulation against
+    the true and the fitted model's. ~10 s a seed on 2 cores (README "Uncertainties of the fits").
+    """
+    import inverse
+    from jaxfil.app._shared import model_filament, steady
+    from test_calibration_images import _pipeline
+
+    imaging, settings, n_seg, _ = app.demo_settings(True)
+    p = dict(app.FILAMENT_0)
+    h_true = dict(zip(app.DEMO_FREQUENCIES, app.DEMO_HEIGHTS))[1.0]
+    fil = model_filament(p, n_seg)
+    state = steady(fil, p["field"], 1.0, h_true, p["viscosity"])
+    options = dict(window=np.atleast_1d(settings.window)[-1] * imaging.pixel_size,
+                   averaging_radius=settings.radius * imaging.pixel_size, window_order=2)
+    tip = 2 * np.pi * 1.0 * p["length"] / 2
+
+    def circulation(h, field, radii):
+        vel = np.asarray(app.flow(steady(fil, p["field"], 1.0, h, p["viscosity"]), np.column_stack(
+            [np.ravel(field.x), np.ravel(field.y), np.full(field.x.size, h)])))
+        model = piv.VectorField(x=field.x, y=field.y, u=vel[:, 0].reshape(field.x.shape),
+                                v=vel[:, 1].reshape(field.x.shape), unit="m")
+        return piv.line_integrals(model, radii)[0]
+
+    z, z_profile, ratio, speed = [], [], [], []
+    seeds = [*range(40), int(np.random.SeedSequence(0).generate_state(3)[0])]
+    for seed in seeds:
+        data, frames, avg = _pipeline(app, seed, state, h_true, frequency=1.0, with_average=True)
+        fits = [inverse.fit([data], fil, p["field"], [1.0], p["viscosity"], free=("height",),
+                            initial={"height": [h_true]}, frames=[frames], **options, **more)
+                for more in ({}, {"bounds": {"height": (h_true * (1 - 1e-7),
+                                                        h_true * (1 + 1e-7))}})]
+        h, se = float(fits[0].params["height"][0]), float(fits[0].stderr["height"][0])
+        z.append((h - h_true) / se)
+        # the signed root of the profile's chi-square at the truth, scaled as the fit scales
+        # its profiles (inverse._fit._profile_scale: independent over frames variance)
+        scale = (fits[0].frame_correlation["stderr_independent"][0] / se) ** 2
+        delta = scale * max(fits[1].chi2 - fits[0].chi2, 0.0) / fits[0].residual_variance
+        z_profile.append(np.sign(h - h_true) * np.sqrt(delta))
+        circ, radii = np.asarray(avg["circulation"]), np.asarray(avg["radii"])
+        ratio.append(circ / circulation(h_true, avg["average"], radii))
+        speed.append(np.abs(circ - circulation(h, avg["average"], radii)) / (2 * np.pi * radii)
+                     / tip)
+    z, z_profile, ratio, speed = map(np.asarray, (z, z_profile, ratio, speed))
+    for name, v in (("Wald", z), ("profile", z_profile)):
+        print(f"1 Hz h ({name}): z mean {v.mean():+.2f}, rms {np.sqrt(np.mean(v**2)):.2f}, "
+              f"2-SE coverage {np.mean(np.abs(v) <= 2):.3f}, |z| > 3 in {np.sum(np.abs(v) > 3)}, "
+              f"max {np.abs(v).max():.2f} over {len(v)}")
+    print("measured / true circulation per circle, mean:", np.round(ratio.mean(0), 3))
+    print("|measured - fitted| / (2 pi r tip speed), max:", np.round(speed.max(0), 4))
+    assert np.all(np.abs(z) < 5)  # test_joint_fit_recovers_truth_within_errors' 1 Hz bound
+    assert np.all(speed < 0.05)  # test_line_integrals_are_plausible's floor
