@@ -72,7 +72,8 @@ statements 0.973. Not the filament drawing of 77b492c: the 100 seeds with the dr
 give h +1.45 % against +1.30 % (difference -0.15 +- 0.37 %). With each image's noise from its
 own streams (session s12-e14, main db91a98 + 3263248, seeds 0-99, one run): h 0.920 / +0.14 /
 1.14 (error +0.8 +- 0.4 %), M determined in 61: 1.000 / +0.25 / 0.64, pooled 0.944 / 1.10
-(162), all 300 statements 0.970.
+(162), all 300 statements 0.970; main db91a98 on the old noise, the same seeds: ae0f019's figures
+again; paired, h new - old -0.55 +- 0.57 %, the two draws' mean +1.04 +- 0.27 %.
 """
 
 import numpy as np
