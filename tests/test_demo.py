@@ -109,7 +109,15 @@ def test_joint_fit_recovers_truth_within_errors(demo):
     h_true = truth["truth"]["heights"]
     assert np.all(np.isfinite(est["height"])) and np.all(se["height"] > 0)
     assert np.all(se["height"] < 0.15 * h_true)  # a measurement, not a shrug
-    np.testing.assert_array_less(np.abs(est["height"] - h_true), 3 * se["height"])
+    # 3 SE at 3 and 5 Hz; 5 SE at 1 Hz, where the SE is not calibrated: h 2.95 µm sits 0.82 µm
+    # above the wall, its likelihood is asymmetric (it rises steeply below the estimate, slowly
+    # above) and the SE from the curvature at the estimate is smallest where h comes out low.
+    # Over 41 seeds of the demo's 1 Hz images, PIV and average (h fitted alone, A and M at the
+    # truth, frames covariance) z rms 1.63, 2-SE coverage 0.80, |z| > 3 in 5, at most 4.3; the
+    # scaled profile likelihood at the truth 1.12 / 0.95 (README "Uncertainties of the fits").
+    # At 3 and 5 Hz z rms 0.90 and 1.09 (21 seeds each), |z| at most 2.5.
+    bound = np.where(np.asarray(h_true) < 5e-6, 5.0, 3.0)
+    np.testing.assert_array_less(np.abs(est["height"] - h_true), bound * se["height"])
     m, sm = float(est["magnetization"]), float(se["magnetization"])
     # While A is held (one field amplitude: A and M trade along a ridge), M's SE is marginal over
     # A's profile interval: ~22 % of M in the quick demo, not the ~2 % conditional on A.
@@ -172,12 +180,20 @@ def test_line_integrals_are_plausible(demo):
         # in-plane inflow: the flow leaves along the rotation axis (the paper's finding)
         assert np.all(ig["flux"] < 0)
         # against the fitted model's field on the same grid through the same line integrals:
-        # within 25 %, or within a mean azimuthal speed of 3 % of the tip speed (the far field
-        # at 1 Hz, screened by the wall, is small)
+        # within 25 %, or within a mean azimuthal speed of 5 % of the tip speed. The circles
+        # (1.1-1.3 L/2) pass 4-11 µm from the tips, within a PIV window of them, where the PIV
+        # under-measures the flow (the joint fit leaves those nodes out); at 1 Hz (h 2.95 µm,
+        # the flow there screened within ~h) the measured circulation on the innermost circle
+        # is 0.68 +- 0.03 of the true model's (0.63-0.76), on the outermost 1.29 (the tips' peak
+        # smoothed outwards), and it differs from the fitted model's by a mean azimuthal speed
+        # of 2.8 +- 0.5 % of the tip speed, at most 4.1 % (41 seeds of the demo's 1 Hz images,
+        # PIV and average, h fitted alone; README "Uncertainties of the fits"): the 3 % used
+        # before failed 12 of them. At 3 and 5 Hz 0.87 and 0.88 there, within 25 % (at most
+        # 19 %) in 21 seeds each.
         model = fit["fit"]["model"][f]
         circ_model = np.interp(ig["radii"], model["radii"], model["circulation"])
         tip = 2 * np.pi * float(f[:-2]) * 72.4e-6 / 2
-        tol = np.maximum(0.25 * np.abs(circ_model), 0.03 * tip * 2 * np.pi * ig["radii"])
+        tol = np.maximum(0.25 * np.abs(circ_model), 0.05 * tip * 2 * np.pi * ig["radii"])
         assert np.all(np.abs(ig["circulation"] - circ_model) < tol), f
 
 
@@ -225,3 +241,60 @@ def test_joint_fit_averages_the_model_over_the_piv_window(demo, capsys):
     code = main(["fit", str(out / "average_1Hz.h5"), "--window-order", "-1",
                  "--out", str(out / "unused.h5")])
     assert code == 2 and "--window-order" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_one_hertz_bounds_over_seeds():
+    """The measurement behind the 1 Hz bounds above: the demo's 1 Hz images, PIV and average
+    over seeds 0-39 and the demo's own 1 Hz stream, h fitted alone (A and M at the truth, the
+    frames covariance, the demo's cut-off and window model), the measured circulation against
+    the true and the fitted model's. ~10 s a seed on 2 cores (README "Uncertainties of the fits").
+    """
+    import inverse
+    from jaxfil.app._shared import model_filament, steady
+    from test_calibration_images import _pipeline
+
+    imaging, settings, n_seg, _ = app.demo_settings(True)
+    p = dict(app.FILAMENT_0)
+    h_true = dict(zip(app.DEMO_FREQUENCIES, app.DEMO_HEIGHTS))[1.0]
+    fil = model_filament(p, n_seg)
+    state = steady(fil, p["field"], 1.0, h_true, p["viscosity"])
+    options = dict(window=np.atleast_1d(settings.window)[-1] * imaging.pixel_size,
+                   averaging_radius=settings.radius * imaging.pixel_size, window_order=2)
+    tip = 2 * np.pi * 1.0 * p["length"] / 2
+
+    def circulation(h, field, radii):
+        vel = np.asarray(app.flow(steady(fil, p["field"], 1.0, h, p["viscosity"]), np.column_stack(
+            [np.ravel(field.x), np.ravel(field.y), np.full(field.x.size, h)])))
+        model = piv.VectorField(x=field.x, y=field.y, u=vel[:, 0].reshape(field.x.shape),
+                                v=vel[:, 1].reshape(field.x.shape), unit="m")
+        return piv.line_integrals(model, radii)[0]
+
+    z, z_profile, ratio, speed = [], [], [], []
+    seeds = [*range(40), int(np.random.SeedSequence(0).generate_state(3)[0])]
+    for seed in seeds:
+        data, frames, avg = _pipeline(app, seed, state, h_true, frequency=1.0, with_average=True)
+        fits = [inverse.fit([data], fil, p["field"], [1.0], p["viscosity"], free=("height",),
+                            initial={"height": [h_true]}, frames=[frames], **options, **more)
+                for more in ({}, {"bounds": {"height": (h_true * (1 - 1e-7),
+                                                        h_true * (1 + 1e-7))}})]
+        h, se = float(fits[0].params["height"][0]), float(fits[0].stderr["height"][0])
+        z.append((h - h_true) / se)
+        # the signed root of the profile's chi-square at the truth, scaled as the fit scales
+        # its profiles (inverse._fit._profile_scale: independent over frames variance)
+        scale = (fits[0].frame_correlation["stderr_independent"][0] / se) ** 2
+        delta = scale * max(fits[1].chi2 - fits[0].chi2, 0.0) / fits[0].residual_variance
+        z_profile.append(np.sign(h - h_true) * np.sqrt(delta))
+        circ, radii = np.asarray(avg["circulation"]), np.asarray(avg["radii"])
+        ratio.append(circ / circulation(h_true, avg["average"], radii))
+        speed.append(np.abs(circ - circulation(h, avg["average"], radii)) / (2 * np.pi * radii)
+                     / tip)
+    z, z_profile, ratio, speed = map(np.asarray, (z, z_profile, ratio, speed))
+    for name, v in (("Wald", z), ("profile", z_profile)):
+        print(f"1 Hz h ({name}): z mean {v.mean():+.2f}, rms {np.sqrt(np.mean(v**2)):.2f}, "
+              f"2-SE coverage {np.mean(np.abs(v) <= 2):.3f}, |z| > 3 in {np.sum(np.abs(v) > 3)}, "
+              f"max {np.abs(v).max():.2f} over {len(v)}")
+    print("measured / true circulation per circle, mean:", np.round(ratio.mean(0), 3))
+    print("|measured - fitted| / (2 pi r tip speed), max:", np.round(speed.max(0), 4))
+    assert np.all(np.abs(z) < 5)  # test_joint_fit_recovers_truth_within_errors' 1 Hz bound
+    assert np.all(speed < 0.05)  # test_line_integrals_are_plausible's floor
