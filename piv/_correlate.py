@@ -378,10 +378,10 @@ def _in_parallel() -> bool:
     session 12). On a saturated machine the threads are a lottery (2 cores at load average 7,
     1024x1024: one run 1.42x faster than one strip, another 1.17x slower for a single pass and
     1.34x for the multi-pass: the strips wait for each other's time slices; 6.3-7.2: the same
-    within the noise), so there they run in turn. The load average counts this process's own threads too: a rule on the raw
-    load average turned the threads off against the process's own earlier passes (a 2-core
-    machine with nothing else running, load average 2.3 from the benchmark itself: the
-    multi-pass 1.87x slower in turn than on threads, benchmarks/piv.py).
+    within the noise), so there they run in turn. The load average counts this process's own
+    threads too: a rule on the raw load average turned the threads off against the process's
+    own earlier passes (a 2-core machine with nothing else running, load average 2.3 from the
+    benchmark itself: the multi-pass 1.87x slower in turn than on threads, benchmarks/piv.py).
     """
     if _n_strips() < 2:
         return False
