@@ -658,37 +658,32 @@ class _Pair:
         signs = (-0.5, 0.5)
         masks = [None, None]
         factors = _pixel_factors(self.a.shape, predictor)
-        host = None  # the predictor at every pixel on the host, (du, dv), where needed
+        if factors is not None:  # built where the deformation runs: no image-sized host copy
+            half = _half_shifts(*factors)
+            shifts = [half[:2], half[2:]]
+        else:
+            du, dv = _pixel_displacement(self.a.shape, predictor)
+            shifts = [(sign * dv, sign * du) for sign in signs]
 
-        def on_host():
-            nonlocal host
-            if host is None:
-                host = _pixel_displacement(self.a.shape, predictor)
-            return host
-
-        def shifted(sign):
-            du, dv = on_host()
+        def sampled_at(shift):
+            """The pixel coordinates (rows, cols) shifted by ``shift`` = (rows, cols), on the host:
+            the masks and the non-spline orders are resampled by scipy (the same shifts as the
+            frames: the predictor at every pixel is evaluated once)."""
             rows, cols = np.indices(self.a.shape, dtype=float)
-            return np.stack([rows + sign * dv, cols + sign * du])
+            return np.stack([rows + np.asarray(shift[0]), cols + np.asarray(shift[1])])
 
         def deform_masks():
             if self.mask is not None:
-                masks[:] = [ndimage.map_coordinates(self.mask.astype(float), shifted(sign),
+                masks[:] = [ndimage.map_coordinates(self.mask.astype(float), sampled_at(shift),
                                                     order=1, mode="nearest") > 0.5
-                            for sign in signs]
+                            for shift in shifts]
 
         if order not in _deform.ORDERS:
-            frames = [ndimage.map_coordinates(coef, shifted(sign), order=order, mode="mirror",
+            frames = [ndimage.map_coordinates(coef, sampled_at(shift), order=order, mode="mirror",
                                               prefilter=False)
-                      for coef, sign in zip(self._coef, signs)]
+                      for coef, shift in zip(self._coef, shifts)]
             deform_masks()
             return frames[0], masks[0], frames[1], masks[1]
-        if factors is not None:
-            shifts = _half_shifts(*factors)
-            shifts = [shifts[:2], shifts[2:]]
-        else:
-            du, dv = on_host()
-            shifts = [(sign * dv, sign * du) for sign in signs]
         calls = [functools.partial(_deform.resample, coef, shift_y, shift_x, order=order)
                  for coef, (shift_y, shift_x) in zip(self._coef, shifts)]
         if _in_parallel():  # both frames at once, one core each; the masks meanwhile
