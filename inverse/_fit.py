@@ -345,36 +345,24 @@ def _model_evaluate(values, problem: JointProblem, model: JointModel):
     h, a_mod, m_mag, field, eta, angle, centre = _unpack(values, model)
     active = _local_free(model)
     local_tangents = len(model.free_index) > len(active)
-    if local_tangents:
-        local = jnp.stack([h, angle, centre[:, 0], centre[:, 1], a_mod, m_mag, field,
-                           jnp.broadcast_to(eta, h.shape)], axis=1)
-        data = (problem.frequencies, problem.points, problem.focal_plane, problem.window,
-                problem.length, problem.radius, problem.shape_points, problem.shape_sigma,
-                problem.shape_mask)
-        per_field = (local,) + data
-    else:
-        per_field = (h, angle, centre, problem.frequencies, problem.points, problem.focal_plane,
-                     problem.window, problem.length, problem.radius, a_mod, m_mag, field,
-                     problem.shape_points, problem.shape_sigma, problem.shape_mask)
+    # per field: its (8,) _LOCAL_INPUTS and its data
+    local = jnp.stack([h, angle, centre[:, 0], centre[:, 1], a_mod, m_mag, field,
+                       jnp.broadcast_to(eta, h.shape)], axis=1)
+    per_field = (local, problem.frequencies, problem.points, problem.focal_plane, problem.window,
+                 problem.length, problem.radius, problem.shape_points, problem.shape_sigma,
+                 problem.shape_mask)
     outs, order = [], []
     for n_seg, idx in _segment_groups(model):
-        if local_tangents:
-            def of_local(xk, dk, n_seg=n_seg):
-                hk, ak, cxk, cyk, amk, mmk, bk, etak = (xk[j] for j in range(8))
-                fk, pk, zk, wk, lk, rk, spk, ssk, smk = dk
-                return _field_velocity(hk, ak, jnp.stack([cxk, cyk]), fk, pk, zk, wk, lk, rk,
-                                       amk, mmk, bk, etak, problem, model, n_seg,
-                                       shape=(spk, ssk, smk))
+        def of_local(xk, dk, n_seg=n_seg):
+            hk, ak, cxk, cyk, amk, mmk, bk, etak = (xk[j] for j in range(8))
+            fk, pk, zk, wk, lk, rk, spk, ssk, smk = dk
+            return _field_velocity(hk, ak, jnp.stack([cxk, cyk]), fk, pk, zk, wk, lk, rk, amk,
+                                   mmk, bk, etak, problem, model, n_seg, shape=(spk, ssk, smk))
 
-            local_model = _with_local_tangents(of_local, active)
+        local_model = _with_local_tangents(of_local, active) if local_tangents else of_local
 
-            def one(xk, *dk, local_model=local_model):
-                return local_model(xk, dk)
-        else:
-            def one(hk, ak, ck, fk, pk, zk, wk, lk, rk, amk, mmk, bk, spk, ssk, smk,
-                    n_seg=n_seg):
-                return _field_velocity(hk, ak, ck, fk, pk, zk, wk, lk, rk, amk, mmk, bk, eta,
-                                       problem, model, n_seg, shape=(spk, ssk, smk))
+        def one(xk, *dk, local_model=local_model):
+            return local_model(xk, dk)
 
         sel = np.asarray(idx)
         group = tuple(x[sel] for x in per_field)
