@@ -54,7 +54,14 @@ from ._params import (
 )
 from ._result import FitResult, ParameterTable, ProfileLikelihood
 from ._shape_data import shape_arrays, shape_residuals
-from ._stats import chi2_quantile_1, coordinate_labels, crossings, statistics, t_two_sided_p
+from ._stats import (
+    chi2_quantile_1,
+    coordinate_labels,
+    crossings,
+    profile_interval,
+    statistics,
+    t_two_sided_p,
+)
 from ._window import check_window, point_windows, window_points
 
 PARAMETERS = ("height", "bending_modulus", "magnetization", "field", "viscosity",
@@ -929,8 +936,22 @@ def fit(avgs, fil, field=3.44e-3, frequencies=(1.0,), viscosity=1e-3, *, free=DE
     - `absolute_sigma`: take the standard errors at face value instead of scaling the covariance by
       the residual variance (``NonlinearModelFit``'s default).
     - `confidence`: level of the intervals.
-    - `profile`: a parameter component (e.g. ``"magnetization"``, ``"height[0]"``) whose profile
-      likelihood to compute, or a dict of :func:`profile_likelihood` arguments with ``name``.
+    - `profile`: a tuple of parameter names (e.g. ``("height",)``): each determined component
+      of them gets its profile-likelihood interval at `confidence` in ``result.profile_ci[name]``
+      (a pair for a scalar parameter, one pair per component for a per-field one; None on an
+      open side), walked by held fits that re-fit the other free components (held ones stay
+      held) on the fit's compiled program, from the Wald ends by a secant search on the signed
+      root (about two fits a side where the profile is near quadratic), its chi-square scaled
+      by the component's own independent / correlation-aware variance ratio (exactly the Wald
+      interval for a linear-Gaussian model). ``result.ci`` then holds the profile interval,
+      ``result.stderr`` and ``result.table.ci_lower`` / ``ci_upper`` stay Wald's, the table's
+      ``profile_lower`` / ``profile_upper`` show the profile's next to them; the walked points
+      are in ``result.profiles``. Use it where the model is not linear over the interval (the
+      1 Hz height 0.8 µm above the wall: Wald's 95 % interval covered 0.80 over 41 seeds, the
+      profile's 0.95; README "Uncertainties of the fits"). An unknown or fixed name is an
+      error. Or: one component (e.g. ``"magnetization"``, ``"height[0]"``) whose profile on a
+      grid to compute (``result.profile``), or a dict of :func:`profile_likelihood` arguments
+      with ``name``.
     - `vectorize`: vmap the model over the fields (True) or evaluate them one after another
       (False, the default, ``lax.map``: the model traced once; for 1, 3, 5 Hz at N = 80 it
       compiled in 0.81x the time and ran 2.1x faster per LM step, ``benchmarks/lm_choice.py``).
@@ -967,6 +988,8 @@ def fit(avgs, fil, field=3.44e-3, frequencies=(1.0,), viscosity=1e-3, *, free=DE
                    max_steps=max_steps, vectorize=vectorize, height_lines=height_lines,
                    share=share, phase_lags=phase_lags, shapes=shapes)
     frames = _check_covariance(covariance, frames, prep, loss)
+    profiled = () if profile is None or isinstance(profile, (str, dict)) else _check_profiled(
+        profile, prep.spec)
     common = dict(frames=frames, priors=prep.priors)
     args = (prep.model, prep.options, prep.spec, list(prep.datas), list(prep.fields),
             np.asarray(prep.frequencies), absolute_sigma, confidence, identifiability_threshold,
@@ -1008,7 +1031,9 @@ def fit(avgs, fil, field=3.44e-3, frequencies=(1.0,), viscosity=1e-3, *, free=DE
     result.context["step_out_fits"] = 0 if bound is None else bound[-1]  # M's profile walk
     result.context["at_step_out_gaussian"] = gaussian
     result.context["profile_scale"] = scale
-    if profile is not None:
+    if profiled:
+        result = _profile_determined(result, profiled, confidence, absolute_sigma, scale)
+    elif profile is not None:
         kwargs = {"name": profile} if isinstance(profile, str) else dict(profile)
         pr = profile_likelihood(result, **kwargs)
         result = _replace(result, profile=pr)
@@ -1325,6 +1350,145 @@ def _hold_weak(out, prep: Prepared, weak, span, step, confidence, absolute_sigma
                   for i, e in enumerate(ends)), confidence, fitted)
     ridge = (np.asarray(ridge_delta), np.asarray(ridge_values), ridge_profiles)
     return problem, best, profile_ci, profiles, ridge, n_fits
+
+
+def _check_profiled(profile, spec) -> tuple:
+    """The parameter names of ``fit(..., profile=(names...))``, validated (known, free)."""
+    names = tuple(profile)
+    for name in names:
+        if name not in PARAMETERS:
+            raise ValueError(f"profile: unknown parameter {name!r}; choose from {PARAMETERS}")
+        if name not in spec.free:
+            raise ValueError(f"profile: {name!r} is fixed (not in free={spec.free}); only a "
+                             "free parameter has a profile likelihood")
+    return names
+
+
+def _profile_determined(result, names, confidence, absolute_sigma, scale):
+    """Profile-likelihood intervals of every determined component of the parameters ``names``.
+
+    Each component is held at points found by :func:`inverse._stats.profile_interval` (a
+    secant search on the signed root from the Wald ends) while the other free components are
+    re-fitted (the held ones stay held), through ``problem.hold``: the fit's own compiled
+    program. The profile is scaled like the held components' (``delta = c (chi2 - chi2_min) /
+    s^2``, :func:`_profile_scale`), with the component's own ratio ``c = var_independent /
+    var_frames`` (a held component has no variance of its own, hence their median there):
+    for a linear-Gaussian model the interval is then exactly the Wald one of the
+    correlation-aware covariance, whereas the median ratio would make it narrower or wider by
+    the component's ratio to the median (0.82 x the Wald half-width for h in a 3 Hz test fit).
+    A held component keeps the interval of its own profile walk.
+
+    **Returns:** the result with ``profile_ci[name]`` (a ``(lower, upper)`` pair for a scalar
+    parameter, a tuple of pairs, one per component, for a per-field one; None on an open side),
+    ``ci`` and the table's ``profile_lower`` / ``profile_upper`` set from them, the walked
+    profiles in ``profiles`` and ``context["profiled_fits"]``.
+    """
+    ctx = result.context
+    problem, model, options = ctx["problem"], ctx["model"], ctx["options"]
+    free_index = np.asarray(model.free_index, dtype=int)
+    held = np.asarray(problem.hold)
+    tr = problem.transform
+    theta_full, theta_hat = np.asarray(ctx["theta_full"]), np.asarray(ctx["theta"])
+    base = eqx.tree_at(lambda p: p.theta_fixed, problem, jnp.asarray(theta_full))
+    q = chi2_quantile_1(confidence)
+    s2 = 1.0 if absolute_sigma else float(result.residual_variance)
+    se_independent = None if result.frame_correlation is None else np.asarray(
+        result.frame_correlation["stderr_independent"], dtype=float)
+    cov_theta = np.asarray(ctx["covariance_theta"])
+    lower_si = np.asarray(tr.lower)[free_index]
+    upper_si = np.asarray(tr.upper)[free_index]
+    table = result.table
+    p_lo = np.full(len(result.names), np.nan) if table.profile_lower is None else np.array(
+        table.profile_lower, dtype=float)
+    p_hi = np.full(len(result.names), np.nan) if table.profile_upper is None else np.array(
+        table.profile_upper, dtype=float)
+    for j, comp in enumerate(result.names):  # the held components' own profiles
+        if comp in result.profile_ci:
+            lo, hi = result.profile_ci[comp]
+            p_lo[j] = -np.inf if lo is None else lo
+            p_hi[j] = np.inf if hi is None else hi
+    profile_ci, profiles = dict(result.profile_ci), dict(result.profiles)
+    ci = {n: tuple(np.array(e, dtype=float) if np.ndim(e) else float(e) for e in v)
+          for n, v in result.ci.items()}
+    n_fits, scales = 0, {}
+    for name in names:
+        pairs = []
+        for k, j in enumerate(i for i, c in enumerate(result.names)
+                              if c.split("[")[0] == name):
+            comp, full_j = result.names[j], int(free_index[j])
+            if held[full_j]:
+                pairs.append(result.profile_ci.get(comp, (None, None)))
+                continue
+            t_hat = float(theta_full[full_j])
+            path = {1.0: [(t_hat, theta_hat)], -1.0: [(t_hat, theta_hat)]}
+            records = {}
+
+            def objective(t, full_j=full_j, t_hat=t_hat, path=path, records=records):
+                nonlocal n_fits
+                trail = path[1.0 if t > t_hat else -1.0]
+                (t1, x1) = trail[-1]
+                starts = [x1, theta_hat]
+                if len(trail) >= 2:  # the others' linear extrapolation along the profile
+                    t0, x0 = trail[-2]
+                    starts.insert(0, x1 + (x1 - x0) * (t - t1) / (t1 - t0))
+                out, prob, n = _held_fit(base, model, options, full_j, t, starts)
+                n_fits += n
+                if int(out.code) == 3:
+                    return np.nan
+                if bool(out.success):
+                    trail.append((t, np.asarray(out.theta)))
+                records[float(t)] = (out, prob)
+                return _objective(out.residuals, options)
+
+            sd = float(np.sqrt(max(cov_theta[j, j], 0.0)))
+            if not (np.isfinite(sd) and sd > 0):
+                pairs.append((None, None))
+                continue
+            c = scale
+            if se_independent is not None:  # the component's own independent / frames ratio
+                own = (se_independent[j] / float(table.stderr[j])) ** 2
+                c = own if np.isfinite(own) and own > 0 else scale
+            scales[comp] = c
+            lo_t, hi_t, points = profile_interval(objective, t_hat, float(ctx["objective"]),
+                                                  np.sqrt(q) * sd, q * s2 / c)
+
+            def to_value(t, full_j=full_j):
+                return float(_component_value(tr, theta_full, full_j, t))
+
+            ends = [to_value(t) if np.isfinite(t) else None for t in (lo_t, hi_t)]
+            if tr.kind[full_j] == KIND_UPPER:  # a decreasing map: the ends swap
+                ends = ends[::-1]
+            pairs.append(tuple(ends))
+            p_lo[j] = -np.inf if ends[0] is None else ends[0]
+            p_hi[j] = np.inf if ends[1] is None else ends[1]
+            ts = np.asarray(sorted(points))
+            chi2 = np.asarray([points[t] for t in ts])
+            conv = np.asarray([t == t_hat or (t in records and bool(records[t][0].success))
+                               for t in ts])
+            delta = c * (chi2 - np.nanmin(chi2)) / s2
+            fitted = np.asarray([
+                np.asarray(_full_values(records[t][0].theta, records[t][1], model)[1])[
+                    free_index] if t in records else
+                np.asarray(_full_values(theta_hat, base, model)[1])[free_index] if t == t_hat
+                else np.full(len(free_index), np.nan) for t in ts])
+            profiles[comp] = ProfileLikelihood(
+                comp, np.asarray([to_value(t) for t in ts]), chi2, delta, conv, q,
+                (-np.inf if ends[0] is None else ends[0], np.inf if ends[1] is None else ends[1]),
+                confidence, fitted)
+            # the result's interval: the profile's (an open side ends at the fit's bound)
+            lo_c, hi_c = ci[name]
+            lo_v = lower_si[j] if ends[0] is None else ends[0]
+            hi_v = upper_si[j] if ends[1] is None else ends[1]
+            if np.ndim(lo_c):
+                lo_c.reshape(-1)[k], hi_c.reshape(-1)[k] = lo_v, hi_v
+            else:
+                ci[name] = (lo_v, hi_v)
+        per_field = dict(zip(ctx["spec"].names, ctx["spec"].shapes))[name] != ()
+        profile_ci[name] = tuple(pairs) if per_field else pairs[0]
+    table = dataclasses.replace(table, profile_lower=p_lo, profile_upper=p_hi)
+    context = dict(ctx, profiled_fits=n_fits, profiled=tuple(names), profiled_scale=scales)
+    return _replace(result, ci=ci, table=table, profile_ci=profile_ci, profiles=profiles,
+                    context=context)
 
 
 # Relative decrease of M below which a fit counts as ending at step-out: where the steady state

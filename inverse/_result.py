@@ -41,8 +41,11 @@ class ParameterTable:
     """A ``NonlinearModelFit``-style parameter table (one row per free parameter component).
 
     **Fields:** `names`, `estimate`, `stderr`, `t_value`, `p_value` (two-sided, t distribution with
-    `dof` degrees of freedom, testing estimate = 0), `ci_lower`, `ci_upper` (at `confidence`),
-    `units`.
+    `dof` degrees of freedom, testing estimate = 0), `ci_lower`, `ci_upper` (at `confidence`:
+    the Wald interval from `stderr`, for a held component its profile interval), `units`;
+    `profile_lower`, `profile_upper`: the profile-likelihood interval of each component that has
+    one (held, or profiled with ``fit(..., profile=(names...))``), NaN where none, -inf / +inf
+    on an open side; None when no component has one.
     """
 
     names: tuple[str, ...]
@@ -55,6 +58,8 @@ class ParameterTable:
     units: tuple[str, ...]
     dof: int
     confidence: float
+    profile_lower: np.ndarray | None = None
+    profile_upper: np.ndarray | None = None
 
     def row(self, name: str) -> dict[str, Any]:
         """One row as a dict (``estimate``, ``stderr``, ``t``, ``p``, ``ci``)."""
@@ -67,12 +72,20 @@ class ParameterTable:
         pct = f"{100 * self.confidence:g}%"
         head = (f"{'parameter':<22}{'estimate':>13}{'std. error':>13}{'t':>10}{'p':>11}"
                 f"{pct + ' CI':>29}  unit")
+        profiled = self.profile_lower is not None
+        if profiled:
+            head = head[:-len("  unit")] + f"{'profile ' + pct + ' CI':>29}  unit"
         lines = [head]
         for k, n in enumerate(self.names):
+            profile = ""
+            if profiled:
+                lo, hi = float(self.profile_lower[k]), float(self.profile_upper[k])
+                profile = (f"{'-':>29}" if np.isnan(lo) else
+                           f"  [{lo:>11.5g}, {hi:>11.5g}]".replace("inf", "   "))
             lines.append(f"{n:<22}{self.estimate[k]:>13.5g}{self.stderr[k]:>13.4g}"
                          f"{self.t_value[k]:>10.3g}{self.p_value[k]:>11.3g}"
                          f"  [{self.ci_lower[k]:>11.5g}, {self.ci_upper[k]:>11.5g}]"
-                         f"  {self.units[k]}")
+                         f"{profile}  {self.units[k]}")
         lines.append(f"({self.dof} degrees of freedom)")
         return "\n".join(lines)
 
@@ -117,8 +130,13 @@ class FitResult:
     **Fields:**
     - `params`: ``{name: value}`` in SI units, free and fixed; ``params["height"]`` is an array (one
       per frequency) for :func:`inverse.fit`, a float for :func:`inverse.fit_height`.
-    - `stderr`: standard errors, same layout (0 for fixed parameters, inf where undetermined).
-    - `ci`: ``{name: (lower, upper)}`` confidence intervals at `confidence`.
+    - `stderr`: the Wald standard errors, same layout (from the covariance; 0 for fixed
+      parameters, inf where undetermined), also where a profile interval replaces the Wald one
+      in `ci`.
+    - `ci`: ``{name: (lower, upper)}`` confidence intervals at `confidence`: Wald's (from
+      `stderr`) unless the component has a profile-likelihood interval (held, or profiled with
+      ``fit(..., profile=(names...))``), which it then is (an open side ends at the fit's
+      bound). ``table`` shows both.
     - `table`: the :class:`ParameterTable` of the free components.
     - `names`: the free components, in the order of `covariance` and `correlation`.
     - `covariance`, `correlation`: (p, p) over the free components (SI units).
@@ -140,9 +158,13 @@ class FitResult:
       for per-field ones): False where the component dominates a Fisher direction without
       information; it is then held (stderr inf) and bounded by `profile_ci`.
     - `profile_ci`: ``{component: (lower, upper)}`` profile-likelihood intervals at
-      `confidence` (SI; None on an open side: ``(None, 3e-21)`` reads "below 3e-21").
-    - `profiles`: ``{component: ProfileLikelihood}`` of the held (undetermined) components, for
-      plots (``values`` against ``delta``, ``threshold``).
+      `confidence` of the held components (SI; None on an open side: ``(None, 3e-21)`` reads
+      "below 3e-21"), and ``{name: ...}`` of each parameter profiled with ``fit(...,
+      profile=(name, ...))``: one pair for a scalar parameter, a tuple of pairs (one per
+      component, like `determined`) for a per-field one (``profile_ci["height"][k]``).
+      :meth:`component_profile_ci` looks either up by component.
+    - `profiles`: ``{component: ProfileLikelihood}`` of the held (undetermined) and the profiled
+      components, for plots (``values`` against ``delta``, ``threshold``).
     - `priors`: ``{name: (value, relative_sd)}`` of the parameters constrained by priors.
     - `frame_correlation`: with ``covariance_method="frames"``, the measured pooled correlation
       of the per-frame deviations per field (``lags`` in grid spacings, ``rho``, ``spacing`` m,
@@ -202,14 +224,27 @@ class FitResult:
             tail.append("constrained by priors: " + ", ".join(
                 f"{n} ({_short(v)} +- {_short(100 * np.asarray(sd))} %)"
                 for n, (v, sd) in self.priors.items()))
-        for name, (lo, hi) in self.profile_ci.items():
-            tail.append(f"{name}: {_bound_text(lo, hi, self.confidence)}")
+        for name in self.names:
+            interval = self.component_profile_ci(name)
+            if interval is not None:
+                tail.append(f"{name}: {_bound_text(*interval, self.confidence)}")
         not_determined = [n for n, d in self.determined.items() if not np.all(d)]
         if not_determined:
             tail.append("not determined by the data (held): " + ", ".join(not_determined))
         if self.kind == "joint":
             tail.append(str(self.identifiability))
         return "\n".join([head, str(self.table)] + tail)
+
+    def component_profile_ci(self, component: str):
+        """The profile-likelihood interval ``(lower, upper)`` of one free component (e.g.
+        ``"height[1]"``, ``"bending_modulus"``), None on an open side; None when it has none."""
+        if component in self.profile_ci:
+            return tuple(self.profile_ci[component])
+        base = component.split("[")[0]
+        if base == component or base not in self.profile_ci:
+            return None
+        k = [n for n in self.names if n.split("[")[0] == base].index(component)
+        return tuple(self.profile_ci[base][k])
 
     def summary_rows(self) -> list[dict]:
         """One row per free component for summaries: ``name``, ``estimate``, ``stderr``,
@@ -224,7 +259,7 @@ class FitResult:
                 det = bool(np.asarray(det)[idx])
             rows.append(dict(name=name, estimate=float(self.table.estimate[k]),
                              stderr=float(self.table.stderr[k]), determined=bool(det),
-                             profile_ci=self.profile_ci.get(name), prior=base in self.priors,
+                             profile_ci=self.component_profile_ci(name), prior=base in self.priors,
                              unit=self.table.units[k],
                              covariance_method=self.covariance_method))
         return rows
@@ -273,13 +308,20 @@ class FitResult:
             },
         }
         if self.profile_ci:
+            def ends(pair):
+                return [np.nan if e is None else float(e) for e in pair]
+            # a component's [lower, upper]; a profiled per-field parameter's flattened
+            # [lower_0, upper_0, lower_1, ...] (NaN: an open side)
             fit["profile_ci"] = {"attrs": {
-                n: [np.nan if lo is None else float(lo), np.nan if hi is None else float(hi)]
-                for n, (lo, hi) in self.profile_ci.items()}}
+                n: [e for p in v for e in ends(p)] if isinstance(v[0], tuple) else ends(v)
+                for n, v in self.profile_ci.items()}}
         table = self.table
         fit["table"] = {"estimate": table.estimate, "stderr": table.stderr,
                         "t_value": table.t_value, "p_value": table.p_value,
                         "ci_lower": table.ci_lower, "ci_upper": table.ci_upper,
+                        **({} if table.profile_lower is None else {
+                            "profile_lower": table.profile_lower,
+                            "profile_upper": table.profile_upper}),
                         "attrs": {"names": list(table.names), "units": list(table.units)}}
         fit["residuals"] = {}
         for k, (res, mod) in enumerate(zip(self.residuals, self.model)):

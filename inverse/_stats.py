@@ -243,3 +243,85 @@ def crossings(x, delta, q, x_hat):
             hi = between(i, i + 1)
             break
     return (float(lo), float(hi))
+
+
+def profile_interval(objective, t_hat, objective_hat, half_width, threshold, *, tol=0.01,
+                     max_evaluations=8, span=10.0):
+    """Where a profile's objective first rises by ``threshold`` above its minimum on each side of
+    the estimate: the ends of a profile-likelihood interval, by a safeguarded secant search on
+    the signed root.
+
+    The signed root ``r(t) = sqrt((objective(t) - min) / threshold)`` is linear in ``t`` for a
+    quadratic profile (a linear-Gaussian model), so the search starts at the Wald end
+    ``t_hat -+ half_width`` (for a quadratic profile with that curvature already the answer),
+    extrapolates ``r`` linearly from the two outermost points while it stays below 1 (at most
+    4x the distance a step) and, once 1 is bracketed, interpolates ``r`` linearly between the
+    bracketing points (regula falsi). A side ends when ``|r - 1| <= tol`` (the end is that
+    point), when the evaluations are spent (the interpolate in the bracket), or open (inf)
+    when ``r`` stays below 1 out to ``span`` half-widths. Where `objective` is not finite (the
+    model cannot be evaluated there) the step is halved back towards the last finite point, up
+    to three times, before the side counts as open.
+
+    **Arguments:**
+    - `objective`: ``t -> `` the minimised objective with the parameter held at ``t`` (fit
+      coordinate); NaN where it cannot be evaluated. Called once per point, outward from the
+      estimate on each side (the upper side first), so it may warm-start from its last call.
+    - `t_hat`, `objective_hat`: the estimate and the objective there (the unconstrained
+      minimum; a held point below it becomes the minimum).
+    - `half_width`: the Wald half-width in ``t`` at the same confidence (> 0).
+    - `threshold`: the rise of the objective at the interval's ends (> 0), e.g.
+      ``chi2_quantile_1(0.95) s^2 / c``.
+    - `tol`: tolerance on the signed root at an end (0.01: 1 % of a quadratic half-width).
+    - `max_evaluations`: per side.
+
+    **Returns:** ``(lower, upper, points)``: the ends in ``t`` (-inf / +inf on an open side) and
+    ``{t: objective}`` of every evaluation.
+    """
+    if not (np.isfinite(half_width) and half_width > 0):
+        raise ValueError(f"half_width must be positive and finite, got {half_width}")
+    if not (np.isfinite(threshold) and threshold > 0):
+        raise ValueError(f"threshold must be positive and finite, got {threshold}")
+    points = {float(t_hat): float(objective_hat)}
+
+    def side_roots(sign):
+        """(distance from t_hat, signed root) of this side's finite points, by distance."""
+        low = min(v for v in points.values() if np.isfinite(v))
+        return sorted((sign * (t - t_hat), np.sqrt(max(v - low, 0.0) / threshold))
+                      for t, v in points.items() if sign * (t - t_hat) >= 0 and np.isfinite(v))
+
+    def cross(a, b):  # where the signed root is 1, linear between a and b
+        (d0, r0), (d1, r1) = a, b
+        return d0 + (1.0 - r0) * (d1 - d0) / (r1 - r0)
+
+    ends = []
+    for sign in (1.0, -1.0):
+        d, failures, end = half_width, 0, sign * np.inf
+        for _ in range(int(max_evaluations)):
+            t = float(t_hat + sign * d)
+            points[t] = float(objective(t))
+            side = side_roots(sign)
+            inside = [p for p in side if p[1] < 1.0] or [(0.0, 0.0)]
+            outside = [p for p in side if p[1] >= 1.0]
+            if not np.isfinite(points[t]):
+                failures += 1
+                if failures > 3:
+                    break
+                d = 0.5 * (inside[-1][0] + d)
+                continue
+            r = dict(side)[sign * (t - t_hat)]
+            if abs(r - 1.0) <= tol:
+                end = t
+                break
+            if outside:  # bracketed: interpolate between the last inside and first outside point
+                d = cross(inside[-1], outside[0])
+                end = float(t_hat + sign * d)
+            elif d >= span * half_width:
+                break  # the profile stays below the threshold: open on this side
+            else:  # extrapolate the signed root from the two outermost points
+                a, b = side[-2], side[-1]
+                slope = (b[1] - a[1]) / (b[0] - a[0])
+                ahead = (1.0 - b[1]) / slope if slope > 0 else 3.0 * b[0]
+                d = min(b[0] + float(np.clip(ahead, 0.25 * half_width, 3.0 * b[0])),
+                        span * half_width)
+        ends.append(end)
+    return float(ends[1]), float(ends[0]), points

@@ -201,6 +201,46 @@ def test_prior_on_the_bending_modulus():
     assert "constrained by priors" in str(res)
 
 
+def test_profile_intervals_of_determined_parameters_are_walds_when_linear(calibration,
+                                                                          tmp_path):
+    """At the calibration's noise h, A, M are determined (SEs 0.2-7 %) and the flow is linear
+    in h over its interval: h's profile-likelihood interval (held fits re-fitting A and M,
+    scaled by h's own independent / frames variance ratio) equals the frames covariance's Wald
+    interval to 1.5 % of its half-width (the t against the normal quantile: 0.5 %), at one
+    held fit a side. M's is not quite Wald's: re-fitted along the curved A-M ridge its profile
+    is skewed (delta 3.45 and 4.47 at the Wald ends, not 3.84): its ends lie 5-8 % of the
+    half-width below Wald's. ``res.ci`` holds the profile intervals, ``res.stderr`` stays the
+    Wald SE, the table shows both and they survive the HDF5 round trip."""
+    from jaxfil.io import read_hdf5, write_hdf5
+
+    avg, frames = _frames(3.0, 100, 0.002)
+    res = _fit(avg, 3.0, frames=[frames], profile=("height", "magnetization"))
+    assert res.converged, res.message
+    (h_lo, h_hi), = res.profile_ci["height"]  # one pair per component
+    m_lo, m_hi = res.profile_ci["magnetization"]
+    table = res.table
+    for j, (lo, hi), tol in ((0, (h_lo, h_hi), 0.015), (2, (m_lo, m_hi), 0.15)):
+        half = 0.5 * (table.ci_upper[j] - table.ci_lower[j])
+        np.testing.assert_allclose([lo, hi], [table.ci_lower[j], table.ci_upper[j]],
+                                   rtol=0, atol=tol * half)
+        assert (table.profile_lower[j], table.profile_upper[j]) == (lo, hi)
+        pr = res.profiles[res.names[j]]  # the walk bracketed both ends
+        assert pr.delta.max() >= 0.99 * pr.threshold and np.all(pr.converged)
+    assert np.isnan(table.profile_lower[1])  # A not profiled
+    assert res.ci["height"][0][0] == h_lo and res.ci["magnetization"] == (m_lo, m_hi)
+    plain = calibration[2][0]  # the same data (seed 100) without profiles
+    assert res.stderr["magnetization"] == plain.stderr["magnetization"]
+    np.testing.assert_array_equal(res.table.ci_upper, plain.table.ci_upper)
+    assert res.context["profiled_fits"] <= 10
+    assert res.component_profile_ci("height[0]") == (h_lo, h_hi)
+    assert "profile 95% CI" in str(res.table) and "height[0]: in [" in str(res)
+    write_hdf5(tmp_path / "fit.h5", res.to_groups())
+    stored = read_hdf5(tmp_path / "fit.h5")[0]["fit"]
+    np.testing.assert_allclose(np.asarray(stored["profile_ci"]["attrs"]["height"], float),
+                               [h_lo, h_hi])
+    np.testing.assert_allclose(stored["table"]["profile_upper"], table.profile_upper)
+
+
 def test_bad_input_names_the_argument():
     avg, frames = _frames(3.0, 0, 0.02)
     with pytest.raises(ValueError, match="priors: unknown parameter 'stiffness'"):
@@ -221,6 +261,10 @@ def test_bad_input_names_the_argument():
         _fit(avg, 3.0, frames=[frames.replace(u=frames.u[:, :5], v=frames.v[:, :5],
                                               x=frames.x[:, :5], y=frames.y[:, :5],
                                               count=frames.count[:, :5])])
+    with pytest.raises(ValueError, match="profile: unknown parameter 'stiffness'"):
+        _fit(avg, 3.0, profile=("stiffness",))
+    with pytest.raises(ValueError, match="profile: 'viscosity' is fixed"):
+        _fit(avg, 3.0, profile=("height", "viscosity"))
     with pytest.raises(ValueError, match="undetermined must be"):
         _fit(avg, 3.0, undetermined="drop")
 

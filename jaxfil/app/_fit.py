@@ -140,7 +140,7 @@ def fit_stage(averages: Sequence, frequencies: Sequence[float], *, params, n_seg
               free=None, initial=None, joint=True, depth_of_correlation=None, distances=None,
               near_cutoff=None, window=None, averaging_radius=None, window_order=2,
               frames=None, priors=None, shapes=None, fields=None, phase_lags=None,
-              progress=True):
+              profile=None, progress=True):
     """Height fit per frequency and the joint (h, A, M) fit, with the fitted model's shapes.
 
     **Arguments:**
@@ -172,6 +172,9 @@ def fit_stage(averages: Sequence, frequencies: Sequence[float], *, params, n_seg
     - `fields`: per field, its amplitude mu0 H (T); None: ``params["field"]`` for all.
     - `phase_lags`: per field, its measured phase lag (:func:`piv.phase_lag`, or None): the
       joint fit's ``phase_lags``.
+    - `profile`: parameters of the joint fit whose determined components get
+      profile-likelihood intervals (``inverse.fit``'s ``profile``, e.g. ``("height",)``), or
+      None.
     - `progress`: show progress bars.
 
     **Returns:** dict with ``frequencies``, ``height`` (one :class:`inverse.FitResult` per
@@ -240,6 +243,8 @@ def fit_stage(averages: Sequence, frequencies: Sequence[float], *, params, n_seg
             kwargs["shapes"] = list(shapes)
         if phase_lags is not None and any(p is not None for p in phase_lags):
             kwargs["phase_lags"] = list(phase_lags)
+        if profile:
+            kwargs["profile"] = tuple(profile)
         bar = progress_bar(desc="joint fit (h, A, M)", total=1, enabled=progress)
         field = amplitudes if fields is not None else params["field"]
         out["joint"] = fit(data, fil, field=field, frequencies=freqs,

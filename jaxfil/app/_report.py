@@ -75,6 +75,19 @@ def _profile_interval(joint, component):
     return (lo if np.isfinite(lo) else None, hi if np.isfinite(hi) else None)
 
 
+def _profiled_interval(joint, name, k):
+    """``(lower, upper)`` (None on an open side) of component ``k`` of a parameter profiled in
+    the stored joint fit (``inverse.fit(..., profile=(name,))``), or None."""
+    ends = (joint or {}).get("profile_ci", {}).get("attrs", {}).get(name)
+    if ends is None:
+        return None
+    ends = np.asarray(ends, dtype=float).reshape(-1, 2)
+    if k >= len(ends):
+        return None
+    lo, hi = ends[k]
+    return (lo if np.isfinite(lo) else None, hi if np.isfinite(hi) else None)
+
+
 def _bound(interval, scale=1.0):
     """A profile-likelihood interval in words for the summary table."""
     if interval is None:
@@ -254,7 +267,10 @@ def _report(folder, out_dir, extra_lines, flow_uncertainty):
         profiles = dict((joint or {}).get("profiles") or {})
         for key in ("attrs", "units"):  # the group's own metadata, not profiles
             profiles.pop(key, None)
+        held = _not_determined(joint)
         for component, pr in sorted(profiles.items()):
+            if component not in held:  # a determined, profiled component: in the table only
+                continue
             base = component.split("[")[0]
             unit = str(((joint.get("params") or {}).get("units") or {}).get(base, ""))
             save(plot.plot_profile_likelihood(
@@ -449,6 +465,11 @@ def summary_text(fit, truth, params, averages, figures, extra_lines=()):
                   + (f" Joint-fit standard errors: {method} covariance ({method_text})."
                      if joint is not None else "")
                   + " Height-fit (rod) standard errors: every vector independent."
+                  + (" Joint-fit heights also show their 95 % profile-likelihood interval "
+                     "(the others re-fitted at each held height, the chi-square scaled like the "
+                     "covariance): unlike estimate ± 1.96 SE it follows the likelihood where the "
+                     "flow is not linear in h (at 1 Hz, near the wall)."
+                     if _profiled_interval(joint, "height", 0) is not None else "")
                   + (" A parameter the data do not determine shows its profile-likelihood "
                      "interval instead (\"< x\": a one-sided 95 % bound), and the standard "
                      "errors of the others are marginal over that interval, not conditional on "
@@ -470,6 +491,13 @@ def summary_text(fit, truth, params, averages, figures, extra_lines=()):
                 rod = f"unbounded (h > {lower * 1e6:.3g})"
                 unbounded.append(f"{f:g} Hz")
             joint_text, joint_z = _fmt(jv, jsk, 1e-6), _zscore(jv, jsk, t)
+            interval = _profiled_interval(joint, "height", k)
+            if interval is not None and f"height[{k}]" not in held:
+                joint_text += f"; 95 % {_bound(interval, 1e-6)}"
+                if t is not None:
+                    inside = ((interval[0] is None or interval[0] <= t)
+                              and (interval[1] is None or t <= interval[1]))
+                    joint_z += " (in profile CI)" if inside else " (outside profile CI)"
             if f"height[{k}]" in held:
                 joint_text = _bound(_profile_interval(joint, f"height[{k}]"), 1e-6)
                 joint_z = "—"
