@@ -109,15 +109,22 @@ def test_joint_fit_recovers_truth_within_errors(demo):
     h_true = truth["truth"]["heights"]
     assert np.all(np.isfinite(est["height"])) and np.all(se["height"] > 0)
     assert np.all(se["height"] < 0.15 * h_true)  # a measurement, not a shrug
-    # 3 SE at 3 and 5 Hz; 5 SE at 1 Hz, where the SE is not calibrated: h 2.95 µm sits 0.82 µm
-    # above the wall, its likelihood is asymmetric (it rises steeply below the estimate, slowly
-    # above) and the SE from the curvature at the estimate is smallest where h comes out low.
-    # Over 41 seeds of the demo's 1 Hz images, PIV and average (h fitted alone, A and M at the
-    # truth, frames covariance) z rms 1.63, 2-SE coverage 0.80, |z| > 3 in 5, at most 4.3; the
-    # scaled profile likelihood at the truth 1.12 / 0.95 (README "Uncertainties of the fits").
-    # At 3 and 5 Hz z rms 0.90 and 1.09 (21 seeds each), |z| at most 2.5.
-    bound = np.where(np.asarray(h_true) < 5e-6, 5.0, 3.0)
-    np.testing.assert_array_less(np.abs(est["height"] - h_true), bound * se["height"])
+    # 3 SE at 3 and 5 Hz (z rms 0.90 and 1.09 over 21 seeds each, |z| at most 2.5). At 1 Hz
+    # the Wald SE is not calibrated: h 2.95 µm sits 0.82 µm above the wall, its likelihood is
+    # asymmetric (steep below the estimate, slow above) and the SE from the curvature at the
+    # estimate is smallest where h comes out low (41 seeds of the demo's 1 Hz images, PIV and
+    # average, h alone, frames covariance: z rms 1.63, 2-SE coverage 0.80, |z| up to 4.3). The
+    # demo profiles the heights; at 1 Hz the bound is on the profile interval: the truth within
+    # its 95 % half-width on its side stretched to a signed root of 4 (x 4 / 1.96; over those
+    # seeds the signed root at the truth had rms 1.12, 95 % coverage 0.95, at most 3.3; README
+    # "Uncertainties of the fits").
+    h_est, se_h = np.asarray(est["height"]), np.asarray(se["height"])
+    fast = np.asarray(h_true) > 5e-6
+    np.testing.assert_array_less(np.abs(h_est - h_true)[fast], 3 * se_h[fast])
+    ends = np.asarray(joint["profile_ci"]["attrs"]["height"], float).reshape(-1, 2)
+    for k in np.flatnonzero(~fast):
+        side = ends[k, 1] - h_est[k] if h_true[k] > h_est[k] else h_est[k] - ends[k, 0]
+        assert abs(h_true[k] - h_est[k]) < 4 / 1.96 * side, (k, h_est[k], ends[k])
     m, sm = float(est["magnetization"]), float(se["magnetization"])
     # While A is held (one field amplitude: A and M trade along a ridge), M's SE is marginal over
     # A's profile interval: ~22 % of M in the quick demo, not the ~2 % conditional on A.

@@ -310,7 +310,10 @@ def run_demo(out_dir="jaxfil-demo", *, quick=False, seed=0, progress=True,
     try:
         start = {"bending_modulus": 2.0 * params["bending_modulus"],
                  "magnetization": 0.6 * params["magnetization"]}
-        result = joint_fit(cases, freqs, start)
+        # the heights' profile-likelihood intervals: at 1 Hz (h 0.82 um above the wall) the flow
+        # is not linear in h over its interval and the Wald SE is not calibrated (README
+        # "Uncertainties of the fits"); ~15 held fits on the compiled program, ~5 s
+        result = joint_fit(cases, freqs, start, profile=("height",))
         fit_path = write_fit(os.path.join(out_dir, "fit.h5"), result, params)
         done("fit", f"height fit and joint fit -> {fit_path}")
         if design and result.get("joint") is not None:
