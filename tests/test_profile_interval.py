@@ -96,11 +96,13 @@ def test_bad_arguments():
 ONE_HERTZ_SEEDS = 120  # 2 sd of a 0.95 coverage over 120 draws: 0.040, the band
 
 
-def one_hertz_seed(seed):
-    """The demo's 1 Hz images, PIV and average of one seed (``seed`` None: the demo's own 1 Hz
-    stream), h fitted alone (A, M at the truth, frames covariance, the demo's cut-off and window
-    model) with its profile interval: ``{seed, truth, h, se, wald, profile, n_fits, converged,
-    walked}`` (SI; walked: the profile's points and their delta)."""
+def demo_seed(seed, frequency=1.0):
+    """The demo's images, PIV and average at `frequency` (Hz) of one seed (``seed`` None: the
+    demo's own stream at 1 Hz), h fitted alone (A, M at the truth, frames covariance, the demo's
+    cut-off and window model; started 10 % above the truth: started at it, LM can stop at its
+    iteration limit with the estimate already there, seed 7) with its profile interval:
+    ``{seed, truth, h, se, wald, profile, n_fits, converged, walked}`` (SI; walked: the
+    profile's points and their delta)."""
     import inverse
     from jaxfil import app
     from jaxfil.app._shared import model_filament, steady
@@ -108,14 +110,14 @@ def one_hertz_seed(seed):
 
     imaging, settings, n_seg, _ = app.demo_settings(True)
     p = dict(app.FILAMENT_0)
-    h_true = dict(zip(app.DEMO_FREQUENCIES, app.DEMO_HEIGHTS))[1.0]
+    h_true = dict(zip(app.DEMO_FREQUENCIES, app.DEMO_HEIGHTS))[frequency]
     fil = model_filament(p, n_seg)
-    state = steady(fil, p["field"], 1.0, h_true, p["viscosity"])
+    state = steady(fil, p["field"], frequency, h_true, p["viscosity"])
     if seed is None:
         seed = int(np.random.SeedSequence(0).generate_state(3)[0])
-    data, frames = _pipeline(app, seed, state, h_true, frequency=1.0)
-    res = inverse.fit([data], fil, p["field"], [1.0], p["viscosity"], free=("height",),
-                      initial={"height": [h_true]}, frames=[frames], profile=("height",),
+    data, frames = _pipeline(app, seed, state, h_true, frequency=frequency)
+    res = inverse.fit([data], fil, p["field"], [frequency], p["viscosity"], free=("height",),
+                      initial={"height": [1.1 * h_true]}, frames=[frames], profile=("height",),
                       window=np.atleast_1d(settings.window)[-1] * imaging.pixel_size,
                       averaging_radius=settings.radius * imaging.pixel_size, window_order=2)
     lo, hi = res.profile_ci["height"][0]
@@ -144,7 +146,7 @@ def test_one_hertz_profile_interval_is_calibrated():
     path = os.environ.get("JAXFIL_PROFILE_RECORDS")
     records = []
     for seed in range(ONE_HERTZ_SEEDS):
-        records.append(one_hertz_seed(seed))
+        records.append(demo_seed(seed))
         if path:
             with open(path, "a") as fh:
                 fh.write(json.dumps(records[-1]) + "\n")
