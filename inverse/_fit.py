@@ -1033,7 +1033,7 @@ def fit(avgs, fil, field=3.44e-3, frequencies=(1.0,), viscosity=1e-3, *, free=DE
     result.context["profile_scale"] = scale
     if profiled:
         result = _profile_determined(result, profiled, confidence, absolute_sigma, scale)
-    elif profile is not None:
+    elif isinstance(profile, (str, dict)):
         kwargs = {"name": profile} if isinstance(profile, str) else dict(profile)
         pr = profile_likelihood(result, **kwargs)
         result = _replace(result, profile=pr)
