@@ -170,10 +170,49 @@ def _sinogram(w, theta):
     return sino - sino.mean(axis=1, keepdims=True)
 
 
+def _relative_angles(weights, theta_step, reference, upsample):
+    """Rotation of each frame's filament weights from the reference frame's, degrees [0, 180).
+
+    A rotation of the image is a circular shift of the sinogram along the angle axis (over 360
+    degrees with the projection axis flipped past 180): the peak of the circular
+    cross-correlation along that axis, by FFT, Fourier-upsampled by ``upsample`` and refined by
+    a parabola through the peak.
+    """
+    theta = np.arange(0.0, 180.0, theta_step)
+    sinos = [_sinogram(w, theta) for w in weights]
+    size = min(s.shape[0] for s in sinos)
+    nt = len(theta)
+
+    def ext(s):  # crop to a common odd size and extend to 360 degrees (rho flipped past 180)
+        cut = (s.shape[0] - size) // 2
+        s = s[cut : cut + size]
+        return np.concatenate([s, s[::-1]], axis=1)
+
+    n = len(weights)
+    spectra = np.fft.fft(np.stack([ext(s) for s in sinos]), axis=2)  # (n, rho, 2 nt)
+    g = (np.conj(spectra[reference])[None] * spectra).sum(axis=1)  # (n, 2 nt): correlation
+    m = 2 * nt
+    big = m * upsample
+    gp = np.zeros((n, big), dtype=complex)
+    half = m // 2
+    gp[:, :half] = g[:, :half]
+    gp[:, big - half :] = g[:, half:]
+    corr = np.fft.ifft(gp, axis=1).real  # C(alpha) sampled every theta_step / upsample
+    k = np.argmax(corr, axis=1)
+    idx = np.arange(n)
+    cm, c0, cp = corr[idx, k - 1], corr[idx, k], corr[idx, (k + 1) % big]
+    denom = cm - 2 * c0 + cp
+    delta = np.where(denom < 0, 0.5 * (cm - cp) / np.where(denom < 0, denom, 1.0), 0.0)
+    rel = _mod180((k + delta) * theta_step / upsample)
+    # skimage's radon measures theta the other way round from our image angle.
+    return _mod180(-rel)
+
+
 def rotation_angles(images, *, reference=0, theta_step=0.5, upsample=16, absolute=True,
                     mid_fraction=0.9, polarity="auto", n_beads=None, bead_diameter=None,
                     length=None, length_tol=0.1, max_gap=None, angle_tol=5.0,
-                    check_centreline=True, full_output=False, threshold=None, min_size=20):
+                    mask_angle_tol=2.5, check_centreline=True, full_output=False, threshold=None,
+                    min_size=20):
     """Filament angle in every frame by cross-correlating Radon sinograms.
 
     Each frame's whole filament (:func:`piv.segment_filament`: every bead, tracers removed; its
@@ -182,6 +221,10 @@ def rotation_angles(images, *, reference=0, theta_step=0.5, upsample=16, absolut
     axis (over 360 degrees with the projection axis flipped past 180), so the rotation relative to
     the reference frame is the peak of the circular cross-correlation along the angle axis,
     computed by FFT, Fourier-upsampled by ``upsample`` and refined by a parabola through the peak.
+    Where the filament is not a chain of fitted beads and at least 3 frames are usable, the
+    relative angles are taken again from the frames with what the template (the per-pixel median
+    of the usable frames turned back) does not have taken off: free tracers on and beside the
+    filament, fresh in every frame, and a tracer cluster grouped into one frame's mask.
     With ``absolute=True`` the relative angles are offset by the reference frame's absolute
     direction (mid-part along +x is 0): on bead chains the robust mean over the frames of each
     frame's mid-part direction through its fitted bead centres less its relative angle (one
@@ -208,6 +251,12 @@ def rotation_angles(images, *, reference=0, theta_step=0.5, upsample=16, absolut
         Flag a frame whose sinogram angle and centre-line angle (:func:`piv.centreline`'s
         mid-part direction) disagree by more than this, degrees (relative angles: after removing
         their mean offset).
+    mask_angle_tol : float
+        Flag a frame whose own direction (:func:`filament_angle`'s fit on its mask's signal) and
+        sinogram angle disagree by more than this, degrees (relative angles: after removing their
+        mean offset): a tracer cluster grouped into the frame's mask turns its own direction by
+        3-7 deg, not its centre line (0.3-1 deg). Clean frames: within 2.1 deg (README
+        "Filament images", session 13).
     check_centreline : bool
         Trace each frame's centre line for that check (and the length check of the priors).
     full_output : bool
@@ -243,10 +292,9 @@ def rotation_angles(images, *, reference=0, theta_step=0.5, upsample=16, absolut
     if upsample < 1:
         raise ValueError(f"upsample must be >= 1, got {upsample}")
     _check_priors(polarity, n_beads, bead_diameter, length, length_tol, max_gap)
-    if not (np.isfinite(angle_tol) and angle_tol > 0):
-        raise ValueError(f"angle_tol must be a positive angle in degrees, got {angle_tol!r}")
-    theta = np.arange(0.0, 180.0, theta_step)
-    nt = len(theta)
+    for name, tol in (("angle_tol", angle_tol), ("mask_angle_tol", mask_angle_tol)):
+        if not (np.isfinite(tol) and tol > 0):
+            raise ValueError(f"{name} must be a positive angle in degrees, got {tol!r}")
     segs = [_segmentation(im, threshold, min_size, polarity, bead_diameter, max_gap,
                           f"images[{k}]") for k, im in enumerate(imgs)]
     weights = [_weights_of(seg) for seg in segs]
@@ -257,43 +305,34 @@ def rotation_angles(images, *, reference=0, theta_step=0.5, upsample=16, absolut
 
         lines = [_centreline_of(seg, n_beads, bead_diameter, length, length_tol) for seg in segs]
         reasons = [cl.reason for cl in lines]
-    sinos = [_sinogram(w, theta) for w in weights]
-    size = min(s.shape[0] for s in sinos)
+    own = np.array([_angle_from_weights(w, mid_fraction) for w in weights])
+    angles = _sinogram_angles(weights, reasons, [seg.beads for seg in segs], int(reference),
+                              theta_step, upsample, absolute, mid_fraction)
+    return _angle_result(angles, reasons, lines, own, absolute, angle_tol, mask_angle_tol,
+                         full_output)
 
-    def ext(s):  # crop to a common odd size and extend to 360 degrees (rho flipped past 180)
-        cut = (s.shape[0] - size) // 2
-        s = s[cut : cut + size]
-        return np.concatenate([s, s[::-1]], axis=1)
 
-    spectra = np.fft.fft(np.stack([ext(s) for s in sinos]), axis=2)  # (n, rho, 2 nt)
-    ref = spectra[int(reference)]
-    g = (np.conj(ref)[None] * spectra).sum(axis=1)  # (n, 2 nt): correlation spectrum
-    m = 2 * nt
-    big = m * upsample
-    gp = np.zeros((n, big), dtype=complex)
-    half = m // 2
-    gp[:, :half] = g[:, :half]
-    gp[:, big - half :] = g[:, half:]
-    corr = np.fft.ifft(gp, axis=1).real  # C(alpha) sampled every theta_step / upsample
-    k = np.argmax(corr, axis=1)
-    idx = np.arange(n)
-    cm, c0, cp = corr[idx, k - 1], corr[idx, k], corr[idx, (k + 1) % big]
-    denom = cm - 2 * c0 + cp
-    delta = np.where(denom < 0, 0.5 * (cm - cp) / np.where(denom < 0, denom, 1.0), 0.0)
-    rel = _mod180((k + delta) * theta_step / upsample)
-    # skimage's radon measures theta the other way round from our image angle.
-    rel = _mod180(-rel)
-    if absolute:
-        usable = [k for k in range(n) if not reasons[k]] or list(range(n))
-        beads = [segs[k].beads for k in usable]
-        if all(b is not None and len(b.centres) >= _MIN_BEADS for b in beads):
-            angles = _mod180(rel + _bead_offset(beads, rel[usable], mid_fraction))
-        else:
-            angles = _mod180(rel + _absolute_offset([weights[k] for k in usable], rel[usable],
-                                                    mid_fraction))
-    else:
-        angles = rel
-    return _angle_result(angles, reasons, lines, absolute, angle_tol, full_output)
+def _sinogram_angles(weights, reasons, beads, reference, theta_step, upsample, absolute,
+                     mid_fraction):
+    """rotation_angles from the frames' filament weights (n,) and the segmentations' reasons and
+    fitted beads: relative angles, again after the template pass, and the absolute offset."""
+    n = len(weights)
+    rel = _relative_angles(weights, theta_step, reference, upsample)
+    usable = [k for k in range(n) if not reasons[k]] or list(range(n))
+    chains = [beads[k] for k in usable]
+    on_beads = all(b is not None and len(b.centres) >= _MIN_BEADS for b in chains)
+    # Bead chains' weights are the fitted beads' pixels (free tracers beside them are not in the
+    # model), and the pass cost them accuracy under uneven illumination (the chain's brightness
+    # along it changes with its orientation; README "Filament images", session 13).
+    if not on_beads and len(usable) >= _MIN_TEMPLATE_FRAMES:
+        rel = _relative_angles(_without_excess(weights, rel, usable), theta_step, reference,
+                               upsample)
+    if not absolute:
+        return rel
+    if on_beads:
+        return _mod180(rel + _bead_offset(chains, rel[usable], mid_fraction))
+    return _mod180(rel + _absolute_offset([weights[k] for k in usable], rel[usable],
+                                          mid_fraction))
 
 
 _MIN_BEADS = 5  # fewer fitted beads than this: the mid-part's odd polynomial is not determined
@@ -345,17 +384,62 @@ def _absolute_offset(weights, rel, mid_fraction):
     error max 0.49 -> 0.13 deg; README "Filament images"). With one or two frames the median
     is their mean.
     """
+    turned, _ = _turned_back(weights, rel)
+    return _angle_from_weights(np.median(turned, axis=0), mid_fraction)
+
+
+def _turned_back(weights, rel):
+    """Each frame's weights turned by ``-rel`` about its centroid onto one square grid centred on
+    it: the stack (n, size, size) and, per frame, the affine map (matrix, frame point of the
+    grid's centre, grid centre) in (row, col) order: frame point = centre + matrix @ (q - o)."""
     size = 2 * int(np.ceil(max(np.hypot(*(np.nonzero(w)[::-1] - _centroid(w)[:, None])).max()
                                for w in weights))) + 7
     o = np.array([(size - 1) / 2.0] * 2)
-    turned = []
+    turned, maps = [], []
     for w, a in zip(weights, rel):
         t = np.deg2rad(a)
         mat = np.array([[np.cos(t), np.sin(t)], [-np.sin(t), np.cos(t)]])  # (row, col) order
         c_rc = _centroid(w)[::-1]
         turned.append(ndimage.affine_transform(w, mat, offset=c_rc - mat @ o, output_shape=(
             size, size), order=1, mode="constant", cval=0.0))
-    return _angle_from_weights(np.median(turned, axis=0), mid_fraction)
+        maps.append((mat, c_rc, o))
+    return np.stack(turned), maps
+
+
+_MIN_TEMPLATE_FRAMES = 3  # fewer usable frames: the median is their mean, no template
+_EXCESS_SIGMAS = 3.0  # a pixel this many robust sigmas above the template is not the filament's
+_EXCESS_FLOOR = 0.2  # ... and at least this fraction of the frame's level above it
+
+
+def _without_excess(weights, rel, usable):
+    """Each usable frame's weights with what the template does not have replaced by the template.
+
+    The template is the per-pixel median of the usable frames turned back to the reference, each
+    divided by its level (the median of its weights: bleaching dims whole frames); turned onto
+    each frame and scaled by its level, the pixels above it by more than ``_EXCESS_SIGMAS``
+    robust sigmas of the difference (1.4826 MAD on either's support) and ``_EXCESS_FLOOR`` of
+    the level (a noise-free difference has a tiny MAD: the rims' interpolation would count),
+    grown by 1 px, take the template's value. Free tracers on and beside the filament and a
+    tracer cluster grouped into one frame's mask are in that frame only, and turned its sinogram
+    angle with them. Only excess is removed (a frame's missing piece is not filled in), and
+    flagged frames neither enter the template nor are changed.
+    """
+    level = {k: np.median(weights[k][weights[k] > 0]) for k in usable}
+    turned, maps = _turned_back([weights[k] / level[k] for k in usable], rel[usable])
+    template = np.median(turned, axis=0)
+    out = list(weights)
+    for k, (mat, c_rc, o) in zip(usable, maps):
+        w = weights[k]
+        # the template onto frame k: q = o + mat.T @ (p - c) inverts p = c + mat @ (q - o)
+        back = level[k] * ndimage.affine_transform(template, mat.T, offset=o - mat.T @ c_rc,
+                                                   output_shape=w.shape, order=1,
+                                                   mode="constant", cval=0.0)
+        diff = w - back
+        support = (w > 0) | (back > 0)
+        spread = 1.4826 * np.median(np.abs(diff[support] - np.median(diff[support])))
+        excess = diff > max(_EXCESS_SIGMAS * spread, _EXCESS_FLOOR * level[k])
+        out[k] = np.where(ndimage.binary_dilation(excess, iterations=1) & support, back, w)
+    return out
 
 
 @dataclasses.dataclass(frozen=True)
@@ -374,6 +458,8 @@ class AngleResult:
         Mid-part direction of each frame's centre line, degrees (NaN where not traced).
     centrelines : tuple
         :class:`piv.Centreline` of each frame (None where not traced).
+    mask_angles : ndarray (n,)
+        Each frame's own direction from its mask's signal (:func:`filament_angle`), degrees.
     """
 
     angles: np.ndarray
@@ -381,25 +467,40 @@ class AngleResult:
     reasons: tuple
     centreline_angles: np.ndarray
     centrelines: tuple
+    mask_angles: np.ndarray
 
 
-def _angle_result(angles, reasons, lines, absolute, angle_tol, full_output):
+def _disagreement(angles, other, good, absolute):
+    """other - angles wrapped to [-90, 90) (0 where other is NaN); for relative angles less
+    the common offset of the ``good`` frames (that offset is no disagreement)."""
+    known = np.isfinite(other)
+    diff = np.where(known, _angdiff180(np.where(known, other, 0.0), angles), 0.0)
+    if not absolute and known.any():
+        use = known & good
+        diff = _angdiff180(diff, _circmean180(diff[use if use.any() else known]))
+    return np.where(known, diff, 0.0)
+
+
+def _angle_result(angles, reasons, lines, mask_angles, absolute, angle_tol, mask_angle_tol,
+                  full_output):
     reasons = list(reasons)
     cl_angles = np.array([np.nan if cl is None or not len(cl.points) else cl.angle
                           for cl in lines])
-    traced = np.isfinite(cl_angles)
-    if traced.any():
-        diff = np.where(traced, _angdiff180(angles, np.where(traced, cl_angles, 0.0)), 0.0)
-        if not absolute:  # relative angles: the centre lines' common offset is not a disagreement
-            good = traced & np.array([not r for r in reasons])
-            diff = _angdiff180(diff, _circmean180(diff[good if good.any() else traced]))
-        for k in np.flatnonzero(traced & (np.abs(diff) > angle_tol)):
+    good = np.array([not r for r in reasons])
+    checks = ((cl_angles, angle_tol, "centre-line angle", "angle_tol", ""),
+              (mask_angles, mask_angle_tol, "the mask's own direction", "mask_angle_tol",
+               " (a tracer cluster grouped into the mask?)"))
+    for other, tol, what, name, why in checks:
+        diff = _disagreement(angles, other, good, absolute)
+        for k in np.flatnonzero(np.abs(diff) > tol):
             reasons[k] = reasons[k] or (
-                f"sinogram angle {angles[k]:.2f} deg and centre-line angle {cl_angles[k]:.2f} "
-                f"deg disagree by more than angle_tol={angle_tol:g} deg")
+                f"sinogram angle {angles[k]:.2f} deg and {what} {other[k]:.2f} deg "
+                f"disagree{'' if absolute else ' (less their common offset)'} by more than "
+                f"{name}={tol:g} deg{why}")
     flags = np.array([bool(r) for r in reasons])
     if full_output:
-        return AngleResult(angles, flags, tuple(reasons), cl_angles, tuple(lines))
+        return AngleResult(angles, flags, tuple(reasons), cl_angles, tuple(lines),
+                           np.asarray(mask_angles))
     if flags.any():
         listed = "; ".join(f"frame {k}: {reasons[k]}" for k in np.flatnonzero(flags))
         warnings.warn(f"rotation_angles flagged {int(flags.sum())} frame(s) ({listed}); "

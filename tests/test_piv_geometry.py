@@ -25,9 +25,14 @@ def sequence(request):
 
 
 @pytest.fixture(scope="module")
-def angles(sequence):
-    """rotation_angles of the sequence's frames a (computed once per view)."""
-    return piv.rotation_angles(sequence.frames[:, 0])
+def found(sequence):
+    """rotation_angles of the sequence's frames a, full output (computed once per view)."""
+    return piv.rotation_angles(sequence.frames[:, 0], full_output=True)
+
+
+@pytest.fixture(scope="module")
+def angles(found):
+    return found.angles
 
 
 def _angle_error(a, b):
@@ -112,33 +117,57 @@ def test_one_frames_outlier_does_not_turn_the_others(sequence, angles):
     frames[k] = _with_blob(frames[k], sequence.centres[k] + 15.0 * along + 6.0 * across)
     own = _angle_error(piv.filament_angle(frames[k]), sequence.angles[k])
     assert abs(own) > 3.0  # the outlier is there (clean frame: -0.6 deg)
-    hit = piv.rotation_angles(frames, check_centreline=False)
+    hit = piv.rotation_angles(frames, check_centreline=False, full_output=True)
     others = np.arange(len(frames)) != k
-    moved = np.abs(_angle_error(hit, angles))[others].max()
-    err = np.abs(_angle_error(hit, sequence.angles))[others].max()
+    moved = np.abs(_angle_error(hit.angles, angles))[others].max()
+    err = np.abs(_angle_error(hit.angles, sequence.angles))[others].max()
+    own_err = _angle_error(hit.angles[k], sequence.angles[k])
     print(f"\nblob on frame {k}: its own direction {own:+.2f} deg; the others moved by "
-          f"{moved:.3f} deg, max error {err:.3f} deg")
+          f"{moved:.3f} deg, max error {err:.3f} deg; its sinogram angle {own_err:+.3f} deg")
     assert moved < 0.1
     assert err < 0.2
+    # its own sinogram angle: the blob's pixels taken from the template of the other frames
+    # (session 13: +0.235 deg without that pass, +0.162 with it); and the frame flagged
+    assert abs(own_err) < 0.2
+    assert np.flatnonzero(hit.flags).tolist() == [k] and "mask_angle_tol" in hit.reasons[k]
+
+
+def test_cluster_frame_flagged(sequence, found):
+    """Frame 3 of the "below" fixture has a tracer cluster grouped into its mask (its own
+    direction +3.4 deg off, its centre line 0.4 deg): flagged; no other frame of either view
+    (own direction within 2.05 deg of the sinogram angle; README "Filament images", session 13)."""
+    mask_off = np.abs(_angle_error(found.mask_angles, found.angles))
+    print(f"\n[{sequence.view}] own direction less sinogram angle: {np.round(mask_off, 2)}")
+    expected = [3] if sequence.view == "below" else []
+    assert np.flatnonzero(found.flags).tolist() == expected
+    assert all("mask_angle_tol" in found.reasons[k] for k in expected)
+    assert np.abs(_angle_error(found.angles, sequence.angles))[expected].max(initial=0) < 0.2
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("view", ["below", "above"])
 def test_tube_angles_over_seeds(view):
-    """The fixture's tube over seeds 0-15: every frame within 0.2 deg. Measured (session 12):
-    max 0.17 / 0.19 deg, offset rms 0.05 / 0.06 deg ("below" / "above"; the mean composite
-    before: 0.29 / 0.32 deg, 2 and 1 of 16 sequences beyond 0.2 deg, offset rms 0.08 / 0.10)."""
-    worst, offsets = [], []
+    """The fixture's tube over seeds 0-15: every frame within 0.2 deg; the frames whose mask's own
+    direction is more than 3 deg off the truth (a tracer cluster grouped in) flagged, none within
+    2.5 deg. Measured (session 13, with the template pass): max 0.168 / 0.130 deg, offset rms
+    0.060 / 0.050 deg ("below" / "above"; session 12, without it: 0.196 / 0.175); flagged: seed 0
+    frame 4 and seed 4 frame 3 ("below"; own direction +4.4 / +3.3 deg), the other 382 frames'
+    own direction within 2.03 deg of the sinogram angle."""
+    worst, offsets, flagged = [], [], []
     for seed in range(16):
         seq = piv.rotating_sequence(_swirl, NODES, 1.0, 6.1, 12, shape=(160, 160),
                                     centre=(76.3, 82.7), drift=(0.25, -0.15),
                                     initial_angle=17.0, view=view, density=0.02, seed=seed)
-        err = _angle_error(piv.rotation_angles(seq.frames[:, 0], check_centreline=False),
-                           seq.angles)
+        res = piv.rotation_angles(seq.frames[:, 0], check_centreline=False, full_output=True)
+        err = _angle_error(res.angles, seq.angles)
         worst.append(np.abs(err).max())
         offsets.append(err.mean())
+        own = np.abs(_angle_error(res.mask_angles, seq.angles))
+        assert res.flags[own > 3.0].all()
+        assert not res.flags[own < 2.5].any()
+        flagged += [(seed, int(k)) for k in np.flatnonzero(res.flags)]
     print(f"\n[{view}] max per seed {np.round(worst, 3).tolist()}, offset rms "
-          f"{np.sqrt(np.mean(np.square(offsets))):.3f} deg")
+          f"{np.sqrt(np.mean(np.square(offsets))):.3f} deg; flagged (seed, frame) {flagged}")
     assert max(worst) < 0.2
     assert np.sqrt(np.mean(np.square(offsets))) < 0.08
 
@@ -156,9 +185,11 @@ def test_robust_mean_leaves_one_outlier_out():
 
 
 def test_relative_angles(sequence):
-    rel = piv.rotation_angles(sequence.frames[:, 0], reference=2, absolute=False)
+    # six frames are enough for the template pass (its second sinograms are the cost)
+    rel = piv.rotation_angles(sequence.frames[:6, 0], reference=2, absolute=False,
+                              check_centreline=False)
     assert rel[2] == pytest.approx(0.0, abs=1e-9)
-    err = _angle_error(rel, sequence.angles - sequence.angles[2])
+    err = _angle_error(rel, sequence.angles[:6] - sequence.angles[2])
     assert np.abs(err).max() < 0.15
 
 
@@ -238,3 +269,43 @@ def test_geometry_bad_inputs():
         piv.rotation_centre(stack, [0.0, 0.0], drift="quadratic")
     with pytest.raises(ValueError, match="reference"):
         piv.rotation_angles(stack, reference=5)
+
+
+def _bar_weights(angle_deg, shape=(96, 96), half_length=34.0, sigma=1.5):
+    """Filament-like weights: a Gaussian ridge along ``angle_deg`` through the centre, cut to
+    zero below 5 % (as the sinograms' weights are zero off the mask)."""
+    rows, cols = np.indices(shape, dtype=float)
+    t = np.deg2rad(angle_deg)
+    x, y = cols - 47.3, rows - 48.1
+    along, across = x * np.cos(t) + y * np.sin(t), -x * np.sin(t) + y * np.cos(t)
+    w = np.exp(-(across**2) / (2 * sigma**2)) / (1 + np.exp((np.abs(along) - half_length) / 0.7))
+    return np.where(w > 0.05, w, 0.0)
+
+
+def test_template_pass_removes_one_frames_excess_only():
+    """Excess over the median template is taken off the frame that has it (a blob beside one
+    bar), the other frames keep their pixels, and a flagged frame is neither in the template nor
+    changed (a wrong template must not pull it)."""
+    from piv._angles import _relative_angles, _without_excess
+
+    truth = np.array([0.0, 25.0, 50.0, 75.0])
+    clean = [_bar_weights(a) for a in truth]
+    rows, cols = np.indices(clean[0].shape)
+    t = np.deg2rad(truth[1])
+    bx, by = 47.3 + 15 * np.cos(t) - 5 * np.sin(t), 48.1 + 15 * np.sin(t) + 5 * np.cos(t)
+    blob = 0.8 * np.exp(-((cols - bx) ** 2 + (rows - by) ** 2) / (2 * 2.0**2))
+    weights = list(clean)
+    weights[1] = np.where(blob > 0.05, np.maximum(clean[1], blob), clean[1])
+    rel = _relative_angles(weights, 0.5, 0, 16)
+    out = _without_excess(weights, rel, [0, 1, 2, 3])
+    removed = (weights[1] - out[1]).sum() / (weights[1] - clean[1]).sum()
+    kept = max(np.abs(out[k] - clean[k]).sum() / clean[k].sum() for k in (0, 2, 3))
+    again = _relative_angles(out, 0.5, 0, 16)
+    before, after = _angle_error(rel[1], truth[1]), _angle_error(again[1], truth[1])
+    print(f"\nblob removed {removed:.3f}, other frames changed {kept:.4f}; frame 1's relative "
+          f"angle error {before:+.3f} -> {after:+.3f}")
+    assert removed > 0.9
+    assert kept < 0.01
+    assert abs(after) < 0.05 < abs(before)  # measured +0.214 -> +0.027 deg
+    flagged = _without_excess(weights, rel, [0, 2, 3])
+    assert flagged[1] is weights[1]
