@@ -2,6 +2,7 @@
 
     python benchmarks/forward.py [--n-segments 80] [--repeat 20] [--baseline-periods 0.02]
                                  [--compare OTHER_TREE] [--rounds 2] [--compare-only]
+                                 [--profile]
 
 The paper's filament 0 (L = 72.4 um, a = 2.13 um, A = 2.7e-21 J m, M = 3.3e-8 A m,
 mu0 H = 3.44 mT, eta = 1e-3 Pa s, h = 11.6 um) at f = 3 Hz:
@@ -167,6 +168,93 @@ def compare_trees(other, n, repeat, rounds):
               f"{jac:.2f}x; Newton steps {v[0]['newton_steps']}")
 
 
+def flow_profile(fil, repeat):
+    """Where ``velocity_field`` on the 37 x 37 grid spends its time: point-segment pairs and
+    kernel evaluations per rule, XLA's flop count per far-field evaluation, and the CPU and wall
+    time of its parts (compiled separately, timed in alternation), forward and reverse mode."""
+    from jaxfil import _flow
+    from jaxfil._quadrature import TILE, _tile_sum, gauss_sources, point_force_sum
+
+    st = jaxfil.steady_state(fil, FIELD, FREQUENCY, HEIGHT, VISCOSITY)
+    points = grid_points()
+    nodes, force = st.nodes, st.force_density
+    n_seg, n_pts = nodes.shape[0] - 1, points.shape[0]
+    ell = float(jnp.max(jnp.linalg.norm(jnp.diff(nodes, axis=0), axis=-1)))
+    closest = _flow.uses_closed_form_near(RADIUS, L, n_seg)
+    dist, nearest, _ = jax.jit(_flow._nearest_on_centre_line)(points, nodes)
+    n_tiles = -(-n_pts // TILE)
+    padded = np.concatenate([np.asarray(dist), np.full(n_tiles * TILE - n_pts, float(dist[0]))])
+    active = int(np.sum(np.any(padded.reshape(n_tiles, TILE) < _flow._BLEND_END * ell, axis=1)))
+    width = 2 * _flow._HALF_WINDOW + 1
+    far_evals = n_tiles * TILE * n_seg * _flow._FAR_ORDER
+    near_evals = active * TILE * width * (_flow._NEAR_ORDER + _flow._FAR_ORDER)
+    mid = 0.5 * (np.asarray(nodes[1:]) + np.asarray(nodes[:-1]))
+    d_pair = np.linalg.norm(np.asarray(points)[:, None] - mid[None], axis=-1) / ell
+    print(f"\nflow profile: {n_pts} points, N = {n_seg} (l = {ell * 1e6:.3f} um, radius "
+          f"{RADIUS / ell:.2f} l): nearest segments by "
+          f"{'closed form' if closest else f'order {_flow._NEAR_ORDER}'}")
+    near_pts = [float(np.mean(np.asarray(dist) < r * ell)) for r in (4, 12, 40)]
+    print("  pairs with the segment's midpoint within 4 / 12 / 40 l: "
+          + " / ".join(f"{np.mean(d_pair < r):.4f}" for r in (4, 12, 40))
+          + "; points within 4 / 12 / 40 l of the centre line: "
+          + " / ".join(f"{v:.3f}" for v in near_pts))
+    print(f"  kernel evaluations: far order {_flow._FAR_ORDER} {far_evals} ({n_tiles} tiles x "
+          f"{TILE} x {n_seg} x {_flow._FAR_ORDER}); near window {near_evals} ({active} of "
+          f"{n_tiles} tiles x {TILE} x {width} segments x orders {_flow._NEAR_ORDER} + "
+          f"{_flow._FAR_ORDER}); closed form {3 * n_pts * closest} segment integrals")
+
+    h, eps = nodes[0, 2], 0.5 * RADIUS**2
+    pos, frc = gauss_sources(nodes[:-1], nodes[1:], force[:-1], force[1:], _flow._FAR_ORDER)
+
+    def far(nodes, force, h):
+        pos, frc = gauss_sources(nodes[:-1], nodes[1:], force[:-1], force[1:], _flow._FAR_ORDER)
+        return point_force_sum(points, h, eps, 1.0, pos[..., :2].reshape(-1, 2),
+                               frc[..., :2].reshape(-1, 2))
+
+    def whole(nodes, force, h):
+        return _flow._near_far(points, nearest, dist, nodes.at[:, 2].set(h)[:-1],
+                               nodes.at[:, 2].set(h)[1:], force[:-1], force[1:], eps, 1.0,
+                               RADIUS, closest)
+
+    weights = jnp.asarray(np.random.default_rng(0).normal(size=(n_pts, 3)))
+    parts = {
+        "velocity_field": (jax.jit(lambda s: jaxfil.velocity_field(s, points)), (st,)),
+        "nearest segment search": (jax.jit(lambda n: _flow._nearest_on_centre_line(points, n)),
+                                   (nodes,)),
+        "far sum alone": (jax.jit(far), (nodes, force, h)),
+        "near/far sum": (jax.jit(whole), (nodes, force, h)),
+        "far sum: reverse (nodes, f, h)": (jax.jit(jax.grad(
+            lambda *a: jnp.sum(far(*a) * weights), argnums=(0, 1, 2))), (nodes, force, h)),
+        "near/far sum: reverse": (jax.jit(jax.grad(
+            lambda *a: jnp.sum(whole(*a) * weights), argnums=(0, 1, 2))), (nodes, force, h)),
+    }
+    # XLA's cost analysis skips loop bodies: one tile's sum outside the map of tiles.
+    src, frc_tile = pos[..., :2].reshape(1, -1, 2), frc[..., :2].reshape(1, -1, 2)
+    cost = jax.jit(lambda p: _tile_sum(p, h, eps, 1.0, src, frc_tile)).lower(
+        points[:TILE]).compile().cost_analysis()
+    cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+    per_tile = TILE * src.shape[1]
+    print(f"  XLA's cost analysis of one tile's far sum: {cost.get('flops', np.nan) / per_tile:.1f}"
+          f" flops and {cost.get('transcendentals', np.nan) / per_tile:.2f} transcendentals "
+          "(rsqrt) per evaluation")
+    times = {name: ([], []) for name in parts}
+    for fn, a in parts.values():
+        jax.block_until_ready(fn(*a))
+    for _ in range(repeat):
+        for name, (fn, a) in parts.items():
+            c0, t0 = time.process_time(), time.perf_counter()
+            jax.block_until_ready(fn(*a))
+            times[name][0].append(time.perf_counter() - t0)
+            times[name][1].append(time.process_time() - c0)
+    print(f"  {'part (ms)':<32s} {'wall median (min)':>18s} {'CPU median (min)':>18s} "
+          f"{'CPU / wall':>10s} {'CPU ns / far evaluation':>24s}   load {os.getloadavg()[0]:.1f}")
+    for name, (wall, cpu) in times.items():
+        print(f"  {name:<32s} {np.median(wall) * 1e3:9.3f} ({np.min(wall) * 1e3:6.3f}) "
+              f"{np.median(cpu) * 1e3:9.3f} ({np.min(cpu) * 1e3:6.3f}) "
+              f"{np.median(np.asarray(cpu) / np.asarray(wall)):>10.2f} "
+              f"{np.min(cpu) / far_evals * 1e9:>18.2f}")
+
+
 def optimistix_steady(fil):
     """The previous ``steady_state`` core: optimistix's Newton on the same residual, Jacobian by
     forward-mode autodiff (82 JVPs at N = 80), from a straight rod at the rigid-rod phase lag."""
@@ -227,6 +315,8 @@ def main():
     parser.add_argument("--rounds", type=int, default=2, help="--compare rounds")
     parser.add_argument("--compare-only", action="store_true",
                         help="with --compare: only the side-by-side figures")
+    parser.add_argument("--profile", action="store_true",
+                        help="only the flow's profile: pairs per rule, time of its parts")
     parser.add_argument("--core-json", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
     n = args.n_segments
@@ -242,6 +332,10 @@ def main():
 
     print(f"machine: {machine(jax=jax.__version__, diffrax=diffrax.__version__)}")
     print(f"filament 0 at {FREQUENCY} Hz, N = {n} segments")
+    if args.profile:
+        flow_profile(jaxfil.Filament(L, RADIUS, BENDING, MAGNETIZATION, n_segments=n),
+                     5 * args.repeat)
+        return
     if args.compare and args.compare_only:
         compare_trees(args.compare, n, args.repeat, args.rounds)
         return
