@@ -32,6 +32,7 @@ README, "Uncertainties of the fits", gives the figures. ~8 s a seed (PIV and two
 """
 
 import argparse
+import dataclasses
 import json
 import os
 import pickle
@@ -56,6 +57,9 @@ sys.path.append(_here)  # after the packages: now only for the shared helpers
 from _common import sibling  # noqa: E402
 
 REPEATED = sibling("repeated_piv_error")  # the calibration's setup and one-pass helper
+# The demo's two-pass PIV before session 13's three passes: the baseline that the README's
+# variants table pairs with and that the stored seeds (--store) hold; its sequences use it too.
+REPEATED.SETTINGS = dataclasses.replace(REPEATED.SETTINGS, window=(48, 24), step=(24, 12))
 SETUP, APP, P, STATE = REPEATED.SETUP, REPEATED.APP, REPEATED.P, REPEATED.STATE
 IMAGING, SETTINGS, N_SEG, F, DT = (REPEATED.IMAGING, REPEATED.SETTINGS, REPEATED.N_SEG,
                                    REPEATED.F, REPEATED.DT)
