@@ -289,3 +289,24 @@ def test_console_script_user_error_has_no_traceback(tmp_path):
     assert proc.returncode == 2
     assert proc.stderr.strip().splitlines() == [
         f"jaxfil average: error: no such result file: {tmp_path / 'no.h5'}"]
+
+
+def test_classic_emitters_chosen_before_the_backend_only(monkeypatch):
+    """The command line asks XLA:CPU for its classic emitters (faster compiles of the fits,
+    README speed section) only where the user has not chosen and the backend has not started."""
+    from jax._src import xla_bridge
+
+    from jaxfil.app import cli
+
+    monkeypatch.setattr(xla_bridge, "backends_are_initialized", lambda: False)
+    env = {"XLA_FLAGS": "--xla_dump_to=/tmp/x"}
+    assert cli._prefer_classic_cpu_emitters(env)
+    assert env["XLA_FLAGS"] == "--xla_dump_to=/tmp/x " + cli.CLASSIC_EMITTERS_FLAG
+    env = {}
+    assert cli._prefer_classic_cpu_emitters(env) and env["XLA_FLAGS"] == cli.CLASSIC_EMITTERS_FLAG
+    for env in ({"XLA_FLAGS": "--xla_cpu_use_fusion_emitters=true"}, {"JAXFIL_XLA_DEFAULTS": "1"}):
+        before = dict(env)
+        assert not cli._prefer_classic_cpu_emitters(env) and env == before
+    monkeypatch.setattr(xla_bridge, "backends_are_initialized", lambda: True)
+    env = {}
+    assert not cli._prefer_classic_cpu_emitters(env) and env == {}

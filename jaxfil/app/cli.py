@@ -960,6 +960,31 @@ def _one_line(err) -> str:
     return " ".join(text.split())
 
 
+CLASSIC_EMITTERS_FLAG = "--xla_cpu_use_fusion_emitters=false"
+
+
+def _prefer_classic_cpu_emitters(environ) -> bool:
+    """Compile this process's programs with XLA:CPU's classic emitters (an application choice,
+    made before JAX starts its backend; the library never sets it).
+
+    On the 2-core AMD EPYC, idle (README "Accuracy and speed of the forward model", session 13):
+    one joint fit's first call 12.2-12.7 s against 18.0-18.3 s, warm 0.45-0.55 s against
+    0.47-0.49 s, the 1, 3, 5 Hz fit warm 0.89 against 1.08-1.18 s; the PIV as fast either way.
+    Left alone where ``XLA_FLAGS`` already names the option, where ``JAXFIL_XLA_DEFAULTS=1``, or
+    once the backend has started (a second call in one process: too late to matter).
+
+    **Returns:** whether the flag was added to ``environ["XLA_FLAGS"]``.
+    """
+    from jax._src import xla_bridge  # the public API has no "has the backend started" query
+
+    flags = environ.get("XLA_FLAGS", "")
+    if (environ.get("JAXFIL_XLA_DEFAULTS", "") not in ("", "0")
+            or "xla_cpu_use_fusion_emitters" in flags or xla_bridge.backends_are_initialized()):
+        return False
+    environ["XLA_FLAGS"] = f"{flags} {CLASSIC_EMITTERS_FLAG}".strip()
+    return True
+
+
 def main(argv=None) -> int:
     """Run the ``jaxfil`` command line; returns the exit status.
 
@@ -992,6 +1017,7 @@ def main(argv=None) -> int:
         os.execv(sys.executable, [sys.executable, "-m", "jaxfil.app.cli", *argv])
     # Compile once per machine: later runs load the compiled programs (JAXFIL_NO_CACHE=1: off).
     jaxfil.enable_compilation_cache()
+    _prefer_classic_cpu_emitters(os.environ)
     try:
         return _COMMANDS[args.command](args)
     except StageMissing as err:
