@@ -1431,14 +1431,11 @@ def _profile_determined(result, names, confidence, absolute_sigma, scale):
                 if len(trail) >= 2:  # the others' linear extrapolation along the profile
                     t0, x0 = trail[-2]
                     starts.insert(0, x1 + (x1 - x0) * (t - t1) / (t1 - t0))
-                out, prob, n = _held_fit(base, model, options, full_j, t, starts)
-                n_fits += n
-                if int(out.code) == 3:
-                    return np.nan
-                if bool(out.success):
+                n_fits += _add_held_point(records, base, model, options, full_j, t, starts)
+                out, _, value = records[float(t)]
+                if bool(out.success) and np.isfinite(value):
                     trail.append((t, np.asarray(out.theta)))
-                records[float(t)] = (out, prob)
-                return _objective(out.residuals, options)
+                return value
 
             sd = float(np.sqrt(max(cov_theta[j, j], 0.0)))
             if not (np.isfinite(sd) and sd > 0):
@@ -1468,7 +1465,7 @@ def _profile_determined(result, names, confidence, absolute_sigma, scale):
             delta = c * (chi2 - np.nanmin(chi2)) / s2
             fitted = np.asarray([
                 np.asarray(_full_values(records[t][0].theta, records[t][1], model)[1])[
-                    free_index] if t in records else
+                    free_index] if t in records and np.isfinite(records[t][2]) else
                 np.asarray(_full_values(theta_hat, base, model)[1])[free_index] if t == t_hat
                 else np.full(len(free_index), np.nan) for t in ts])
             profiles[comp] = ProfileLikelihood(

@@ -217,10 +217,11 @@ def rotation_angles(images, *, reference=0, theta_step=0.5, upsample=16, absolut
 
     Each frame's whole filament (:func:`piv.segment_filament`: every bead, tracers removed; its
     background-subtracted signal) is centred on its centroid and transformed with
-    :func:`skimage.transform.radon` over [0, 180) degrees. A rotation of the image is a circular shift of the sinogram along the angle
-    axis (over 360 degrees with the projection axis flipped past 180), so the rotation relative to
-    the reference frame is the peak of the circular cross-correlation along the angle axis,
-    computed by FFT, Fourier-upsampled by ``upsample`` and refined by a parabola through the peak.
+    :func:`skimage.transform.radon` over [0, 180) degrees. A rotation of the image is a circular
+    shift of the sinogram along the angle axis (over 360 degrees with the projection axis
+    flipped past 180), so the rotation relative to the reference frame is the peak of the
+    circular cross-correlation along the angle axis, computed by FFT, Fourier-upsampled by
+    ``upsample`` and refined by a parabola through the peak.
     Where the filament is not a chain of fitted beads and at least 3 frames are usable, the
     relative angles are taken again from the frames with what the template (the per-pixel median
     of the usable frames turned back) does not have taken off: free tracers on and beside the

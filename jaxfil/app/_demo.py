@@ -65,20 +65,21 @@ def demo_settings(quick: bool):
 
     ``quick`` (the test suite's size): 8 double frames of 224 x 224 px per frequency, N = 32, and
     a joint fit of (h, A, M). Full: 30 double frames of 288 x 288 px, N = 40, the same fit.
-    Both use three-pass PIV (48, 32 then 24 px windows: the intermediate 32 px pass took the 3 Hz
-    height's bias from the vectors by -0.58 +- 0.12 % paired over 100 seeds, README
+    Both use three-pass PIV (48, 32 then 24 px windows: the intermediate 32 px pass took the 3
+    Hz height's bias from the vectors by -0.58 +- 0.12 % paired over 100 seeds, README
     uncertainties; the fit's window model and near cut-off use the last, 24 px, pass) and pool
     the bead chain's profile over each frequency's frames (``pool_beads``: one profile and
     radius for the sequence instead of each frame's noisy own; the beads' saturated interiors
-    leave a single frame little of their profile; ~1 s CPU more a frequency). The fit's
-    nuisance offsets are off: the angle at mid-exposure is corrected for instead
-    (:func:`average_stage`), and with free angle offsets the full fit ended in a wrong minimum (h doubled at 5 Hz, M halved). The depth-of-correlation
-    weighting is off too: with these optics (sd 0.53 um) it moved the fitted heights by less
-    than 0.4 standard errors, at several times the cost. N = 80 with all nuisance offsets made
-    the full fit alone take over ten minutes on 2 cores. The joint fit's model is averaged over
-    the last PIV window and the averaging disk by ``window_order`` = 2 Gauss-Legendre nodes per
-    side (within 0.01 SE rms of a 10 x 10 rule, 4 model evaluations per node): sampled at
-    the nodes instead, the full demo's fit put h at 1 Hz 13% (3.4 SE) too high.
+    leave a single frame little of their profile; ~1 s CPU more a frequency). The fit's nuisance
+    offsets are off: the angle at mid-exposure is corrected for instead (:func:`average_stage`),
+    and with free angle offsets the full fit ended in a wrong minimum (h doubled at 5 Hz, M
+    halved). The depth-of-correlation weighting is off too: with these optics (sd 0.53 um) it
+    moved the fitted heights by less than 0.4 standard errors, at several times the cost. N = 80
+    with all nuisance offsets made the full fit alone take over ten minutes on 2 cores. The
+    joint fit's model is averaged over the last PIV window and the averaging disk by
+    ``window_order`` = 2 Gauss-Legendre nodes per side (within 0.01 SE rms of a 10 x 10 rule, 4
+    model evaluations per node): sampled at the nodes instead, the full demo's fit put h at 1 Hz
+    13% (3.4 SE) too high.
     """
     if quick:
         return (Imaging(shape=(224, 224), n_frames=8),

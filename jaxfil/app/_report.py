@@ -66,19 +66,11 @@ def _not_determined(joint):
     return json_list(joint["attrs"].get("not_determined"))
 
 
-def _profile_interval(joint, component):
-    """``(lower, upper)`` (None on an open side) of a held component, from the stored fit."""
-    ends = (joint.get("profile_ci") or {}).get("attrs", {}).get(component)
-    if ends is None:
-        return None
-    lo, hi = (float(e) for e in np.ravel(ends)[:2])
-    return (lo if np.isfinite(lo) else None, hi if np.isfinite(hi) else None)
-
-
-def _profiled_interval(joint, name, k):
-    """``(lower, upper)`` (None on an open side) of component ``k`` of a parameter profiled in
-    the stored joint fit (``inverse.fit(..., profile=(name,))``), or None."""
-    ends = (joint or {}).get("profile_ci", {}).get("attrs", {}).get(name)
+def _profile_interval(joint, key, k=0):
+    """``(lower, upper)`` (None on an open side) of a stored profile-likelihood interval: a held
+    component's (``key`` its name), or component ``k`` of a parameter profiled with
+    ``inverse.fit(..., profile=(key,))`` (stored flattened, a pair per component); None if none."""
+    ends = ((joint or {}).get("profile_ci") or {}).get("attrs", {}).get(key)
     if ends is None:
         return None
     ends = np.asarray(ends, dtype=float).reshape(-1, 2)
@@ -469,7 +461,7 @@ def summary_text(fit, truth, params, averages, figures, extra_lines=()):
                      "(the others re-fitted at each held height, the chi-square scaled like the "
                      "covariance): unlike estimate ± 1.96 SE it follows the likelihood where the "
                      "flow is not linear in h (at 1 Hz, near the wall)."
-                     if _profiled_interval(joint, "height", 0) is not None else "")
+                     if _profile_interval(joint, "height", 0) is not None else "")
                   + (" A parameter the data do not determine shows its profile-likelihood "
                      "interval instead (\"< x\": a one-sided 95 % bound), and the standard "
                      "errors of the others are marginal over that interval, not conditional on "
@@ -491,7 +483,7 @@ def summary_text(fit, truth, params, averages, figures, extra_lines=()):
                 rod = f"unbounded (h > {lower * 1e6:.3g})"
                 unbounded.append(f"{f:g} Hz")
             joint_text, joint_z = _fmt(jv, jsk, 1e-6), _zscore(jv, jsk, t)
-            interval = _profiled_interval(joint, "height", k)
+            interval = _profile_interval(joint, "height", k)
             if interval is not None and f"height[{k}]" not in held:
                 joint_text += f"; 95 % {_bound(interval, 1e-6)}"
                 if t is not None:
